@@ -1,0 +1,209 @@
+"""The small data types that plugins and the core exchange.
+
+Everything a plugin author needs to know about the shapes of data is written here:
+
+* An **encoder** is a ``torch.nn.Module`` whose forward takes ``clips`` float32 ``(B, 3, T, H, W)``
+  with values in [0, 1] (T = 4 frames, oldest first) and returns a mapping with ``fmap``
+  ``(B, C, T', H', W')`` (the last conv stage) and ``proj`` ``(B, D)`` (a projection vector).
+  Normalisation (mean/std) belongs inside the encoder so an exported file is self-contained.
+* A **head** reduces those feature taps, parameter-free, once per env step (``reduce``), and builds the
+  trainable actor and critic networks for the reduced shape (``build``).
+* An **environment** is a Gymnasium env whose observation is one RGB frame uint8 ``(H, W, 3)``, whose
+  action is ``Box(-1, 1, (1,))`` steering, and whose per-step ``info`` carries ``lane_invasion``,
+  ``collision``, ``route_id`` and ``route_completion``.
+* An **algorithm** trains a head (and, for trainable encoders, the encoder) from a :class:`TrainJob`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # keep `import offenc_bench` light: torch and gymnasium load only when used
+    import gymnasium
+    import torch
+
+
+#: The feature taps an encoder returns: ``{"fmap": (B,C,T',H',W'), "proj": (B,D)}``.
+FeatureTaps = Mapping[str, "torch.Tensor"]
+
+#: Number of RGB frames stacked into one clip, oldest first (the paper's 4-frame input).
+CLIP_FRAMES = 4
+
+
+@dataclass(frozen=True)
+class EncoderSpec:
+    """A video encoder that a suite can name.
+
+    Attributes:
+        name: the name suites use (``encoders: [random]``).
+        build: ``build(**options) -> torch.nn.Module``; options come from the suite's ``options`` mapping
+            (for example ``width``). The module follows the encoder contract in this module's docstring.
+        description: one line shown by ``offenc-bench plugins``.
+        trainable: ``True`` when the RL loss trains the encoder (the ``e2e`` baseline). The harness then
+            stores uint8 frames in the rollout and hands the encoder to the algorithm; otherwise the
+            encoder is frozen (eval mode, ``torch.inference_mode()``) and the rollout stores reduced features.
+    """
+
+    name: str
+    build: Callable[..., torch.nn.Module]
+    description: str = ""
+    trainable: bool = False
+
+
+@dataclass(frozen=True)
+class HeadSpec:
+    """A head network on top of the encoder's feature taps.
+
+    Attributes:
+        name: the name suites use (``heads: [avg2d_xl]``).
+        reduce: parameter-free ``reduce(taps) -> Tensor (B, *feature_shape)``, applied once per env step
+            so that rollout storage holds reduced features, never frames.
+        build: ``build(feature_shape, output_dim) -> torch.nn.Module`` mapping ``(B, *feature_shape)`` to
+            ``(B, output_dim)``; called once for the actor (``output_dim`` = number of actions) and once for
+            the critic (``output_dim`` = 1).
+        description: one line shown by ``offenc-bench plugins``.
+    """
+
+    name: str
+    reduce: Callable[[FeatureTaps], torch.Tensor]
+    build: Callable[[tuple[int, ...], int], torch.nn.Module]
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class RewardCoefficients:
+    """Reward per event: ``reward = lane_invasion * n_lane_invasions + collision * n_collisions``.
+
+    The paper uses -2 per lane invasion and -30 per collision.
+    """
+
+    lane_invasion: float = -2.0
+    collision: float = -30.0
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A driving environment that a suite can name.
+
+    ``make(routes=..., max_steps=..., reward=..., **options) -> gymnasium.Env`` where ``routes`` is a
+    non-empty sequence of :class:`offenc_bench.routes.Route` to spawn on, ``max_steps`` truncates an
+    episode, ``reward`` is a :class:`RewardCoefficients`, and ``options`` come from the suite's
+    ``env.options`` (for example ``image_size``). The env is seeded through ``reset(seed=...)``.
+    """
+
+    name: str
+    make: Callable[..., gymnasium.Env]
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How long one run trains: whole PPO iterations until either bound is reached."""
+
+    episodes: int | None = None
+    env_steps: int | None = None
+
+    def reached(self, episodes: int, env_steps: int) -> bool:
+        """True once ``episodes`` finished episodes or ``env_steps`` env steps are done."""
+        if self.episodes is not None and episodes >= self.episodes:
+            return True
+        return self.env_steps is not None and env_steps >= self.env_steps
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """The metrics of one finished training episode (one row of ``curves.csv``)."""
+
+    episode: int
+    route_id: str
+    reward: float
+    steps: int
+    lane_invasions: int
+    collisions: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "episode": self.episode,
+            "route_id": self.route_id,
+            "reward": self.reward,
+            "steps": self.steps,
+            "lane_invasions": self.lane_invasions,
+            "collisions": self.collisions,
+        }
+
+
+@dataclass
+class TrainJob:
+    """Everything an algorithm needs for one run; built by the harness from a suite entry.
+
+    Attributes:
+        make_env: ``make_env(index) -> gymnasium.Env``; the algorithm creates ``num_envs`` of them.
+        num_envs: number of parallel environments.
+        encoder: the built encoder module (frozen unless ``encoder_spec.trainable``).
+        encoder_spec: the spec it came from.
+        head: the head spec (reduce + network factory).
+        seed: the run's seed; the algorithm seeds torch, numpy and the envs from it.
+        budget: when to stop.
+        options: algorithm options (the algorithm's defaults overlaid with the suite's).
+        log_dir: a directory the algorithm may write logs into (TensorBoard, checkpoints).
+        on_episode: called once per finished episode, in order; drives progress bars and result files.
+        device: torch device string.
+    """
+
+    make_env: Callable[[int], gymnasium.Env]
+    num_envs: int
+    encoder: torch.nn.Module
+    encoder_spec: EncoderSpec
+    head: HeadSpec
+    seed: int
+    budget: Budget
+    options: dict[str, Any]
+    log_dir: Path
+    on_episode: Callable[[EpisodeRecord], None] = lambda record: None
+    device: str = "cpu"
+
+
+@dataclass
+class TrainResult:
+    """What an algorithm returns: the episodes it finished and how much it did."""
+
+    episodes: list[EpisodeRecord]
+    env_steps: int
+    iterations: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    """An RL algorithm that a suite can name.
+
+    Attributes:
+        name: the name suites use (``algorithm: {name: ppo}``).
+        train: ``train(job: TrainJob) -> TrainResult``.
+        defaults: the algorithm's default options; a suite's ``algorithm.options`` overlay them and the
+            resolved mapping is written into every result.
+        description: one line shown by ``offenc-bench plugins``.
+    """
+
+    name: str
+    train: Callable[[TrainJob], TrainResult]
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    description: str = ""
+
+
+#: The plugin kinds, as shown by ``offenc-bench plugins`` and used in error messages.
+KINDS: tuple[str, ...] = ("encoder", "head", "env", "algorithm")
+
+Spec = EncoderSpec | HeadSpec | EnvSpec | AlgorithmSpec
+
+#: Which spec class each kind registers.
+SPEC_TYPES: dict[str, type] = {
+    "encoder": EncoderSpec,
+    "head": HeadSpec,
+    "env": EnvSpec,
+    "algorithm": AlgorithmSpec,
+}
+
