@@ -1,0 +1,81 @@
+"""Run a whole suite: validate, then each run in turn (skipping finished ones), then the leaderboard."""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from offenc_bench.contracts import EpisodeRecord
+from offenc_bench.harness import check_suite, execute_run
+from offenc_bench.leaderboard import HEADER, build_rows, row_cells, rule_text, to_markdown
+from offenc_bench.plugins import PluginRegistry
+from offenc_bench.results import load_result
+from offenc_bench.runs import is_finished, run_dir, run_id, write_atomic
+from offenc_bench.suite import RunSpec, Suite
+
+LEADERBOARD_FILE = "leaderboard.md"
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[unit]}"),
+        TextColumn("mean reward (last 10) {task.fields[reward]}"),
+        TimeElapsedColumn(),
+        console=console,
+    )
+
+
+def _train_with_progress(progress: Progress, label: str, spec: RunSpec, registry: PluginRegistry,
+                         out: Path, device: str) -> dict:
+    by_episodes = spec.budget.episodes is not None
+    total = spec.budget.episodes if by_episodes else spec.budget.env_steps
+    task = progress.add_task(label, total=total, unit="episodes" if by_episodes else "env steps", reward="-")
+    recent: deque[float] = deque(maxlen=10)
+
+    def on_episode(episode: EpisodeRecord) -> None:
+        recent.append(episode.reward)
+        progress.update(task, advance=1 if by_episodes else episode.steps,
+                        reward=f"{sum(recent) / len(recent):.2f}")
+
+    result = execute_run(spec, registry, out, on_episode=on_episode, device=device)
+    progress.update(task, completed=total)
+    return result
+
+
+def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "cpu",
+              console: Console | None = None) -> list[dict]:
+    """Run every entry of ``suite`` into ``out``; returns the result documents (finished ones reread).
+
+    Finished runs (their ``result.json`` exists) are skipped, so an interrupted suite resumes where it
+    stopped. At the end the leaderboard is printed and written to ``out/leaderboard.md``.
+    """
+    console = console or Console(stderr=True)
+    check_suite(suite, registry)
+    runs = suite.runs()
+    results = []
+    with _progress(console) as progress:
+        for index, spec in enumerate(runs, start=1):
+            directory = run_dir(out, spec)
+            label = f"[{index}/{len(runs)}] {run_id(spec)}"
+            if is_finished(directory):
+                progress.console.print(f"{label}: finished earlier, skipped ({directory})")
+                results.append(load_result(directory))
+                continue
+            results.append(_train_with_progress(progress, label, spec, registry, out, device))
+    rows = build_rows(results)
+    table = Table(title=f"offenc-bench leaderboard: {suite.config.suite}", caption=rule_text())
+    for column in HEADER:
+        table.add_column(column, justify="left" if column in ("suite", "encoder", "head") else "right")
+    for row in rows:
+        table.add_row(*row_cells(row))
+    Console().print(table)
+    write_atomic(out / LEADERBOARD_FILE, to_markdown(rows))
+    console.print(f"results in {out / suite.config.suite}; table in {out / LEADERBOARD_FILE}")
+    return results

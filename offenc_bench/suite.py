@@ -1,0 +1,387 @@
+"""Suites: the YAML that says what to score, validated with precise errors and expanded into runs.
+
+A suite mimics a CARLA leaderboard: routes, an env, episode rules and reward, and the matrix of
+encoders x heads x seeds trained by one algorithm under one budget::
+
+    suite: quick
+    description: CPU smoke test of the study
+    routes: {file: routes_training.xml, ids: ["31", "35", "46"]}
+    env: {name: highway, options: {image_size: 64}}
+    episode: {max_steps: 400, reward: {lane_invasion: -2.0, collision: -30.0}}
+    encoders: [random, {name: e2e, options: {width: 16}}]
+    heads: [avg1d_s, pro1d_s]
+    algorithm: {name: ppo, options: {learning_rate: 3.0e-4}}
+    seeds: [0, 1, 2]
+    num_envs: 10
+    budget: {episodes: 200}
+
+Every error raised here is a :class:`SuiteError` whose message names the file, the line, the field and
+what is allowed.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from offenc_bench.contracts import Budget, RewardCoefficients
+from offenc_bench.plugins import PluginRegistry, unknown_name_message
+from offenc_bench.routes import Route, RouteFileError, load_routes, resolve_route_file
+
+
+class SuiteError(ValueError):
+    """A suite that cannot run; the message says where (file:line, field) and how to fix it."""
+
+
+# --------------------------------------------------------------------------------------------- schema
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RoutesConfig(_Strict):
+    file: str = Field(description="CARLA route XML: a path (relative to the suite) or a packaged file name")
+    ids: list[str] = Field(min_length=1, description="route ids to spawn on")
+
+    @field_validator("ids", mode="before")
+    @classmethod
+    def _ids_as_strings(cls, value: Any) -> Any:
+        # Route ids are strings in the XML; `ids: [31, 35]` is the natural thing to write.
+        if isinstance(value, list):
+            return [str(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
+        return value
+
+
+class EnvConfig(_Strict):
+    name: str
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class RewardConfig(_Strict):
+    lane_invasion: float = -2.0
+    collision: float = -30.0
+
+
+class EpisodeConfig(_Strict):
+    max_steps: int = Field(400, gt=0)
+    reward: RewardConfig = Field(default_factory=RewardConfig)
+
+
+class PluginRef(_Strict):
+    """An encoder or head entry: a bare name or ``{name, options}``."""
+
+    name: str
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class AlgorithmConfig(_Strict):
+    name: str = "ppo"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class BudgetConfig(_Strict):
+    episodes: int | None = Field(None, gt=0)
+    env_steps: int | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _one_bound(self) -> BudgetConfig:
+        if self.episodes is None and self.env_steps is None:
+            raise ValueError("give `episodes` or `env_steps` (or both; training stops at the first reached)")
+        return self
+
+
+class SuiteConfig(_Strict):
+    suite: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="suite name (used in directory names)")
+    description: str = ""
+    routes: RoutesConfig
+    env: EnvConfig
+    episode: EpisodeConfig = Field(default_factory=EpisodeConfig)
+    encoders: list[PluginRef] = Field(min_length=1)
+    heads: list[PluginRef] = Field(min_length=1)
+    algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
+    seeds: list[int] = Field(min_length=1)
+    num_envs: int = Field(10, gt=0, le=256)
+    budget: BudgetConfig
+
+    @field_validator("encoders", "heads", mode="before")
+    @classmethod
+    def _names_to_refs(cls, value: Any) -> Any:
+        if isinstance(value, list):
+            return [{"name": v} if isinstance(v, str) else v for v in value]
+        return value
+
+    @field_validator("seeds")
+    @classmethod
+    def _distinct_seeds(cls, value: list[int]) -> list[int]:
+        if len(set(value)) != len(value):
+            raise ValueError(f"seeds must be distinct, got {value}")
+        return value
+
+
+# ---------------------------------------------------------------------------------------- loading
+@dataclass(frozen=True)
+class RunSpec:
+    """One cell of the matrix: an encoder x head x seed under the suite's env, algorithm and budget."""
+
+    suite: str
+    encoder: PluginRef
+    head: PluginRef
+    seed: int
+    env: EnvConfig
+    routes: tuple[Route, ...]
+    route_file: str
+    episode: EpisodeConfig
+    algorithm: str
+    algorithm_options: dict[str, Any]
+    num_envs: int
+    budget: Budget
+
+    @property
+    def reward(self) -> RewardCoefficients:
+        return RewardCoefficients(self.episode.reward.lane_invasion, self.episode.reward.collision)
+
+    def resolved_config(self) -> dict[str, Any]:
+        """Everything that determines this run's outcome, as plain JSON-able data (hashed into its id)."""
+        return {
+            "suite": self.suite,
+            "encoder": self.encoder.model_dump(),
+            "head": self.head.model_dump(),
+            "seed": self.seed,
+            "env": self.env.model_dump(),
+            "routes": {"file": Path(self.route_file).name, "ids": [r.route_id for r in self.routes]},
+            "episode": self.episode.model_dump(),
+            "algorithm": {"name": self.algorithm, "options": self.algorithm_options},
+            "num_envs": self.num_envs,
+            "budget": {"episodes": self.budget.episodes, "env_steps": self.budget.env_steps},
+        }
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A validated suite and where it came from."""
+
+    config: SuiteConfig
+    path: Path
+    routes: tuple[Route, ...]
+    route_file: Path
+    algorithm_options: dict[str, Any]
+    lines: dict[tuple[str | int, ...], int]
+
+    def error(self, loc: Sequence[str | int], message: str) -> SuiteError:
+        """A :class:`SuiteError` pointing at ``loc`` (a key path such as ``("encoders", 0, "options")``)."""
+        return SuiteError(f"{_where(self.path, self.lines, loc)}: {_field(loc)}: {message}")
+
+    def runs(self) -> list[RunSpec]:
+        """The matrix encoders x heads x seeds, in that nesting order."""
+        c = self.config
+        return [
+            RunSpec(
+                suite=c.suite,
+                encoder=encoder,
+                head=head,
+                seed=seed,
+                env=c.env,
+                routes=self.routes,
+                route_file=str(self.route_file),
+                episode=c.episode,
+                algorithm=c.algorithm.name,
+                algorithm_options=self.algorithm_options,
+                num_envs=c.num_envs,
+                budget=Budget(c.budget.episodes, c.budget.env_steps),
+            )
+            for encoder in c.encoders
+            for head in c.heads
+            for seed in c.seeds
+        ]
+
+
+def parse_overrides(overrides: Iterable[str]) -> list[tuple[list[str], Any]]:
+    """Parse ``--set dotted.key=yaml_value`` strings into (path, value) pairs."""
+    parsed = []
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip() or any(not part for part in key.split(".")):
+            raise SuiteError(
+                f"--set {item!r}: expected dotted.key=value, for example --set budget.episodes=20 "
+                "or --set env.options.image_size=32"
+            )
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError as err:
+            raise SuiteError(f"--set {item!r}: the value is not valid YAML ({err})") from None
+        parsed.append((key.strip().split("."), value))
+    return parsed
+
+
+def apply_overrides(data: dict[str, Any], overrides: Sequence[tuple[list[str], Any]]) -> dict[str, Any]:
+    """Return a copy of ``data`` with each (path, value) set; list items are addressed by index."""
+    data = copy.deepcopy(data)
+    for path, value in overrides:
+        node: Any = data
+        for depth, part in enumerate(path):
+            last = depth == len(path) - 1
+            where = ".".join(path[: depth + 1])
+            if isinstance(node, list):
+                if not part.isdigit() or int(part) >= len(node):
+                    raise SuiteError(
+                        f"--set {'.'.join(path)}: {where!r} indexes a list of {len(node)} item(s); "
+                        f"use an index 0..{len(node) - 1}"
+                    )
+                index = int(part)
+                if last:
+                    node[index] = value
+                else:
+                    if isinstance(node[index], str):  # a bare plugin name grows into {name, options}
+                        node[index] = {"name": node[index]}
+                    node = node[index]
+            elif isinstance(node, dict):
+                if last:
+                    node[part] = value
+                else:
+                    node = node.setdefault(part, {})
+            else:
+                parent = ".".join(path[:depth])
+                raise SuiteError(
+                    f"--set {'.'.join(path)}: {parent!r} is a {type(node).__name__}, not a mapping or list"
+                )
+    return data
+
+
+def _line_index(text: str) -> dict[tuple[str | int, ...], int]:
+    """Map each key path in a YAML document to its 1-based line, for error messages."""
+    lines: dict[tuple[str | int, ...], int] = {}
+
+    def walk(node: yaml.Node, path: tuple[str | int, ...]) -> None:
+        lines[path] = node.start_mark.line + 1
+        if isinstance(node, yaml.MappingNode):
+            for key, child in node.value:
+                walk(child, (*path, key.value))
+                lines[(*path, key.value)] = key.start_mark.line + 1
+        elif isinstance(node, yaml.SequenceNode):
+            for i, child in enumerate(node.value):
+                walk(child, (*path, i))
+
+    try:
+        root = yaml.compose(text)
+    except yaml.YAMLError:
+        return lines
+    if root is not None:
+        walk(root, ())
+    return lines
+
+
+def _where(path: Path, lines: dict[tuple[str | int, ...], int], loc: Sequence[str | int]) -> str:
+    """``suite.yaml:12`` for the deepest part of ``loc`` that the file has."""
+    for end in range(len(loc), -1, -1):
+        line = lines.get(tuple(loc[:end]))
+        if line is not None:
+            return f"{path}:{line}"
+    return str(path)
+
+
+def _field(loc: Sequence[str | int]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+_ALLOWED_TOP = ", ".join(SuiteConfig.model_fields)
+
+
+def _describe(err: dict[str, Any]) -> str:
+    """One pydantic error in words a suite author acts on."""
+    kind, loc = err["type"], err["loc"]
+    if kind == "extra_forbidden":
+        parent_model = _model_at(loc[:-1])
+        allowed = ", ".join(parent_model.model_fields) if parent_model else _ALLOWED_TOP
+        return f"unknown key {loc[-1]!r}; allowed here: {allowed}"
+    if kind == "missing":
+        return "required field is missing"
+    return f"{err['msg']} (got {err.get('input')!r})"
+
+
+def _model_at(loc: Sequence[str | int]) -> type[BaseModel] | None:
+    model: type[BaseModel] | None = SuiteConfig
+    for part in loc:
+        if isinstance(part, int) or model is None:
+            continue
+        field = model.model_fields.get(part)
+        if field is None:
+            return None
+        annotation = field.annotation
+        args = getattr(annotation, "__args__", ())
+        candidates = [annotation, *args]
+        model = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
+    return model
+
+
+def load_suite(
+    path: str | Path, overrides: Iterable[str] = (), registry: PluginRegistry | None = None
+) -> Suite:
+    """Read, override, validate and resolve a suite; raise :class:`SuiteError` on any problem.
+
+    With a ``registry``, plugin names and algorithm option keys are checked against what is installed.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise SuiteError(f"{path}: cannot read suite file ({err.strerror or err})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        raise SuiteError(f"{where}: not valid YAML: {getattr(err, 'problem', err)}") from None
+    if not isinstance(data, dict):
+        raise SuiteError(f"{path}: a suite is a YAML mapping with keys {_ALLOWED_TOP}")
+    data = apply_overrides(data, parse_overrides(overrides))
+    lines = _line_index(text)
+    try:
+        config = SuiteConfig.model_validate(data)
+    except ValidationError as err:
+        problems = [
+            f"{_where(path, lines, e['loc'])}: {_field(e['loc'])}: {_describe(e)}" for e in err.errors()
+        ]
+        raise SuiteError("invalid suite:\n  " + "\n  ".join(problems)) from None
+
+    def fail(loc: Sequence[str | int], message: str) -> SuiteError:
+        return SuiteError(f"{_where(path, lines, loc)}: {_field(loc)}: {message}")
+
+    try:
+        route_file = resolve_route_file(config.routes.file, relative_to=path.parent)
+        available = load_routes(route_file)
+    except RouteFileError as err:
+        raise fail(("routes", "file"), str(err)) from None
+    for i, route_id in enumerate(config.routes.ids):
+        if route_id not in available:
+            raise fail(
+                ("routes", "ids", i),
+                f"route {route_id!r} is not in {route_file.name}; it has ids {', '.join(available)}",
+            )
+    routes = tuple(available[i] for i in config.routes.ids)
+
+    algorithm_options = dict(config.algorithm.options)
+    if registry is not None:
+        checks = [("env", config.env.name, ("env", "name"))]
+        checks += [("encoder", e.name, ("encoders", i)) for i, e in enumerate(config.encoders)]
+        checks += [("head", h.name, ("heads", i)) for i, h in enumerate(config.heads)]
+        checks += [("algorithm", config.algorithm.name, ("algorithm", "name"))]
+        for kind, name, loc in checks:
+            if name not in registry.entries[kind]:
+                raise fail(loc, unknown_name_message(kind, name, registry.names(kind)))
+        defaults = dict(registry.get("algorithm", config.algorithm.name).defaults)
+        for key in algorithm_options:
+            if key not in defaults:
+                raise fail(
+                    ("algorithm", "options", key),
+                    unknown_name_message(f"{config.algorithm.name} option", key, defaults),
+                )
+        algorithm_options = {**defaults, **algorithm_options}
+    return Suite(config, path, routes, route_file, algorithm_options, lines)

@@ -1,0 +1,114 @@
+"""The command line end to end on a tiny suite: results, curves, leaderboard, resume, plugins listing."""
+
+from __future__ import annotations
+
+import csv
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from offenc_bench.cli import main
+
+TINY = textwrap.dedent(
+    """\
+    suite: cli-tiny
+    description: two runs of a few episodes
+    routes: {file: routes_training.xml, ids: ["31"]}
+    env: {name: highway, options: {image_size: 32}}
+    episode: {max_steps: 20, reward: {lane_invasion: -2.0, collision: -30.0}}
+    encoders: [{name: random, options: {width: 8}}]
+    heads: [avg1d_s]
+    algorithm: {name: ppo, options: {num_steps_per_env: 16, learning_rate: 0.001}}
+    seeds: [0, 1]
+    num_envs: 2
+    budget: {episodes: 3}
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """Run the tiny suite once; later tests read what it wrote."""
+    root = tmp_path_factory.mktemp("cli")
+    suite = root / "tiny.yaml"
+    suite.write_text(TINY)
+    assert main(["run", str(suite), "--out", str(root / "out")]) == 0
+    return suite, root / "out"
+
+
+def test_run_writes_one_result_per_seed_with_the_documented_fields(finished):
+    _, out = finished
+    results = sorted((out / "cli-tiny").glob("*/result.json"))
+    assert len(results) == 2
+    data = json.loads(results[0].read_text())
+    for key in ("suite", "encoder", "head", "algorithm", "seed", "env", "routes", "config", "encoder_shapes",
+                "provenance", "wall_time_s", "episodes"):
+        assert key in data, key
+    assert data["encoder"] == "random" and data["head"] == "avg1d_s" and data["env"] == "highway"
+    assert data["routes"] == {"file": "routes_training.xml", "ids": ["31"]}
+    assert data["config"]["algorithm"]["options"]["gamma"] == 0.9  # paper default resolved in
+    assert data["encoder_shapes"]["fmap"][0] == 64  # 8 * width
+    assert "torch" in data["provenance"]["versions"]
+    assert len(data["episodes"]) >= 3
+    episode = data["episodes"][0]
+    assert set(episode) == {"episode", "route_id", "reward", "steps", "lane_invasions", "collisions"}
+    assert episode["route_id"] == "31" and 1 <= episode["steps"] <= 20
+    # reward is exactly the suite's coefficients times the counted events
+    for e in data["episodes"]:
+        assert e["reward"] == pytest.approx(-2.0 * e["lane_invasions"] - 30.0 * e["collisions"])
+
+
+def test_curves_csv_matches_the_result(finished):
+    _, out = finished
+    run = sorted((out / "cli-tiny").iterdir())[0]
+    rows = list(csv.DictReader((run / "curves.csv").open()))
+    episodes = json.loads((run / "result.json").read_text())["episodes"]
+    assert len(rows) == len(episodes)
+    assert float(rows[-1]["reward"]) == pytest.approx(episodes[-1]["reward"])
+    assert any((run / "tensorboard").rglob("events.out.tfevents*"))
+
+
+def test_leaderboard_is_written(finished):
+    _, out = finished
+    text = (out / "leaderboard.md").read_text()
+    assert "| cli-tiny | random | avg1d_s | 2 |" in text
+    assert "median over seeds" in text
+
+
+def test_rerun_skips_finished_runs(finished, capsys):
+    suite, out = finished
+    before = {p: p.stat().st_mtime_ns for p in (out / "cli-tiny").glob("*/result.json")}
+    assert main(["run", str(suite), "--out", str(out)]) == 0
+    assert "finished earlier, skipped" in capsys.readouterr().err
+    assert {p: p.stat().st_mtime_ns for p in (out / "cli-tiny").glob("*/result.json")} == before
+
+
+def test_plugins_json_lists_every_builtin(capsys):
+    assert main(["plugins", "--json"]) == 0
+    entries = json.loads(capsys.readouterr().out)
+    assert all({"name", "kind", "distribution", "version"} <= set(e) for e in entries)
+    names = {(e["kind"], e["name"]) for e in entries}
+    assert {("encoder", "random"), ("encoder", "e2e"), ("head", "avg2d_xl"), ("env", "highway"),
+            ("algorithm", "ppo")} <= names
+
+
+def test_help_everywhere(capsys):
+    for argv in (["--help"], ["run", "--help"], ["validate", "--help"], ["plugins", "--help"]):
+        with pytest.raises(SystemExit) as code:
+            main(argv)
+        assert code.value.code == 0
+    assert "--set" in capsys.readouterr().out
+
+
+def test_results_are_readable_back(finished):
+    from offenc_bench.results import find_results, load_result
+
+    _, out = finished
+    paths = find_results(out)
+    assert len(paths) == 2 and all(load_result(p)["schema_version"] == 1 for p in paths)
+    broken = Path(paths[0]).with_name("broken.json")
+    broken.write_text('{"schema_version": 1, "episodes": [')
+    with pytest.raises(ValueError, match="broken.json: not valid JSON"):
+        load_result(broken)
