@@ -218,17 +218,18 @@ def build_resnet3d(options: Mapping[str, Any] | None = None, defaults: Mapping[s
         defaults: the calling plugin's defaults, applied below presets and options.
     """
     resolved = resolve_options(options or {}, defaults)
-    model = ResNet3d(
-        width=resolved["width"],
-        maxpool=resolved["maxpool"],
-        out_channels=resolved["out_channels"],
-        proj_dim=resolved["proj_dim"],
-        norm=resolved["norm"],
-    )
-    generator = None
-    if resolved["seed"] is not None:
-        generator = torch.Generator().manual_seed(resolved["seed"])
-    init_weights(model, generator)
+    seed = resolved["seed"]
+    # torch's layer constructors draw their default init from the global RNG; with a seed, restore it
+    # afterwards so building an encoder does not shift the run's other random streams.
+    with torch.random.fork_rng(devices=[], enabled=seed is not None):
+        model = ResNet3d(
+            width=resolved["width"],
+            maxpool=resolved["maxpool"],
+            out_channels=resolved["out_channels"],
+            proj_dim=resolved["proj_dim"],
+            norm=resolved["norm"],
+        )
+    init_weights(model, None if seed is None else torch.Generator().manual_seed(seed))
     model.options = resolved
     return model
 

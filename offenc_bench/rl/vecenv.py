@@ -1,0 +1,256 @@
+"""The rsl-rl VecEnv adapter: N gymnasium envs, a 4-frame stack each, one batched encoder call per step.
+
+A frame travels like this::
+
+    env.step(a_i) -> RGB frame uint8 (H, W, 3)          for each of the N envs, in-process
+    -> stack (N, 3, 4, H, W) uint8, oldest frame first   (after a reset: the first frame 4 times)
+    frozen encoder:    encoder(stack / 255) -> taps -> head.reduce(taps) -> obs {"policy": (N, *feature_shape)}
+    trainable encoder: obs {"policy": stack}  (the encoder runs inside the actor/critic, see rl/networks.py)
+
+So rsl-rl's rollout storage holds reduced features for a frozen encoder and uint8 clips for the ``e2e``
+baseline, never float frames. The envs are stepped in this process: on 2 cores a subprocess vector env
+gains only ~1.2-1.6x (DESIGN facts), while one batched encoder call for all envs gains ~3-4x.
+
+Episode accounting (rewards, lane invasions, collisions) happens here too, because only the adapter sees
+each env's ``info``; every finished episode becomes an :class:`EpisodeRecord` passed to ``on_episode``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # rsl_rl's logger imports GitPython; no git needed here
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from offenc_bench.contracts import CLIP_FRAMES, EpisodeRecord, HeadSpec
+
+#: The observation group the adapter returns; rsl-rl maps the "actor" and "critic" sets onto it.
+OBS_GROUP = "policy"
+
+#: The per-step ``info`` keys of the env contract that episode accounting reads.
+REQUIRED_INFO = ("lane_invasion", "collision", "route_id")
+
+
+class EncodedVecEnv(VecEnv):
+    """rsl-rl ``VecEnv`` over gymnasium driving envs with frame stacking and a batched encoder.
+
+    Args:
+        envs: the gymnasium envs (RGB uint8 ``(H, W, 3)`` observations, ``Box(-1, 1, (A,))`` actions).
+        encoder: the video encoder; ``clips (B, 3, 4, H, W) float [0, 1] -> {"fmap", "proj"}``.
+        head: the head whose ``reduce`` turns the encoder's taps into the policy's features.
+        trainable_encoder: ``False``: the encoder is frozen (eval mode, run under ``torch.inference_mode``)
+            and observations are reduced features. ``True`` (``e2e``): observations are the uint8 clips and the
+            encoder belongs to the trainable networks.
+        seeds: ``reset(seed=...)`` of each env's first reset (later resets continue the env's generator).
+        device: where observations, rewards and the encoder live.
+        on_episode: called with each finished episode's record, in order of finishing (env order within
+            one step).
+        max_episode_length: reported to rsl-rl; defaults to the first env's ``spec.max_episode_steps``
+            (0 when unknown; rsl-rl only reads it to randomise initial episode lengths).
+
+    Tensors returned by :meth:`step` and :meth:`get_observations` are fresh each step and never modified
+    afterwards (rsl-rl keeps a reference to the observation until after the next step), and they are
+    ordinary tensors even though the frozen encoder runs in inference mode.
+    """
+
+    def __init__(
+        self,
+        envs: Sequence[gym.Env],
+        encoder: torch.nn.Module,
+        head: HeadSpec,
+        *,
+        trainable_encoder: bool = False,
+        seeds: Sequence[int | None] | None = None,
+        device: str | torch.device = "cpu",
+        on_episode: Callable[[EpisodeRecord], None] | None = None,
+        max_episode_length: int | None = None,
+    ) -> None:
+        if len(envs) == 0:
+            raise ValueError("EncodedVecEnv needs at least one env")
+        seeds = list(seeds) if seeds is not None else [None] * len(envs)
+        if len(seeds) != len(envs):
+            raise ValueError(f"got {len(seeds)} seeds for {len(envs)} envs")
+        space = envs[0].action_space
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"the env's action space must be a 1-D Box (steering), got {space}")
+
+        self.envs = list(envs)
+        self.num_envs = len(self.envs)
+        self.num_actions = int(space.shape[0])
+        self.device = torch.device(device)
+        self.head = head
+        self.trainable_encoder = trainable_encoder
+        self.encoder = encoder.to(self.device)
+        if not trainable_encoder:
+            self.encoder.eval()  # a frozen encoder is the harness's to put in eval mode, not the plugin's
+        self.on_episode = on_episode or (lambda record: None)
+        self.max_episode_length = int(max_episode_length or _spec_max_steps(self.envs[0]))
+
+        #: Every finished episode so far, in order; ``episodes[k].episode == k``.
+        self.episodes: list[EpisodeRecord] = []
+        #: Env steps taken so far, summed over envs.
+        self.total_steps = 0
+        # Per-env running sums of the episode in progress.
+        self._lengths = np.zeros(self.num_envs, dtype=np.int64)
+        self._returns = np.zeros(self.num_envs, dtype=np.float64)
+        self._lane_invasions = np.zeros(self.num_envs, dtype=np.int64)
+        self._collisions = np.zeros(self.num_envs, dtype=np.int64)
+        self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+
+        first = self._to_tensor([env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds)])
+        self._stack = first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
+        self._obs = self._observe(self._stack)
+        self.cfg: dict[str, Any] = {
+            "num_envs": self.num_envs,
+            "clip_frames": CLIP_FRAMES,
+            "frame_shape": tuple(first.shape[1:]),
+            "obs_shape": self.obs_shape,
+            "trainable_encoder": trainable_encoder,
+        }
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        """Per-env shape of ``obs["policy"]``: the reduced features, or ``(3, 4, H, W)`` for a trainable encoder."""
+        return tuple(self._obs[OBS_GROUP].shape[1:])
+
+    def get_observations(self) -> TensorDict:
+        """The current observations ``{"policy": (N, *obs_shape)}``."""
+        return self._obs
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        """Step every env once; auto-reset the ones whose episode ended.
+
+        Args:
+            actions: ``(N, num_actions)`` raw policy outputs; clipped to the env's ``[-1, 1]`` here (the
+                rollout keeps the unclipped sample so its log-probability stays exact).
+
+        Returns:
+            ``(obs, rewards (N,), dones (N,) long, extras)``. For an env whose episode ended, ``obs`` is the
+            first clip of its next episode. ``extras["time_outs"]`` marks truncations (rsl-rl bootstraps them
+            with the critic's value); ``extras["log"]`` has the means of the episodes that ended.
+        """
+        clipped = actions.detach().clamp(-1.0, 1.0).to("cpu", torch.float32).numpy()
+        rewards = np.zeros(self.num_envs, dtype=np.float32)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        finished: list[EpisodeRecord] = []
+        frames = []
+        for i, env in enumerate(self.envs):
+            frame, reward, term, trunc, info = env.step(clipped[i])
+            rewards[i], terminated[i], truncated[i] = reward, term, trunc
+            self._count(i, float(reward), info)
+            if term or trunc:
+                finished.append(self._finish_episode(i, info))
+                frame, _ = env.reset()
+            frames.append(frame)
+        self.total_steps += self.num_envs
+
+        new = self._to_tensor(frames)
+        done = torch.from_numpy(terminated | truncated).to(self.device)
+        # torch.cat builds a new stack, so the previous observation (still referenced by rsl-rl) stays intact.
+        stack = torch.cat((self._stack[:, :, 1:], new.unsqueeze(2)), dim=2)
+        if done.any():  # a new episode starts from its first frame repeated, as after reset()
+            stack[done] = new[done].unsqueeze(2).expand(-1, -1, CLIP_FRAMES, -1, -1)
+        self._stack = stack
+        self._obs = self._observe(stack)
+        self.episode_length_buf = torch.from_numpy(self._lengths.copy()).to(self.device)
+
+        extras: dict[str, Any] = {
+            "time_outs": torch.from_numpy(truncated & ~terminated).to(self.device),
+            "log": _episode_log(finished, self.device),
+        }
+        return (
+            self._obs,
+            torch.from_numpy(rewards).to(self.device),
+            done.long(),
+            extras,
+        )
+
+    def close(self) -> None:
+        """Close every env."""
+        for env in self.envs:
+            env.close()
+
+    # -- internals ---------------------------------------------------------------------------------------
+
+    def _to_tensor(self, frames: Sequence[np.ndarray]) -> torch.Tensor:
+        """``N`` frames ``(H, W, 3)`` uint8 -> ``(N, 3, H, W)`` uint8 on the device."""
+        batch = np.stack(frames)
+        if batch.dtype != np.uint8 or batch.ndim != 4 or batch.shape[-1] != 3:
+            raise ValueError(
+                f"env observations must be RGB uint8 frames (H, W, 3); got {batch.dtype} {batch.shape[1:]}"
+            )
+        return torch.from_numpy(batch).to(self.device).permute(0, 3, 1, 2)
+
+    def _observe(self, stack: torch.Tensor) -> TensorDict:
+        if self.trainable_encoder:
+            policy = stack
+        else:
+            with torch.inference_mode():
+                taps = self.encoder(stack.float().div_(255.0))
+                features = self.head.reduce(taps)
+            if features.shape[0] != self.num_envs:
+                raise ValueError(
+                    f"head {self.head.name!r}: reduce() returned shape {tuple(features.shape)}, "
+                    f"expected a leading batch of {self.num_envs}"
+                )
+            policy = features.float().clone()  # clone outside inference mode: an ordinary tensor
+        return TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
+
+    def _count(self, i: int, reward: float, info: dict[str, Any]) -> None:
+        self._lengths[i] += 1
+        self._returns[i] += reward
+        self._lane_invasions[i] += int(_info(info, "lane_invasion"))
+        self._collisions[i] += int(_info(info, "collision"))
+
+    def _finish_episode(self, i: int, info: dict[str, Any]) -> EpisodeRecord:
+        record = EpisodeRecord(
+            episode=len(self.episodes),
+            route_id=str(_info(info, "route_id")),
+            reward=float(self._returns[i]),
+            steps=int(self._lengths[i]),
+            lane_invasions=int(self._lane_invasions[i]),
+            collisions=int(self._collisions[i]),
+        )
+        self._lengths[i] = 0
+        self._returns[i] = 0.0
+        self._lane_invasions[i] = 0
+        self._collisions[i] = 0
+        self.episodes.append(record)
+        self.on_episode(record)
+        return record
+
+
+def _info(info: dict[str, Any], key: str) -> Any:
+    try:
+        return info[key]
+    except KeyError:
+        raise KeyError(
+            f"env info has no {key!r}; the env contract requires {', '.join(REQUIRED_INFO)} in every step's info"
+        ) from None
+
+
+def _spec_max_steps(env: gym.Env) -> int:
+    spec = getattr(env, "spec", None)
+    return int(getattr(spec, "max_episode_steps", None) or 0)
+
+
+def _episode_log(finished: Sequence[EpisodeRecord], device: torch.device) -> dict[str, torch.Tensor]:
+    """rsl-rl ``extras["log"]``: per-episode values of the episodes that ended this step (it averages them)."""
+    if not finished:
+        return {}
+    columns = {
+        "/episode/reward": [r.reward for r in finished],
+        "/episode/length": [float(r.steps) for r in finished],
+        "/episode/lane_invasions": [float(r.lane_invasions) for r in finished],
+        "/episode/collisions": [float(r.collisions) for r in finished],
+    }
+    return {key: torch.tensor(values, device=device) for key, values in columns.items()}

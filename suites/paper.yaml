@@ -1,0 +1,37 @@
+# The study's full configuration (Mohammed, Argun, Bonnotte, Ascheid): for a GPU.
+#
+# Paper setup kept as is: CARLA leaderboard training routes 31, 35, 46; 128 px RGB, 4-frame clips;
+# 400-step episodes ended early only by a collision; reward -2 per lane invasion, -30 per collision;
+# PPO with 10 envs x 64 steps, minibatch 128, 3 epochs, clip 0.1, value clip 10, adaptive KL penalty
+# 0.3 (target 0.03), lambda 0.95, gamma 0.9, no entropy bonus, Adam lr 2e-5 (the ppo plugin's defaults);
+# 1800 training episodes; 3 seeds; all six heads.
+#
+# Deviations from the paper, written here so every table says what it measured:
+# - env: `highway` (our highway-env based top-down ego view) until the first-person `bullet` env lands;
+#   the paper drove CARLA itself.
+# - encoders: `random` (untrained floor) and `e2e` (trained by the RL loss) exist today; the offline-trained
+#   schemes (moco, byol, dpc, vae, yolopv2) join this matrix when their plugins land.
+# - encoder preset `paper`: 3D-ResNet18 at full width with a stem max-pool and a 1x1x1 projection to 2048
+#   channels, so the actor-critic input is (2048, 4, 4) as in the paper's table.
+suite: paper
+description: The paper's study - routes 31/35/46, 128 px, all heads, 3 seeds, 1800 episodes (GPU-sized)
+routes:
+  file: routes_training.xml
+  ids: ["31", "35", "46"]
+env:
+  name: highway
+  options:
+    image_size: 128
+episode:
+  max_steps: 400
+  reward: {lane_invasion: -2.0, collision: -30.0}
+encoders:
+  - {name: random, options: {preset: paper}}
+  - {name: e2e, options: {preset: paper}}
+heads: [pro1d_s, pro1d_xl, avg1d_s, avg1d_xl, avg2d_s, avg2d_xl]
+algorithm:
+  name: ppo
+seeds: [0, 1, 2]
+num_envs: 10
+budget:
+  episodes: 1800
