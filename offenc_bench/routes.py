@@ -127,8 +127,10 @@ def load_routes(file: str | Path) -> dict[str, Route]:
 def hermite_centerline(waypoints: np.ndarray, spacing: float = 1.0) -> np.ndarray:
     """Join waypoints ``(N, 3)`` (x, y, yaw) with cubic Hermite segments whose tangents follow the yaws.
 
-    Tangent length is the chord length, the usual choice that keeps a segment free of loops when the two
-    yaws differ by up to ~90 degrees. Returns ``(M, 3)`` points (x, y, heading) about ``spacing`` apart;
+    The tangent length is the one that makes the segment match a circular arc when the yaws and the chord
+    agree (``2 * chord * tan(turn / 4) / sin(turn / 2)``, the chord itself on a straight): plain chord
+    tangents put tight curvature spikes at the ends of 90-degree turns (radius 2-7 m on routes 31, 35,
+    46) that no car can follow without crossing a marking. Returns ``(M, 3)`` points (x, y, heading) about ``spacing`` apart;
     consecutive duplicate waypoints are dropped.
     """
     pts = [waypoints[0]]
@@ -139,8 +141,10 @@ def hermite_centerline(waypoints: np.ndarray, spacing: float = 1.0) -> np.ndarra
     for start, end in zip(pts[:-1], pts[1:], strict=True):
         p0, p1 = start[:2], end[:2]
         chord = float(np.hypot(*(p1 - p0)))
-        m0 = chord * np.array([math.cos(start[2]), math.sin(start[2])])
-        m1 = chord * np.array([math.cos(end[2]), math.sin(end[2])])
+        turn = abs(math.remainder(end[2] - start[2], 2 * math.pi))
+        tangent = chord * 2 * math.tan(turn / 4) / math.sin(turn / 2) if turn > 1e-6 else chord
+        m0 = tangent * np.array([math.cos(start[2]), math.sin(start[2])])
+        m1 = tangent * np.array([math.cos(end[2]), math.sin(end[2])])
         n = max(2, int(math.ceil(chord / spacing)) + 1)
         t = np.linspace(0.0, 1.0, n)[:, None]
         h00, h10, h01, h11 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t, -2 * t**3 + 3 * t**2, t**3 - t**2

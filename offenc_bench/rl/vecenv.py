@@ -4,7 +4,7 @@ A frame travels like this::
 
     env.step(a_i) -> RGB frame uint8 (H, W, 3)          for each of the N envs, in-process
     -> stack (N, 3, 4, H, W) uint8, oldest frame first   (after a reset: the first frame 4 times)
-    frozen encoder:    encoder(stack / 255) -> taps -> head.reduce(taps) -> obs {"policy": (N, *feature_shape)}
+    frozen encoder:    encoder(stack / 255) -> taps -> head.reduce(taps) -> {"policy": (N, *feature_shape)}
     trainable encoder: obs {"policy": stack}  (the encoder runs inside the actor/critic, see rl/networks.py)
 
 So rsl-rl's rollout storage holds reduced features for a frozen encoder and uint8 clips for the ``e2e``
@@ -47,8 +47,8 @@ class EncodedVecEnv(VecEnv):
         encoder: the video encoder; ``clips (B, 3, 4, H, W) float [0, 1] -> {"fmap", "proj"}``.
         head: the head whose ``reduce`` turns the encoder's taps into the policy's features.
         trainable_encoder: ``False``: the encoder is frozen (eval mode, run under ``torch.inference_mode``)
-            and observations are reduced features. ``True`` (``e2e``): observations are the uint8 clips and the
-            encoder belongs to the trainable networks.
+            and observations are reduced features. ``True`` (``e2e``): observations are the uint8 clips and
+            the encoder belongs to the trainable networks.
         seeds: ``reset(seed=...)`` of each env's first reset (later resets continue the env's generator).
         device: where observations, rewards and the encoder live.
         on_episode: called with each finished episode's record, in order of finishing (env order within
@@ -57,8 +57,8 @@ class EncodedVecEnv(VecEnv):
             (0 when unknown; rsl-rl only reads it to randomise initial episode lengths).
 
     Tensors returned by :meth:`step` and :meth:`get_observations` are fresh each step and never modified
-    afterwards (rsl-rl keeps a reference to the observation until after the next step), and they are
-    ordinary tensors even though the frozen encoder runs in inference mode.
+    afterwards (rsl-rl keeps a reference to the observation until after the next step). Called outside
+    ``torch.inference_mode`` they are ordinary tensors, although the frozen encoder always runs inside it.
     """
 
     def __init__(
@@ -105,7 +105,7 @@ class EncodedVecEnv(VecEnv):
         self._collisions = np.zeros(self.num_envs, dtype=np.int64)
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
 
-        first = self._to_tensor([env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds)])
+        first = self._to_tensor([env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds, strict=True)])
         self._stack = first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
         self._obs = self._observe(self._stack)
         self.cfg: dict[str, Any] = {
@@ -118,7 +118,7 @@ class EncodedVecEnv(VecEnv):
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
-        """Per-env shape of ``obs["policy"]``: the reduced features, or ``(3, 4, H, W)`` for a trainable encoder."""
+        """Per-env shape of ``obs["policy"]``: features, or ``(3, 4, H, W)`` for a trainable encoder."""
         return tuple(self._obs[OBS_GROUP].shape[1:])
 
     def get_observations(self) -> TensorDict:
@@ -155,12 +155,12 @@ class EncodedVecEnv(VecEnv):
 
         new = self._to_tensor(frames)
         done = torch.from_numpy(terminated | truncated).to(self.device)
-        # torch.cat builds a new stack, so the previous observation (still referenced by rsl-rl) stays intact.
-        stack = torch.cat((self._stack[:, :, 1:], new.unsqueeze(2)), dim=2)
-        if done.any():  # a new episode starts from its first frame repeated, as after reset()
-            stack[done] = new[done].unsqueeze(2).expand(-1, -1, CLIP_FRAMES, -1, -1)
-        self._stack = stack
-        self._obs = self._observe(stack)
+        # Out-of-place ops only: the previous observation (rsl-rl still holds it) stays intact, and no
+        # in-place write touches a tensor that was created under inference mode.
+        shifted = torch.cat((self._stack[:, :, 1:], new.unsqueeze(2)), dim=2)
+        restarted = new.unsqueeze(2).expand_as(shifted)  # a new episode starts from its first frame, 4 times
+        self._stack = torch.where(done.view(-1, 1, 1, 1, 1), restarted, shifted)
+        self._obs = self._observe(self._stack)
         self.episode_length_buf = torch.from_numpy(self._lengths.copy()).to(self.device)
 
         extras: dict[str, Any] = {
@@ -234,7 +234,7 @@ def _info(info: dict[str, Any], key: str) -> Any:
         return info[key]
     except KeyError:
         raise KeyError(
-            f"env info has no {key!r}; the env contract requires {', '.join(REQUIRED_INFO)} in every step's info"
+            f"env info has no {key!r}; the env contract requires {', '.join(REQUIRED_INFO)} in every info"
         ) from None
 
 
@@ -244,7 +244,7 @@ def _spec_max_steps(env: gym.Env) -> int:
 
 
 def _episode_log(finished: Sequence[EpisodeRecord], device: torch.device) -> dict[str, torch.Tensor]:
-    """rsl-rl ``extras["log"]``: per-episode values of the episodes that ended this step (it averages them)."""
+    """rsl-rl ``extras["log"]``: the values of the episodes that ended this step (rsl-rl averages them)."""
     if not finished:
         return {}
     columns = {

@@ -35,7 +35,7 @@ def register_encoders(register):
         EncoderSpec(
             name="e2e",
             build=build,
-            description="3D-ResNet18 trained end to end by the RL loss (GroupNorm): the no-frozen-encoder baseline",
+            description="3D-ResNet18 (GroupNorm) trained end to end by the RL loss: the unfrozen baseline",
             trainable=True,
         )
     )

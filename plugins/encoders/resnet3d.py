@@ -18,20 +18,19 @@ Layout (``w`` = ``width``)::
 With T = 4 the time axis goes 4 -> 4 -> 2 -> 1 -> 1. At 128 px: ``width=64`` gives fmap (512, 1, 8, 8);
 the ``paper`` preset (max-pool + 2048 output channels) gives (2048, 1, 4, 4), the paper's (4, 4, 2048).
 
-Options (all validated; an unknown option or a bad value raises ``ValueError`` naming it):
+Options (all validated; an unknown option or a bad value raises ``ValueError`` naming it and what is allowed):
 
-=============== ============ ===========================================================================
-option          default      meaning
-=============== ============ ===========================================================================
-``preset``      ``None``     ``"paper"``: width 64, maxpool True, out_channels 2048. Explicit options win.
-``width``       ``64``       base channels; 64 is the standard r3d_18, CPU tests use 8-16.
-``maxpool``     ``False``    stem max-pool (1,3,3) stride (1,2,2): halves H' and W', keeps time.
-``out_channels`` ``None``    1x1x1 projection of fmap to this many channels; ``None`` keeps ``8 * width``.
-``proj_dim``    ``128``      size of the ``proj`` vector (MoCo v2's projection size).
-``norm``        plugin's     ``"batch"`` (BatchNorm3d) or ``"group"`` (GroupNorm, batch-independent).
-``seed``        ``0``        seed of the He init (own generator, global RNG untouched); ``None`` draws
-                             from torch's global RNG instead.
-=============== ============ ===========================================================================
+- ``preset`` (default ``None``): ``"paper"`` = width 64, maxpool true, out_channels 2048; options given
+  explicitly override the preset's fields.
+- ``width`` (64): base channels; 64 is the standard r3d_18, CPU tests use 8-16.
+- ``maxpool`` (false): stem max-pool (1,3,3) stride (1,2,2); halves H' and W', keeps time.
+- ``out_channels`` (``None``): 1x1x1 conv (+ norm + ReLU) of fmap to this many channels; ``None`` keeps
+  ``8 * width``.
+- ``proj_dim`` (128): size of the ``proj`` vector (MoCo v2's projection size).
+- ``norm`` (the plugin's default: ``random`` batch, ``e2e`` group): ``"batch"`` (BatchNorm3d) or
+  ``"group"`` (GroupNorm, per sample: see :func:`group_count`).
+- ``seed`` (0): seed of the He init, drawn from its own generator so the global RNG is untouched;
+  ``None`` draws from torch's global RNG instead (then the caller's ``torch.manual_seed`` decides).
 """
 
 from __future__ import annotations
@@ -86,7 +85,8 @@ def resolve_options(options: Mapping[str, Any], defaults: Mapping[str, Any] | No
     preset = options.get("preset")
     if preset is not None:
         if preset not in PRESETS:
-            raise ValueError(f"encoder option 'preset' must be one of {sorted(PRESETS)} or null, got {preset!r}")
+            allowed = sorted(PRESETS)
+            raise ValueError(f"encoder option 'preset' must be one of {allowed} or null, got {preset!r}")
         resolved.update(PRESETS[preset])
     resolved.update({k: v for k, v in options.items() if k != "preset"})
 
@@ -118,7 +118,9 @@ def make_norm(kind: str, channels: int) -> nn.Module:
 class Normalize(nn.Module):
     """``(x - mean) / std`` per RGB channel, with constants as (non-persistent) buffers."""
 
-    def __init__(self, mean: tuple[float, ...] = KINETICS_MEAN, std: tuple[float, ...] = KINETICS_STD) -> None:
+    def __init__(
+        self, mean: tuple[float, ...] = KINETICS_MEAN, std: tuple[float, ...] = KINETICS_STD
+    ) -> None:
         super().__init__()
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1, 1), persistent=False)
@@ -177,7 +179,9 @@ class ResNet3d(nn.Module):
         self.out: nn.Module = nn.Identity()
         if out_channels is not None:
             self.out = nn.Sequential(
-                nn.Conv3d(in_ch, out_channels, 1, bias=False), make_norm(norm, out_channels), nn.ReLU(inplace=True)
+                nn.Conv3d(in_ch, out_channels, 1, bias=False),
+                make_norm(norm, out_channels),
+                nn.ReLU(inplace=True),
             )
             in_ch = out_channels
         self.fmap_channels = in_ch
@@ -210,7 +214,9 @@ def init_weights(module: nn.Module, generator: torch.Generator | None = None) ->
             nn.init.zeros_(m.bias)
 
 
-def build_resnet3d(options: Mapping[str, Any] | None = None, defaults: Mapping[str, Any] | None = None) -> ResNet3d:
+def build_resnet3d(
+    options: Mapping[str, Any] | None = None, defaults: Mapping[str, Any] | None = None
+) -> ResNet3d:
     """Validate options (see the module docstring), build the backbone and He-initialise it.
 
     Args:

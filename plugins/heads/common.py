@@ -115,9 +115,11 @@ def build_conv_head(
 def tap(taps: Mapping[str, torch.Tensor], name: str, ndim: int) -> torch.Tensor:
     """``taps[name]`` checked to have ``ndim`` dims (batch included), with an error naming the contract."""
     if name not in taps:
-        raise ValueError(f"encoder output has no {name!r} tap (got {sorted(taps)}); encoders return fmap and proj")
+        got = sorted(taps)
+        raise ValueError(f"encoder output has no {name!r} tap (got {got}); encoders return fmap and proj")
     t = taps[name]
     if t.dim() != ndim:
-        raise ValueError(f"encoder tap {name!r} should have {ndim} dims (batch first), got shape {tuple(t.shape)}")
+        shape = tuple(t.shape)
+        raise ValueError(f"encoder tap {name!r} should have {ndim} dims (batch first), got shape {shape}")
     return t
 

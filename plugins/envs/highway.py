@@ -1,0 +1,583 @@
+"""The ``highway`` env: steering-only driving along CARLA leaderboard routes, on highway-env's road model.
+
+Each route's centre line (:attr:`offenc_bench.routes.Route.centerline`) is the reference line of a
+multi-lane, one-way road with paved shoulders and barriers (:mod:`offenc_bench_plugins.envs.road`). The
+ego car is highway-env's kinematic bicycle model; the policy steers it and an IDM autopilot holds the
+target speed, braking for any vehicle ahead that overlaps the ego's path (so the autopilot alone never
+rear-ends a stopped car in its lane). Traffic cars drive along their lanes with highway-env's IDM speed
+control and do not change lanes. The observation is one RGB frame from an ego-rotated top-down camera,
+rendered in numpy (:mod:`offenc_bench_plugins.envs.topdown_render`); the harness stacks four.
+
+Episodes start at a random place along a random route (seeded through ``reset(seed=...)``), chosen so
+the rest of the route is long enough for ``max_steps`` at the target speed when the route allows it.
+``reset(options={"route_id": "35"})`` picks the route instead.
+
+Per-step ``info`` (all geometric, not pixel-based):
+
+* ``lane_invasion``: how many lane markings or road edges (the edge lines) the ego's footprint started to
+  overlap this step (rising edges, like CARLA's lane-invasion sensor); staying in lane gives 0.
+* ``collision``: 1 when the ego touched a vehicle, or reached the barrier (``shoulder`` metres beyond
+  the edge line), else 0. A collision terminates the episode.
+* ``route_id``, ``route_completion`` (route length driven since the spawn, as a fraction of the route's
+  length, in [0, 1]), ``distance_m`` (odometer since the spawn), ``speed`` (m/s).
+
+Reward: ``reward.lane_invasion * info["lane_invasion"] + reward.collision * info["collision"]`` (the
+paper: -2 per invasion, -30 per collision). ``max_steps`` steps or the end of the route truncate.
+
+Options (suite ``env.options``; unknown names and out-of-range values raise ``ValueError``):
+
+=========================  =======  ================================================================
+option                     default  meaning
+=========================  =======  ================================================================
+``image_size``             64       frame height and width (px), an integer in [16, 512]
+``lanes``                  3        number of lanes, an integer in [1, 6]; the ego spawns in any one
+``lane_width``             3.5      lane width (m), in [2.5, 6]
+``shoulder``               1.0      paved strip between edge line and barrier (m), in [0.3, 5]
+``traffic``                1.0      traffic cars per 100 m of lane along the ego's stretch, in [0, 8]
+``speed``                  8.0      autopilot target speed (m/s), in [1, 30]; traffic: 0.7-1.1x it
+``dt``                     0.1      simulated seconds per step, in [0.02, 0.5]
+``max_steer``              0.785    steering angle (rad) at action +-1, in [0.05, 1.047]
+``view_ahead``             28.0     metres visible ahead of the ego's centre, in [5, 200]
+``view_behind``            12.0     metres visible behind it, in [0, 100]; the view is square
+``spawn_jitter``           0.5      spawn noise, lateral +-j m and heading +-0.1*j rad, in [0, 2]
+``stopped_vehicle_ahead``  0.0      a stopped car this far (m) ahead in the ego's lane, in [0, 500];
+                                    0 = none (the autopilot's braking test case)
+=========================  =======  ================================================================
+"""
+
+from __future__ import annotations
+
+import os
+
+# pygame renders black frames with SDL's "dummy" driver; set ours before highway-env can import pygame.
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+import difflib  # noqa: E402
+import math  # noqa: E402
+from collections.abc import Mapping, Sequence  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import gymnasium  # noqa: E402
+import numpy as np  # noqa: E402
+from highway_env.road.road import Road  # noqa: E402
+from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
+from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
+
+from offenc_bench import EnvSpec, RewardCoefficients, hookimpl  # noqa: E402
+from offenc_bench.routes import Route, load_routes, resolve_route_file  # noqa: E402
+from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry, RouteNetwork  # noqa: E402
+from offenc_bench_plugins.envs.topdown_render import (  # noqa: E402
+    TRAFFIC_COLOURS,
+    Car,
+    EgoViewRenderer,
+)
+
+ENV_ID = "offenc_bench/Highway-v0"
+DEFAULT_ROUTE_FILE = "routes_training.xml"
+DEFAULT_ROUTE_IDS = ("31", "35", "46")
+
+
+# -- options -----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Option:
+    """One env option: its default and allowed closed range; ``integer`` options reject fractions."""
+
+    default: float
+    low: float
+    high: float
+    integer: bool = False
+
+    def check(self, name: str, value: Any) -> float | int:
+        """The validated value; ``ValueError`` names the option and its allowed range."""
+        kind = "an integer" if self.integer else "a number"
+        ok = isinstance(value, (int, float, np.integer, np.floating))
+        ok = ok and not isinstance(value, (bool, np.bool_))  # True is an int, but never a size
+        if ok and self.integer:
+            ok = float(value).is_integer()
+        if ok:
+            ok = math.isfinite(value) and self.low <= value <= self.high
+        if not ok:
+            raise ValueError(f"{name} must be {kind} in [{self.low:g}, {self.high:g}], got {value!r}")
+        return int(value) if self.integer else float(value)
+
+
+OPTIONS: dict[str, Option] = {
+    "image_size": Option(64, 16, 512, integer=True),
+    "lanes": Option(3, 1, 6, integer=True),
+    "lane_width": Option(3.5, 2.5, 6.0),
+    "shoulder": Option(1.0, 0.3, 5.0),
+    "traffic": Option(1.0, 0.0, 8.0),
+    "speed": Option(8.0, 1.0, 30.0),
+    "dt": Option(0.1, 0.02, 0.5),
+    "max_steer": Option(0.785, 0.05, 1.047),
+    "view_ahead": Option(28.0, 5.0, 200.0),
+    "view_behind": Option(12.0, 0.0, 100.0),
+    "spawn_jitter": Option(0.5, 0.0, 2.0),
+    "stopped_vehicle_ahead": Option(0.0, 0.0, 500.0),
+}
+
+
+def validate_options(options: Mapping[str, Any]) -> dict[str, float | int]:
+    """All options with defaults filled in; unknown names or bad values raise ``ValueError``."""
+    for name in options:
+        if name not in OPTIONS:
+            close = difflib.get_close_matches(name, OPTIONS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            allowed = ", ".join(OPTIONS)
+            raise ValueError(f"unknown option {name!r} for env 'highway'{hint} (allowed: {allowed})")
+    return {name: opt.check(name, options.get(name, opt.default)) for name, opt in OPTIONS.items()}
+
+
+# -- vehicles ----------------------------------------------------------------------------------------------
+
+#: Extra lateral clearance (m) under which a car ahead counts as in one's path.
+PATH_MARGIN = 0.3
+#: A car whose route distance exceeds its straight-line distance by more than this (m) is on another
+#: pass of the route: the route crosses or revisits itself there (a junction).
+OTHER_PASS_SLACK = 30.0
+#: How far ahead (m) drivers look for cars from another pass crossing their path.
+JUNCTION_LOOKAHEAD = 20.0
+#: Seconds ahead for which a crossing car's motion is extrapolated into one's path.
+JUNCTION_HORIZON = 1.0
+#: Traffic cars keep at least this centre-to-centre gap (m) when spawned.
+SPAWN_GAP = 12.0
+#: Traffic target speeds are this range times the ego's target speed.
+TRAFFIC_SPEED_RANGE = (0.7, 1.1)
+
+
+class RouteDriver:
+    """Mixin for vehicles with Frenet ``(s, d)`` on a :class:`RouteRoad`: IDM against what is in the way.
+
+    :meth:`RouteRoad.act` finds, before every step, the vehicle in each one's way (``leader``) and the
+    distance along its path to it (``leader_gap``); highway-env's IDM asks that distance through
+    ``lane_distance_to``.
+    """
+
+    leader: Any = None
+    leader_gap: float = math.inf
+
+    def path_acceleration(self) -> float:
+        """highway-env's IDM acceleration towards the target speed, braking for the vehicle in the way."""
+        accel = float(self.acceleration(self, self.leader))
+        return min(max(accel, -self.ACC_MAX), self.ACC_MAX)
+
+    def lane_distance_to(self, other: Any, lane: Any = None) -> float:
+        return self.leader_gap if other is self.leader else other.s - self.s
+
+
+class LaneFollower(RouteDriver, IDMVehicle):
+    """A traffic car that moves exactly along its lane, with highway-env's IDM for its speed.
+
+    It keeps its own Frenet coordinates ``(s, d)``, so crossings and revisited stretches of a route never
+    confuse it, and it never changes lanes.
+    """
+
+    def __init__(
+        self, road: RouteRoad, lane: int, s: float, speed: float, colour: tuple[int, int, int]
+    ) -> None:
+        network = road.network
+        self.route_lane = network.get_lane(network.lane_index(lane))
+        super().__init__(
+            road,
+            self.route_lane.position(s, 0.0),
+            self.route_lane.heading_at(s),
+            speed,
+            target_lane_index=network.lane_index(lane),
+            target_speed=speed,
+            enable_lane_change=False,
+        )
+        self.lane_index, self.lane = network.lane_index(lane), self.route_lane
+        self.s, self.d = s, self.route_lane.offset
+        self.colour = colour
+        self.check_collisions = False  # the ego checks its own collisions; traffic keeps its IDM gaps
+
+    def act(self, action: Any = None) -> None:
+        self.action = {"steering": 0.0, "acceleration": self.path_acceleration()}
+
+    def step(self, dt: float) -> None:
+        self.timer += dt
+        speed = max(self.speed + self.action["acceleration"] * dt, 0.0)
+        self.s += 0.5 * (self.speed + speed) * dt
+        self.speed = speed
+        x, y, self.heading = self.route_lane.geometry.pose(self.s, self.d)
+        self.position = np.array([x, y])
+
+
+class StoppedVehicle(LaneFollower):
+    """A car standing still in its lane (a breakdown): the autopilot's braking test case."""
+
+    def act(self, action: Any = None) -> None:
+        self.speed = 0.0
+        self.action = {"steering": 0.0, "acceleration": 0.0}
+
+
+class EgoVehicle(RouteDriver, IDMVehicle):
+    """The agent's car: highway-env's kinematic bicycle, steered by the policy, IDM autopilot for speed.
+
+    After every step it tracks its Frenet coordinates with a local projection (from the previous vertex)
+    and the lateral extent of its footprint, ``footprint_d = (min d, max d)`` over its four corners.
+    """
+
+    def __init__(
+        self, road: RouteRoad, s: float, d: float, heading: float, speed: float, max_steer: float
+    ) -> None:
+        geometry = road.network.geometry
+        self.vertex = geometry.vertex_at(s)
+        super().__init__(
+            road, geometry.position(s, d), heading, speed, target_speed=speed, enable_lane_change=False
+        )
+        self.max_steer = max_steer
+        self.steering = 0.0
+        self.on_state_update()
+
+    def steer(self, command: float) -> None:
+        """Set the steering command in [-1, 1] (positive turns left) for the next steps."""
+        self.steering = command * self.max_steer
+
+    def act(self, action: Any = None) -> None:
+        Vehicle.act(self, {"steering": self.steering, "acceleration": self.path_acceleration()})
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.speed = max(self.speed, 0.0)  # braking stops the car; it never reverses
+
+    def on_state_update(self) -> None:
+        network: RouteNetwork = self.road.network
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        hl, hw = self.LENGTH / 2, self.WIDTH / 2
+        x, y = self.position
+        points = np.array(
+            [
+                [x, y],
+                [x + hl * c - hw * s, y + hl * s + hw * c],
+                [x + hl * c + hw * s, y + hl * s - hw * c],
+                [x - hl * c - hw * s, y - hl * s + hw * c],
+                [x - hl * c + hw * s, y - hl * s - hw * c],
+            ]
+        )
+        along, lateral, self.vertex = network.geometry.project_near(points, self.vertex)
+        self.s, self.d = float(along[0]), float(lateral[0])
+        self.footprint_d = (float(lateral[1:].min()), float(lateral[1:].max()))
+        self.lane_index = network.lane_index(network.layout.lane_at(self.d))
+        self.lane = network.get_lane(self.lane_index)
+
+
+class RouteRoad(Road):
+    """highway-env's ``Road`` on a :class:`RouteNetwork`, for vehicles that know their Frenet ``(s, d)``."""
+
+    network: RouteNetwork
+
+    def act(self) -> None:
+        """Find the vehicle in each vehicle's way (see :func:`path_gaps`), then let every vehicle act."""
+        vehicles = self.vehicles
+        gaps = path_gaps(vehicles)
+        nearest = gaps.argmin(axis=1)
+        for vehicle, row, j in zip(vehicles, gaps, nearest, strict=True):
+            gap = float(row[j])
+            vehicle.leader, vehicle.leader_gap = (vehicles[j], gap) if gap < math.inf else (None, math.inf)
+        for vehicle in vehicles:
+            vehicle.act()
+
+    def step(self, dt: float) -> None:
+        """Move every vehicle, then let those that check collisions (the ego) test against the others."""
+        for vehicle in self.vehicles:
+            vehicle.step(dt)
+        for vehicle in self.vehicles:
+            if vehicle.check_collisions:
+                for other in self.vehicles:
+                    vehicle.handle_collisions(other, 0.0)
+
+
+def path_gaps(vehicles: Sequence[Any]) -> np.ndarray:
+    """``gaps[i, j]``: the distance (m) along vehicle ``i``'s path to vehicle ``j`` in its way, else inf.
+
+    On the same pass of the route, ``j`` is in ``i``'s way when it is ahead (by ``s``) and overlaps
+    ``i``'s path sideways. A car on another pass (where the route crosses itself: a junction) is in the
+    way when it is, or within :data:`JUNCTION_HORIZON` seconds will be, in the straight corridor ahead.
+    """
+    state = [(v.s, v.d, *v.position, v.heading, v.speed, v.WIDTH, v.LENGTH) for v in vehicles]
+    s, d, x, y, heading, speed, width, length = np.array(state, dtype=np.float64).T
+    ds = s[None, :] - s[:, None]
+    dx, dy = x[None, :] - x[:, None], y[None, :] - y[:, None]
+    clearance = (width[:, None] + width[None, :]) / 2 + PATH_MARGIN
+    same_pass = np.abs(ds) <= np.hypot(dx, dy) + OTHER_PASS_SLACK
+    gaps = np.where(same_pass & (ds > 0) & (np.abs(d[None, :] - d[:, None]) < clearance), ds, np.inf)
+    crossing = ~same_pass
+    if crossing.any():
+        c, sn = np.cos(heading)[:, None], np.sin(heading)[:, None]
+        vx, vy = speed * np.cos(heading), speed * np.sin(heading)
+        for t in (0.0, JUNCTION_HORIZON):
+            px, py = dx + vx[None, :] * t, dy + vy[None, :] * t
+            forward, lateral = px * c + py * sn, py * c - px * sn
+            ahead = crossing & (forward > 0) & (forward < JUNCTION_LOOKAHEAD)
+            ahead &= np.abs(lateral) < clearance + length[None, :] / 2
+            gaps = np.where(ahead & (forward < gaps), forward, gaps)
+    np.fill_diagonal(gaps, np.inf)
+    return gaps
+
+
+# -- the env -----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _RouteAssets:
+    """What a route needs, built once per env the first time the route is drawn."""
+
+    route: Route
+    geometry: RouteGeometry
+    network: RouteNetwork
+
+
+class HighwayDrivingEnv(gymnasium.Env):
+    """Steering-only driving along CARLA routes with traffic; see the module docstring for the details.
+
+    Args:
+        routes: routes to spawn on; default: ``route_ids`` of ``route_file``.
+        route_file: a CARLA route XML path or packaged name; default ``routes_training.xml``.
+        route_ids: ids to use from ``route_file``; default ``31, 35, 46``.
+        max_steps: steps after which an episode is truncated.
+        reward: reward per event; default the paper's (-2 per lane invasion, -30 per collision).
+        render_mode: None or ``"rgb_array"`` (``render()`` returns the last observation).
+        **options: see the module docstring.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        routes: Sequence[Route] | None = None,
+        route_file: str | Path | None = None,
+        route_ids: Sequence[str] | None = None,
+        max_steps: int = 400,
+        reward: RewardCoefficients | None = None,
+        render_mode: str | None = None,
+        **options: Any,
+    ) -> None:
+        self.options = validate_options(options)
+        self.routes = _resolve_routes(routes, route_file, route_ids)
+        if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+            raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+        if reward is not None and not isinstance(reward, RewardCoefficients):
+            raise ValueError(f"reward must be a RewardCoefficients, got {reward!r}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.max_steps = int(max_steps)
+        self.reward_coefficients = reward or RewardCoefficients()
+        self.render_mode = render_mode
+        o = self.options
+        self.layout = RoadLayout(lanes=o["lanes"], lane_width=o["lane_width"], shoulder=o["shoulder"])
+        self.renderer = EgoViewRenderer(self.layout, o["image_size"], o["view_ahead"], o["view_behind"])
+        self.metadata = {**self.metadata, "render_fps": round(1 / o["dt"])}
+        size = o["image_size"]
+        self.observation_space = gymnasium.spaces.Box(0, 255, (size, size, 3), dtype=np.uint8)
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+        self._assets: dict[int, _RouteAssets] = {}
+        self.road: RouteRoad | None = None
+        self.ego: EgoVehicle | None = None
+        self._active: _RouteAssets | None = None
+        self._frame: np.ndarray | None = None
+
+    # -- episode -------------------------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        route_id = options.pop("route_id", None)
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: route_id")
+        if route_id is None:
+            index = int(self.np_random.integers(len(self.routes)))
+        else:
+            ids = [r.route_id for r in self.routes]
+            if str(route_id) not in ids:
+                raise ValueError(f"route_id {route_id!r} is not one of {ids}")
+            index = ids.index(str(route_id))
+        self._active = assets = self._route_assets(index)
+        o, rng = self.options, self.np_random
+        self.road = RouteRoad(network=assets.network, np_random=rng)
+
+        s0 = self._spawn_s(assets.geometry.length)
+        lane = int(rng.integers(self.layout.lanes))
+        jitter = o["spawn_jitter"]
+        d0 = float(self.layout.lane_offsets[lane] + rng.uniform(-jitter, jitter))
+        heading = assets.geometry.heading_at(s0) + float(rng.uniform(-0.1 * jitter, 0.1 * jitter))
+        self.ego = EgoVehicle(self.road, s0, d0, heading, o["speed"], o["max_steer"])
+        self.road.vehicles.append(self.ego)
+        self._spawn_traffic(s0, lane)
+
+        self._steps = 0
+        self._s_spawn = self._s_best = self.ego.s
+        self._odometer = 0.0
+        self._spanned = self._markings_spanned()
+        self._frame = self._render_frame()
+        return self._frame, self._info(0, 0)
+
+    def step(self, action: Any):
+        if self.ego is None:
+            raise RuntimeError("call reset() before step()")
+        command = np.asarray(action, dtype=np.float64).reshape(-1)
+        if command.size != 1 or not np.isfinite(command[0]):
+            raise ValueError(f"action must be one finite steering value in [-1, 1], got {action!r}")
+        ego, geometry = self.ego, self._active.geometry
+        ego.steer(float(np.clip(command[0], -1.0, 1.0)))
+        before = ego.position.copy()
+        self.road.act()
+        self.road.step(self.options["dt"])
+        self._steps += 1
+        self._odometer += float(np.hypot(*(ego.position - before)))
+        self._s_best = max(self._s_best, ego.s)
+        # Traffic past the end of the route has left the scene.
+        end = geometry.length + 10.0
+        self.road.vehicles = [v for v in self.road.vehicles if v is ego or v.s < end]
+
+        spanned = self._markings_spanned()
+        invasions = int(np.count_nonzero(spanned & ~self._spanned))
+        self._spanned = spanned
+        beyond_barrier = max(-ego.footprint_d[0], ego.footprint_d[1]) >= self.layout.barrier_offset
+        collision = int(ego.crashed or beyond_barrier)
+        c = self.reward_coefficients
+        reward = float(c.lane_invasion * invasions + c.collision * collision)
+        terminated = bool(collision)
+        at_end = ego.s >= geometry.length - ego.LENGTH / 2
+        truncated = not terminated and (self._steps >= self.max_steps or at_end)
+        self._frame = self._render_frame()
+        return self._frame, reward, terminated, truncated, self._info(invasions, collision)
+
+    def render(self) -> np.ndarray | None:
+        """The last observation (``render_mode="rgb_array"``); None without a render mode."""
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() without render_mode; construct with render_mode='rgb_array'")
+            return None
+        return None if self._frame is None else self._frame.copy()
+
+    # -- helpers -------------------------------------------------------------------------------------------
+
+    def _route_assets(self, index: int) -> _RouteAssets:
+        assets = self._assets.get(index)
+        if assets is None:
+            route = self.routes[index]
+            geometry = RouteGeometry(route.centerline, route.arc_length)
+            assets = _RouteAssets(route, geometry, RouteNetwork(geometry, self.layout))
+            self._assets[index] = assets
+        return assets
+
+    def _spawn_s(self, length: float) -> float:
+        """A random start ``s`` that leaves room for ``max_steps`` at the target speed, if the route does."""
+        travel = self.options["speed"] * self.options["dt"] * self.max_steps
+        lo = min(20.0, 0.25 * length)
+        hi = max(lo, length - travel - 10.0)
+        return float(self.np_random.uniform(lo, hi))
+
+    def _spawn_traffic(self, s0: float, ego_lane: int) -> None:
+        """Traffic along the stretch the episode can reach, plus the optional stopped car ahead of the ego.
+
+        Per lane the gaps are ``SPAWN_GAP`` plus an exponential draw, so a lane holds ``traffic`` cars per
+        100 m on average; nobody starts right beside or just ahead of the ego, or on the stopped car.
+        """
+        o, rng, road = self.options, self.np_random, self.road
+        stopped_at = s0 + o["stopped_vehicle_ahead"] if o["stopped_vehicle_ahead"] > 0 else None
+        if o["traffic"] > 0:
+            travel = o["speed"] * o["dt"] * self.max_steps
+            lo, hi = max(s0 - 50.0, 0.0), min(s0 + travel + 60.0, self._active.geometry.length)
+            mean_gap = 100.0 / o["traffic"]
+            for lane in range(self.layout.lanes):
+                keep_out = (s0 - 25.0, s0 + 30.0) if lane == ego_lane else (s0 - 10.0, s0 + 10.0)
+                s = lo + float(rng.uniform(0.0, mean_gap))
+                while s < hi:
+                    clear = not keep_out[0] < s < keep_out[1]
+                    if stopped_at is not None and lane == ego_lane:
+                        clear = clear and abs(s - stopped_at) > SPAWN_GAP
+                    # Draw speed and colour for every slot, so one option does not reshuffle the others.
+                    speed = o["speed"] * float(rng.uniform(*TRAFFIC_SPEED_RANGE))
+                    colour = TRAFFIC_COLOURS[int(rng.integers(len(TRAFFIC_COLOURS)))]
+                    if clear:
+                        road.vehicles.append(LaneFollower(road, lane, s, speed, colour))
+                    s += SPAWN_GAP + float(rng.exponential(max(mean_gap - SPAWN_GAP, 0.1)))
+        if stopped_at is not None:
+            road.vehicles.append(StoppedVehicle(road, ego_lane, stopped_at, 0.0, TRAFFIC_COLOURS[1]))
+
+    def _markings_spanned(self) -> np.ndarray:
+        """Which markings (edges included) lie strictly inside the ego footprint's lateral extent."""
+        lo, hi = self.ego.footprint_d
+        marks = self.layout.marking_offsets
+        return (lo < marks) & (marks < hi)
+
+    def _render_frame(self) -> np.ndarray:
+        ego = self.ego
+        cars = [
+            Car(float(v.position[0]), float(v.position[1]), float(v.heading), v.LENGTH, v.WIDTH, v.colour)
+            for v in self.road.vehicles
+            if v is not ego
+        ]
+        x, y = ego.position
+        return self.renderer.render(self._active.geometry, float(x), float(y), float(ego.heading), cars)
+
+    def _info(self, invasions: int, collision: int) -> dict[str, Any]:
+        length = self._active.geometry.length
+        return {
+            "lane_invasion": invasions,
+            "collision": collision,
+            "route_id": self._active.route.route_id,
+            "route_completion": float(np.clip((self._s_best - self._s_spawn) / length, 0.0, 1.0)),
+            "distance_m": self._odometer,
+            "speed": float(self.ego.speed),
+        }
+
+
+def _resolve_routes(
+    routes: Sequence[Route] | None, route_file: str | Path | None, route_ids: Sequence[str] | None
+) -> list[Route]:
+    if routes is not None:
+        if route_file is not None or route_ids is not None:
+            raise ValueError("give either routes or route_file/route_ids, not both")
+        routes = list(routes)
+        if not routes or not all(isinstance(r, Route) for r in routes):
+            raise ValueError("routes must be a non-empty sequence of offenc_bench.routes.Route")
+        return routes
+    available = load_routes(resolve_route_file(route_file or DEFAULT_ROUTE_FILE))
+    ids = [str(i) for i in (route_ids if route_ids is not None else DEFAULT_ROUTE_IDS)]
+    if not ids:
+        raise ValueError("route_ids must name at least one route")
+    missing = [i for i in ids if i not in available]
+    if missing:
+        known = ", ".join(available)
+        raise ValueError(f"route_ids {missing} not in the route file (available: {known})")
+    return [available[i] for i in ids]
+
+
+def make_env(
+    *,
+    routes: Sequence[Route],
+    max_steps: int,
+    reward: RewardCoefficients,
+    render_mode: str | None = None,
+    **options: Any,
+) -> HighwayDrivingEnv:
+    """The :class:`~offenc_bench.contracts.EnvSpec` factory: a :class:`HighwayDrivingEnv` on ``routes``."""
+    return HighwayDrivingEnv(
+        routes=routes, max_steps=max_steps, reward=reward, render_mode=render_mode, **options
+    )
+
+
+@hookimpl
+def register_envs(register) -> None:
+    register(
+        EnvSpec(
+            name="highway",
+            make=make_env,
+            description="highway-env traffic on CARLA routes, ego-rotated top-down RGB view, steering only",
+        )
+    )
+
+
+def register_gymnasium_env() -> None:
+    """Make ``gymnasium.make("offenc_bench/Highway-v0", **kwargs)`` work; a no-op when already registered."""
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point="offenc_bench_plugins.envs.highway:HighwayDrivingEnv")
+
+
+register_gymnasium_env()

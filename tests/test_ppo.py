@@ -1,0 +1,295 @@
+"""The ``ppo`` plugin: paper defaults, the KL-penalty rule, value clipping, learning, seeding, e2e."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from offenc_bench_plugins.algorithms import ppo
+from test_vecenv import (
+    E2E_SPEC,
+    FLAT_HEAD,
+    FROZEN_SPEC,
+    ColumnEncoder,
+    LaneToyEnv,
+    TinyConvEncoder,
+)
+
+from offenc_bench import Budget, EpisodeRecord, TrainJob
+from offenc_bench.plugins import build_registry
+from offenc_bench.rl.vecenv import EncodedVecEnv
+
+#: Small, fast settings for the toy env; the learning rate is raised from the paper's 2e-5 on purpose.
+FAST = {"num_steps_per_env": 32, "minibatch_size": 64, "learning_rate": 1e-3, "tensorboard": False}
+
+
+def make_job(
+    tmp_path: Path, *, seed=0, num_envs=8, budget=None, options=None, e2e=False, env_kwargs=None, **kw
+):
+    records: list[EpisodeRecord] = []
+    job = TrainJob(
+        make_env=lambda i: LaneToyEnv(**(env_kwargs or {})),
+        num_envs=num_envs,
+        encoder=TinyConvEncoder() if e2e else ColumnEncoder(),
+        encoder_spec=E2E_SPEC if e2e else FROZEN_SPEC,
+        head=FLAT_HEAD,
+        seed=seed,
+        budget=budget or Budget(env_steps=num_envs * 32),
+        options={**FAST, **(options or {})},
+        log_dir=tmp_path / "logs",
+        on_episode=records.append,
+        **kw,
+    )
+    return job, records
+
+
+def rollout_and_update(alg: ppo.KLPenaltyPPO, env: EncodedVecEnv, steps: int) -> dict[str, float]:
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for _ in range(steps):
+            obs, rewards, dones, extras = env.step(alg.act(obs))
+            alg.process_env_step(obs, rewards, dones, extras)
+        alg.compute_returns(obs)
+    return alg.update()
+
+
+def build(tmp_path: Path, seed: int = 0, **options) -> tuple[ppo.KLPenaltyPPO, EncodedVecEnv]:
+    torch.manual_seed(seed)
+    opts = ppo.resolve_options({**FAST, **options})
+    env = EncodedVecEnv([LaneToyEnv() for _ in range(4)], ColumnEncoder(), FLAT_HEAD, seeds=[0, 1, 2, 3])
+    alg = ppo.build_algorithm(ppo.rsl_rl_config(opts, 4), env, FLAT_HEAD, None, True, "cpu")
+    alg.train_mode()
+    return alg, env
+
+
+# -- registration, defaults, options -------------------------------------------------------------------------
+
+
+def test_registered_through_its_entry_point_with_the_paper_defaults():
+    spec = build_registry().get("algorithm", "ppo")
+    assert spec.train is ppo.train and spec.defaults is ppo.DEFAULTS
+    d = ppo.DEFAULTS
+    assert (d["num_steps_per_env"], d["minibatch_size"], d["num_learning_epochs"]) == (64, 128, 3)
+    assert (d["clip_param"], d["value_clip"], d["kl_coef"], d["kl_target"]) == (0.1, 10.0, 0.3, 0.03)
+    assert (d["lam"], d["gamma"], d["entropy_coef"], d["learning_rate"]) == (0.95, 0.9, 0.0, 2e-5)
+    cfg = ppo.rsl_rl_config(ppo.resolve_options({}), num_envs=10)
+    assert cfg["algorithm"]["num_mini_batches"] == 5  # 10 x 64 = 640 = 5 x 128
+    assert cfg["algorithm"]["class_name"] == "offenc_bench_plugins.algorithms.ppo:KLPenaltyPPO"
+    assert cfg["actor"]["class_name"] == cfg["critic"]["class_name"] == "offenc_bench.rl.networks:HeadModel"
+
+
+def test_options_are_validated_with_precise_errors():
+    with pytest.raises(ValueError, match="unknown ppo option 'lr'"):
+        ppo.resolve_options({"lr": 1e-3})
+    with pytest.raises(ValueError, match="'gamma' must be a number in"):
+        ppo.resolve_options({"gamma": 1.5})
+    with pytest.raises(ValueError, match="'num_steps_per_env' must be a positive integer"):
+        ppo.resolve_options({"num_steps_per_env": 0})
+    assert ppo.resolve_options({"value_clip": None})["value_clip"] is None
+
+
+def test_budget_without_bounds_is_refused(tmp_path):
+    job, _ = make_job(tmp_path, budget=Budget())
+    with pytest.raises(ValueError, match="neither episodes nor env_steps"):
+        ppo.train(job)
+
+
+# -- the KL penalty and the value clip -----------------------------------------------------------------------
+
+
+def test_kl_coef_adaptation_rule():
+    assert ppo.adapt_kl_coef(0.3, mean_kl=0.07, kl_target=0.03) == pytest.approx(0.45)  # > 2 x target
+    assert ppo.adapt_kl_coef(0.3, mean_kl=0.01, kl_target=0.03) == pytest.approx(0.15)  # < target / 2
+    for kl in (0.015, 0.03, 0.06):  # inside [target / 2, 2 x target]: unchanged
+        assert ppo.adapt_kl_coef(0.3, mean_kl=kl, kl_target=0.03) == 0.3
+
+
+def test_value_clip_limits_the_value_change_around_the_rollout_value():
+    old = torch.zeros(3, 1)
+    returns = torch.full((3, 1), -20.0)
+    values = torch.tensor([[-5.0], [-15.0], [5.0]], requires_grad=True)
+    loss = ppo.clipped_value_loss(values, old, returns, value_clip=10.0)
+    # -5: inside the clip (loss 225). -15: clipped to -10, max(25, 100) = 100. +5: inside, 625.
+    assert loss.item() == pytest.approx((225 + 100 + 625) / 3)
+    loss.backward()
+    assert values.grad[1].item() == 0.0  # past the clip in the improving direction: no gradient
+    assert ppo.clipped_value_loss(values, old, returns, None).item() == pytest.approx((225 + 25 + 625) / 3)
+    # rsl-rl's clip reuses clip_param (0.1): the update could move the value by 0.1 only, loss (19.9)^2.
+    small = ppo.clipped_value_loss(torch.tensor([[-15.0]]), torch.zeros(1, 1), torch.full((1, 1), -20.0), 0.1)
+    assert small.item() == pytest.approx(19.9**2)
+
+
+def test_update_adapts_kl_coef_and_reports_the_one_it_used(tmp_path):
+    alg, env = build(tmp_path, learning_rate=1e-6)  # tiny steps: KL far below the target
+    stats = rollout_and_update(alg, env, steps=32)
+    assert stats["kl_coef"] == pytest.approx(0.3)
+    assert stats["kl"] < 0.015
+    assert alg.kl_coef == pytest.approx(0.15)
+    assert set(stats) == {"surrogate", "value", "entropy", "clip_fraction", "kl", "kl_coef"}
+
+
+def test_kl_penalty_holds_the_policy_closer_to_the_old_one(tmp_path):
+    kls = {}
+    for kl_coef in (0.0, 1000.0):
+        alg, env = build(tmp_path, seed=1, learning_rate=3e-3, kl_coef=kl_coef, clip_param=10.0)
+        kls[kl_coef] = rollout_and_update(alg, env, steps=32)["kl"]
+    assert kls[1000.0] < 0.5 * kls[0.0]
+
+
+# -- training -----------------------------------------------------------------------------------------------
+
+
+def test_learning_signal_on_the_lane_toy(tmp_path):
+    """With lr 1e-3 (50x the paper's) the mean episode reward rises clearly within 25 iterations."""
+    job, records = make_job(tmp_path, budget=Budget(env_steps=8 * 32 * 25))
+    start = time.perf_counter()
+    result = ppo.train(job)
+    elapsed = time.perf_counter() - start
+    rewards = [r.reward for r in result.episodes]
+    k = len(rewards) // 5
+    first, last = sum(rewards[:k]) / k, sum(rewards[-k:]) / k
+    assert result.iterations == 25
+    assert first < -20 and last > first + 12, (first, last)
+    assert records == result.episodes
+    assert elapsed < 60
+
+
+def test_same_seed_gives_identical_curves_and_another_seed_differs(tmp_path):
+    def curve(seed: int) -> list[EpisodeRecord]:
+        job, _ = make_job(tmp_path / str(seed), seed=seed, budget=Budget(env_steps=8 * 32 * 4))
+        return ppo.train(job).episodes
+
+    first = curve(3)
+    assert len(first) > 10
+    assert curve(3) == first
+    assert curve(4) != first
+
+
+def test_budget_is_checked_between_whole_iterations(tmp_path):
+    job, _ = make_job(tmp_path, num_envs=4, budget=Budget(env_steps=100), options={"num_steps_per_env": 16})
+    result = ppo.train(job)
+    assert (result.iterations, result.env_steps) == (2, 128)  # 64 steps per iteration
+
+    job, _ = make_job(tmp_path, num_envs=4, budget=Budget(episodes=3), env_kwargs={"max_steps": 10})
+    result = ppo.train(job)
+    assert result.iterations == 1 and len(result.episodes) >= 3
+
+
+def test_result_extra_and_tensorboard_logs(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    job, _ = make_job(tmp_path, budget=Budget(env_steps=8 * 32 * 2), options={"tensorboard": True})
+    result = ppo.train(job)
+    assert result.extra["feature_shape"] == [192]
+    assert result.extra["batch_size"] == 256 and result.extra["num_mini_batches"] == 4
+    assert result.extra["kl_coef"] < 0.3 and result.extra["shared_encoder"] is False
+    events = EventAccumulator(str(job.log_dir))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    expected = {"Loss/value", "Loss/surrogate", "Policy/kl", "Policy/kl_coef", "Train/mean_reward"}
+    assert expected | {"Train/mean_episode_length", "Episode/reward"} <= tags
+    assert [e.step for e in events.Scalars("Policy/kl_coef")] == [256, 512]
+
+
+# -- e2e: the encoder is trained by the RL loss --------------------------------------------------------------
+
+
+class CountingEncoder(TinyConvEncoder):
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+
+    def forward(self, clips):
+        self.calls += 1
+        return super().forward(clips)
+
+
+@pytest.mark.parametrize("share", [True, False])
+def test_e2e_trains_the_jobs_encoder(tmp_path, share):
+    options = {"share_encoder": share, "num_steps_per_env": 16}
+    job, _ = make_job(tmp_path, e2e=True, num_envs=4, budget=Budget(env_steps=1), options=options)
+    job.encoder = CountingEncoder()
+    before = [p.detach().clone() for p in job.encoder.parameters()]
+    result = ppo.train(job)
+    after = list(job.encoder.parameters())
+    assert all(not torch.equal(b, a) for b, a in zip(before, after, strict=True))
+    assert result.extra["shared_encoder"] is share
+    assert result.extra["obs_shape"] == [3, 4, 16, 16] and result.extra["feature_shape"] == [8 * 8 * 8]
+    # Calls on the job's encoder in one iteration: a shape probe, 16 rollout steps, 3 epochs x 1 minibatch;
+    # shared, also the critic's probe and its bootstrap value; unshared, the critic runs its own copy.
+    rollout, bootstrap, updates = 16, 1, 3
+    assert job.encoder.calls == (2 + rollout + bootstrap + updates if share else 1 + rollout + updates)
+
+
+def test_e2e_shared_encoder_parameters_are_in_the_optimizer_once(tmp_path):
+    encoder = TinyConvEncoder()
+    opts = ppo.resolve_options(FAST)
+    env = EncodedVecEnv([LaneToyEnv() for _ in range(2)], encoder, FLAT_HEAD, trainable_encoder=True)
+    alg = ppo.build_algorithm(ppo.rsl_rl_config(opts, 2), env, FLAT_HEAD, encoder, True, "cpu")
+    params = [p for group in alg.optimizer.param_groups for p in group["params"]]
+    assert len({id(p) for p in params}) == len(params)
+    assert alg.actor.encoder is alg.critic.encoder is encoder
+
+
+def test_real_plugins_run_one_iteration(tmp_path):
+    """random + avg2d_s and e2e + avg1d_s from the registry, 64 px toy frames, one short iteration each."""
+    registry = build_registry()
+    for encoder_name, head_name in (("random", "avg2d_s"), ("e2e", "avg1d_s")):
+        spec = registry.get("encoder", encoder_name)
+        job = TrainJob(
+            make_env=lambda i: LaneToyEnv(size=64),
+            num_envs=2,
+            encoder=spec.build(width=4),
+            encoder_spec=spec,
+            head=registry.get("head", head_name),
+            seed=0,
+            budget=Budget(env_steps=1),
+            options={**FAST, "num_steps_per_env": 8, "minibatch_size": 8},
+            log_dir=tmp_path / encoder_name,
+        )
+        result = ppo.train(job)
+        assert result.iterations == 1 and result.env_steps == 16
+
+
+@pytest.mark.slow
+def test_learning_signal_on_the_highway_env(tmp_path):
+    """The real ``highway`` env (32 px, no traffic) + frozen ``random`` encoder (width 8) + ``avg1d_s``.
+
+    A random policy (std 1) steers into the barrier within ~2 s; 40 iterations at lr 1e-3 roughly halve
+    the collision rate and raise the mean episode reward by ~8 (measured over seeds 0-2: +7.7 to +8.6).
+    """
+    from offenc_bench import RewardCoefficients
+    from offenc_bench.routes import load_routes, packaged_route_file
+
+    registry = build_registry()
+    routes = load_routes(packaged_route_file())
+    env_spec, encoder_spec = registry.get("env", "highway"), registry.get("encoder", "random")
+    job = TrainJob(
+        make_env=lambda i: env_spec.make(
+            routes=[routes[r] for r in ("31", "35", "46")],
+            max_steps=100,
+            reward=RewardCoefficients(),
+            image_size=32,
+            traffic=0.0,
+        ),
+        num_envs=8,
+        encoder=encoder_spec.build(width=8),
+        encoder_spec=encoder_spec,
+        head=registry.get("head", "avg1d_s"),
+        seed=0,
+        budget=Budget(env_steps=8 * 32 * 40),
+        options={**FAST},
+        log_dir=tmp_path,
+    )
+    episodes = ppo.train(job).episodes
+    k = len(episodes) // 5
+
+    def mean(records, field):
+        return sum(getattr(r, field) for r in records) / len(records)
+
+    first, last = episodes[:k], episodes[-k:]
+    assert mean(last, "reward") > mean(first, "reward") + 4
+    assert mean(last, "collisions") < mean(first, "collisions") - 0.25
+    assert mean(last, "steps") > 2 * mean(first, "steps")
