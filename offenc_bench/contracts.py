@@ -186,12 +186,15 @@ class AlgorithmSpec:
         defaults: the algorithm's default options; a suite's ``algorithm.options`` overlay them and the
             resolved mapping is written into every result.
         description: one line shown by ``offenc-bench plugins``.
+        validate: optional ``validate(options)`` raising ``ValueError`` for a bad option value; the harness
+            calls it on the resolved options before any run starts, so a typo fails in seconds.
     """
 
     name: str
     train: Callable[[TrainJob], TrainResult]
     defaults: Mapping[str, Any] = field(default_factory=dict)
     description: str = ""
+    validate: Callable[[Mapping[str, Any]], Any] | None = None
 
 
 #: The plugin kinds, as shown by ``offenc-bench plugins`` and used in error messages.

@@ -87,6 +87,12 @@ def check_suite(suite: Suite, registry: PluginRegistry) -> dict[str, Any]:
         env.close()
     except (ValueError, TypeError) as err:
         raise suite.error(("env", "options"), str(err)) from None
+    algorithm = registry.get("algorithm", spec.algorithm)
+    if algorithm.validate is not None:
+        try:
+            algorithm.validate(spec.algorithm_options)
+        except (ValueError, TypeError) as err:
+            raise suite.error(("algorithm", "options"), str(err)) from None
     found: dict[str, Any] = {"frame_shape": list(frame_shape), "encoders": {}, "features": {}}
     for i, ref in enumerate(suite.config.encoders):
         try:

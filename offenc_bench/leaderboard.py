@@ -1,8 +1,8 @@
 """The leaderboard table: one row per encoder x head, aggregated over seeds.
 
 Rule (written into every table): per run, the mean of the last ``LAST_WINDOW`` training episodes of
-each metric; per row, the median of those over seeds. ``first`` is the same over the first episodes,
-so a reader sees how much each entry learned.
+each metric (a third of them for runs shorter than three windows); per row, the median of those over
+seeds. ``first`` is the same over the first episodes, so a reader sees how much each entry learned.
 """
 
 from __future__ import annotations
@@ -13,7 +13,14 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from offenc_bench.stats import LAST_WINDOW, METRICS, first_window_means, last_window_means, median_over
+from offenc_bench.stats import (
+    LAST_WINDOW,
+    METRICS,
+    first_window_means,
+    last_window_means,
+    median_over,
+    run_window,
+)
 
 
 @dataclass(frozen=True)
@@ -34,8 +41,9 @@ def build_rows(results: Iterable[Mapping[str, Any]], window: int = LAST_WINDOW) 
         groups[(result["suite"], result["encoder"], result["head"])].append(result)
     rows = []
     for (suite, encoder, head), runs in groups.items():
-        lasts = [last_window_means(r["episodes"], window) for r in runs]
-        firsts = [first_window_means(r["episodes"], window) for r in runs]
+        windows = [run_window(len(r["episodes"]), window) for r in runs]
+        lasts = [last_window_means(r["episodes"], w) for r, w in zip(runs, windows, strict=True)]
+        firsts = [first_window_means(r["episodes"], w) for r, w in zip(runs, windows, strict=True)]
         rows.append(
             Row(
                 suite=suite,
@@ -70,8 +78,9 @@ def row_cells(row: Row) -> list[str]:
 
 def rule_text(window: int = LAST_WINDOW) -> str:
     return (
-        f"Each run: mean over its last {window} training episodes (all if fewer); `reward (first)`: the same "
-        f"over its first {window}. Each row: median over seeds. Sorted by reward, best first."
+        f"Each run: mean over its last {window} training episodes (a third of its episodes if it has fewer "
+        f"than {3 * window}); `reward (first)`: the same over its first episodes. Each row: median over "
+        "seeds. Sorted by reward, best first."
     )
 
 

@@ -28,7 +28,7 @@ from typing import Any
 
 from offenc_bench.contracts import EpisodeRecord
 from offenc_bench.runs import CURVES_FILE, RESULT_FILE, write_atomic, write_json_atomic
-from offenc_bench.stats import LAST_WINDOW, last_window_means
+from offenc_bench.stats import LAST_WINDOW, last_window_means, run_window
 
 SCHEMA_VERSION = 1
 CURVE_FIELDS = ("episode", "route_id", "reward", "steps", "lane_invasions", "collisions")
@@ -126,8 +126,9 @@ def build_result(
         "extra": extra or {},
         "episodes": [record.as_dict() for record in episodes],
         "summary": {
-            "rule": f"mean over the last {LAST_WINDOW} training episodes (all if fewer)",
-            **last_window_means([record.as_dict() for record in episodes]),
+            "rule": f"mean over the last {LAST_WINDOW} training episodes (a third of them if fewer than "
+                    f"{3 * LAST_WINDOW})",
+            **last_window_means([r.as_dict() for r in episodes], run_window(len(episodes))),
         },
     }
 

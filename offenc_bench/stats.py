@@ -2,7 +2,8 @@
 
 The paper reports the median over seeds of a 100-episode moving average; the leaderboard cell for a run
 is the mean of its last ``LAST_WINDOW`` training episodes, and a table row is the median of those over
-seeds.
+seeds. A run shorter than three windows (a CPU smoke run) uses a third of its episodes instead, so its
+"first" and "last" windows never overlap and learning shows as a difference between them.
 """
 
 from __future__ import annotations
@@ -16,6 +17,11 @@ LAST_WINDOW = 100
 
 #: The per-episode metrics every table reports.
 METRICS = ("reward", "steps", "lane_invasions", "collisions")
+
+
+def run_window(episodes: int, window: int = LAST_WINDOW) -> int:
+    """Episodes averaged for a run with ``episodes`` episodes: ``window``, or a third of them if fewer."""
+    return max(1, min(window, episodes // 3))
 
 
 def last_window_means(episodes: Sequence[Mapping[str, Any]], window: int = LAST_WINDOW) -> dict[str, float]:

@@ -22,6 +22,7 @@ what is allowed.
 from __future__ import annotations
 
 import copy
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,21 @@ from offenc_bench.routes import Route, RouteFileError, load_routes, resolve_rout
 
 class SuiteError(ValueError):
     """A suite that cannot run; the message says where (file:line, field) and how to fix it."""
+
+
+class _SuiteLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, reading ``3e-4`` as a float as YAML 1.2 does (PyYAML's 1.1 needs ``3.0e-4``)."""
+
+
+_SuiteLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+def _yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_SuiteLoader)  # noqa: S506 - a SafeLoader subclass
 
 
 # --------------------------------------------------------------------------------------------- schema
@@ -211,7 +227,7 @@ def parse_overrides(overrides: Iterable[str]) -> list[tuple[list[str], Any]]:
                 "or --set env.options.image_size=32"
             )
         try:
-            value = yaml.safe_load(raw) if raw.strip() else ""
+            value = _yaml(raw) if raw.strip() else ""
         except yaml.YAMLError as err:
             raise SuiteError(f"--set {item!r}: the value is not valid YAML ({err})") from None
         parsed.append((key.strip().split("."), value))
@@ -267,7 +283,7 @@ def _line_index(text: str) -> dict[tuple[str | int, ...], int]:
                 walk(child, (*path, i))
 
     try:
-        root = yaml.compose(text)
+        root = yaml.compose(text, Loader=_SuiteLoader)
     except yaml.YAMLError:
         return lines
     if root is not None:
@@ -334,7 +350,7 @@ def load_suite(
     except OSError as err:
         raise SuiteError(f"{path}: cannot read suite file ({err.strerror or err})") from None
     try:
-        data = yaml.safe_load(text)
+        data = _yaml(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark else str(path)

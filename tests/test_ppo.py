@@ -258,7 +258,8 @@ def test_learning_signal_on_the_highway_env(tmp_path):
     """The real ``highway`` env (32 px, no traffic) + frozen ``random`` encoder (width 8) + ``avg1d_s``.
 
     A random policy (std 1) steers into the barrier within ~2 s; 40 iterations at lr 1e-3 roughly halve
-    the collision rate and raise the mean episode reward by ~8 (measured over seeds 0-2: +7.7 to +8.6).
+    the collision rate, quadruple the episode length and raise the mean episode reward by ~8-10 (seeds
+    0-2 when written); the thresholds leave about half of that as margin for changes to the env.
     """
     from offenc_bench import RewardCoefficients
     from offenc_bench.routes import load_routes, packaged_route_file

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from offenc_bench.leaderboard import build_rows, to_markdown
-from offenc_bench.stats import last_window_means, median_over, moving_average
+from offenc_bench.stats import last_window_means, median_over, moving_average, run_window
 
 
 def episodes(rewards):
@@ -43,3 +43,11 @@ def test_rows_take_the_median_over_seeds_and_sort_best_first():
 @pytest.mark.parametrize("window", [1, 100])
 def test_rule_is_written_into_the_table(window):
     assert f"last {window} training episodes" in to_markdown([], window=window)
+
+
+def test_short_runs_use_non_overlapping_thirds():
+    assert run_window(1800) == 100 and run_window(300) == 100 and run_window(150) == 50 and run_window(2) == 1
+    result = {"suite": "s", "encoder": "random", "head": "avg2d_s", "seed": 0,
+              "episodes": episodes([-30.0] * 50 + [-20.0] * 50 + [-10.0] * 50)}
+    [row] = build_rows([result])
+    assert (row.first_reward, row.values["reward"]) == (-30.0, -10.0)

@@ -84,6 +84,9 @@ def test_overrides_set_nested_keys_list_items_and_yaml_values():
     assert out == {"encoders": [{"name": "random", "options": {"width": 8}}], "budget": {"episodes": 7},
                    "seeds": [1, 2]}
     assert data == {"encoders": ["random"], "budget": {"episodes": 3}}  # the input is not mutated
+    # exponent floats without a dot are floats (YAML 1.2), not PyYAML's strings
+    assert parse_overrides(["algorithm.options.learning_rate=3e-4"]) == [
+        (["algorithm", "options", "learning_rate"], 3e-4)]
 
 
 @pytest.mark.parametrize(
@@ -157,6 +160,12 @@ def test_cli_bad_set_and_bad_option_exit_2(tmp_path, capsys):
     assert main(["validate", str(path), "--set", "encoders.1.options.width=-3"]) == 2
     err = capsys.readouterr().err
     assert "encoders[1]" in err and "width" in err
+
+
+def test_bad_algorithm_option_value_is_caught_before_any_run(tmp_path, capsys):
+    assert main(["validate", str(write(tmp_path, TINY)), "--set", "algorithm.options.gamma=1.5"]) == 2
+    err = capsys.readouterr().err
+    assert "algorithm.options" in err and "'gamma' must be a number in [0, 1]" in err
 
 
 def test_validate_reports_the_matrix_and_shapes(tmp_path, capsys):

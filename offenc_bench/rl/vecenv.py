@@ -135,7 +135,7 @@ class EncodedVecEnv(VecEnv):
         Returns:
             ``(obs, rewards (N,), dones (N,) long, extras)``. For an env whose episode ended, ``obs`` is the
             first clip of its next episode. ``extras["time_outs"]`` marks truncations (rsl-rl bootstraps them
-            with the critic's value); ``extras["log"]`` has the means of the episodes that ended.
+            with the critic's value); ``extras["log"]`` has the values of the episodes that ended.
         """
         clipped = actions.detach().clamp(-1.0, 1.0).to("cpu", torch.float32).numpy()
         rewards = np.zeros(self.num_envs, dtype=np.float32)

@@ -501,5 +501,6 @@ def register_algorithms(register) -> None:
             train=train,
             defaults=DEFAULTS,
             description="rsl-rl PPO with the paper's adaptive KL penalty and value clip (RLlib-style)",
+            validate=resolve_options,
         )
     )
