@@ -7,27 +7,19 @@ seed -> encoder (frozen unless trainable) -> feature shapes -> head -> envs -> a
 
 from __future__ import annotations
 
-import random
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from offenc_bench.contracts import CLIP_FRAMES, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results import build_result, write_result
+from offenc_bench.rl.seeding import seed_everything
 from offenc_bench.runs import run_dir, run_id
 from offenc_bench.suite import PluginRef, RunSpec, Suite
-
-
-def seed_everything(seed: int) -> None:
-    """Seed python, numpy and torch (rsl-rl seeds nothing itself)."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 def make_env_factory(registry: PluginRegistry, spec: RunSpec) -> Callable[[int], Any]:

@@ -1,11 +1,16 @@
-# The CPU smoke run of the study: minutes on 2 cores, same structure as suites/paper.yaml.
+# The CPU smoke run of the study: about 4 minutes on 2 cores, same structure as suites/paper.yaml.
 #
 # Deviations from the paper (suites/paper.yaml), so the table says what it measured:
 # - 64 px frames instead of 128, and a narrow 3D-ResNet18 (width 16, 2.1M parameters, fmap (128, 1, 4, 4)).
-# - learning rate 1e-3 instead of 2e-5, and a budget of env steps instead of 1800 episodes.
-# - two seeds, the two cheapest heads; `random` only (e2e trains the encoder: too slow for a smoke run).
+# - steering lock 0.35 rad instead of the env's 0.785 default, and an initial policy std of 0.3 instead
+#   of 1.0: with a 25k-step budget the agent must start from steering noise that does not put it into the
+#   barrier within a second.
+# - learning rate 1e-3 instead of 2e-5, and a budget of 25,600 env steps (40 PPO iterations of 10 x 64)
+#   per run instead of 1800 episodes.
+# - one seed and two small heads (avg2d_s keeps the 4x4 spatial map, avg1d_s averages it away); `random`
+#   only (e2e trains the encoder by backprop: ~27 env steps/s on this CPU, too slow for a smoke run).
 suite: quick
-description: CPU smoke run - random 3D-ResNet18 (width 16, 64 px) x two small heads x 2 seeds on routes 31/35/46
+description: CPU smoke run - random 3D-ResNet18 (width 16, 64 px) x avg2d_s/avg1d_s on routes 31/35/46
 routes:
   file: routes_training.xml
   ids: ["31", "35", "46"]
@@ -13,17 +18,19 @@ env:
   name: highway
   options:
     image_size: 64
+    max_steer: 0.35
 episode:
   max_steps: 400
   reward: {lane_invasion: -2.0, collision: -30.0}
 encoders:
   - {name: random, options: {width: 16}}
-heads: [avg1d_s, pro1d_s]
+heads: [avg2d_s, avg1d_s]
 algorithm:
   name: ppo
   options:
     learning_rate: 1.0e-3
-seeds: [0, 1]
+    init_noise_std: 0.3
+seeds: [0]
 num_envs: 10
 budget:
-  env_steps: 12800
+  env_steps: 25600
