@@ -75,7 +75,11 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
         table.add_column(column, justify="left" if column in ("suite", "encoder", "head") else "right")
     for row in rows:
         table.add_row(*row_cells(row))
-    Console().print(table)
+    # Piped output gets rich's 80 columns, which truncates every cell: give the table the room it needs.
+    stdout = Console()
+    if not stdout.is_terminal:
+        stdout = Console(width=max(stdout.width, 140))
+    stdout.print(table)
     write_atomic(out / LEADERBOARD_FILE, to_markdown(rows))
     console.print(f"results in {out / suite.config.suite}; table in {out / LEADERBOARD_FILE}")
     return results
