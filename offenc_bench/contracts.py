@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:  # keep `import offenc_bench` light: torch and gymnasium load only when used
     import gymnasium
@@ -31,6 +31,58 @@ FeatureTaps = Mapping[str, "torch.Tensor"]
 
 #: Number of RGB frames stacked into one clip, oldest first (the paper's 4-frame input).
 CLIP_FRAMES = 4
+
+
+#: How a pretraining scheme wants its samples drawn (see :class:`PretrainScheme`).
+SAMPLINGS: tuple[str, ...] = ("clip", "pair", "sequence", "labelled")
+
+
+class PretrainObjective(Protocol):
+    """What a scheme's ``build_objective`` returns: a ``torch.nn.Module`` holding the encoder being trained
+    plus whatever the scheme adds (projector, predictor, EMA target, queue, decoder, task heads).
+
+    Batches are dicts of tensors; which keys exist depends on the scheme's ``sampling``:
+
+    * ``"clip"``: ``clips`` float32 ``(B, 3, T, H, W)`` in [0, 1];
+    * ``"pair"``: ``clips`` and ``positives`` ``(B, 3, T, H, W)``, two clips of the same video at different
+      times, each augmented independently (temporal persistency);
+    * ``"sequence"``: ``blocks`` ``(B, N, 3, T, H, W)``, N consecutive non-overlapping clips (DPC);
+    * ``"labelled"``: ``clips`` plus labels of each clip's last frame: ``drivable`` and ``lanes`` uint8
+      ``(B, H, W)`` masks, ``boxes`` float32 ``(B, K, 5)`` (class, cx, cy, w, h in [0, 1]; class -1 pads).
+    """
+
+    encoder: torch.nn.Module
+
+    def __call__(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, Mapping[str, float]]:
+        """The scalar loss to minimise and a few named numbers to log (e.g. accuracy, kl)."""
+        ...
+
+    def after_step(self, step: int) -> None:
+        """Called after every optimizer step (EMA target updates, queue pushes); may do nothing."""
+        ...
+
+
+@dataclass(frozen=True)
+class PretrainScheme:
+    """An offline learning scheme; an :class:`EncoderSpec` that has one can be pretrained.
+
+    The shared loop (:mod:`offenc_bench.pretrain`) owns the optimizer, schedule, mixed precision,
+    checkpoints, resume, loss curves and progress bar; the scheme only says how to draw samples and what
+    the loss is.
+
+    Attributes:
+        sampling: one of :data:`SAMPLINGS`.
+        build_objective: ``build_objective(encoder, options) -> PretrainObjective`` where ``encoder`` is
+            the module the plugin's ``build`` made and ``options`` the scheme's resolved options.
+        defaults: the scheme's own options (temperature, momentum, queue size, beta, ...).
+        hflip: whether horizontal flips are a valid augmentation for this scheme (they swap the driving
+            side, and mirror lane labels).
+    """
+
+    sampling: str
+    build_objective: Callable[[torch.nn.Module, Mapping[str, Any]], PretrainObjective]
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    hflip: bool = True
 
 
 @dataclass(frozen=True)
@@ -45,12 +97,15 @@ class EncoderSpec:
         trainable: ``True`` when the RL loss trains the encoder (the ``e2e`` baseline). The harness then
             stores uint8 frames in the rollout and hands the encoder to the algorithm; otherwise the
             encoder is frozen (eval mode, ``torch.inference_mode()``) and the rollout stores reduced features.
+        pretrain: the offline scheme that trains this encoder (MoCo, BYOL, ...), or ``None``. A pretrained
+            encoder's ``build`` accepts ``checkpoint=PATH`` and loads the weights the scheme produced.
     """
 
     name: str
     build: Callable[..., torch.nn.Module]
     description: str = ""
     trainable: bool = False
+    pretrain: PretrainScheme | None = None
 
 
 @dataclass(frozen=True)
