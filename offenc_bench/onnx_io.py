@@ -1,0 +1,163 @@
+"""ONNX: the exchange format for frozen encoders, so a model from any framework can take part.
+
+The ONNX encoder contract (what :func:`export_encoder` writes and :func:`load_onnx_encoder` accepts):
+
+* one input named ``clips``: float32 ``(batch, 3, T, H, W)``, values in [0, 1], T = 4 frames oldest first;
+  the batch axis is dynamic, T, H and W are fixed by the file;
+* two outputs named ``fmap`` (float32, rank 5: ``(batch, C, T', H', W')``) and ``proj`` (float32,
+  rank 2: ``(batch, D)``);
+* normalisation (mean/std) happens inside the graph, so the file is self-contained.
+
+:func:`export_encoder` uses torch's TorchScript-based exporter (``dynamo=False``): it gives opset 17 and
+a dynamic batch axis (DESIGN facts). Files carry ``metadata_props`` saying where they came from.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from offenc_bench.contracts import CLIP_FRAMES
+
+INPUT_NAME = "clips"
+OUTPUT_RANKS = {"fmap": 5, "proj": 2}
+OPSET = 17
+CONTRACT = (
+    "an ONNX encoder has one float32 input 'clips' of rank 5 (batch, 3, T, H, W) and float32 outputs "
+    "'fmap' of rank 5 (batch, C, T', H', W') and 'proj' of rank 2 (batch, D)"
+)
+
+
+class OnnxContractError(ValueError):
+    """An ONNX file that breaks the encoder contract; the message names the file and the rule."""
+
+
+class _TupleOutputs(torch.nn.Module):
+    """ONNX export wants a tuple, the encoder contract returns a mapping."""
+
+    def __init__(self, encoder: torch.nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, clips: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        taps = self.encoder(clips)
+        return taps["fmap"], taps["proj"]
+
+
+def export_encoder(
+    encoder: torch.nn.Module,
+    out: Path,
+    image_size: int,
+    metadata: Mapping[str, Any] | None = None,
+    frames: int = CLIP_FRAMES,
+) -> Path:
+    """Export an encoder (eval mode) to ``out`` under the ONNX encoder contract; returns ``out``."""
+    import onnx
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    was_training = encoder.training
+    encoder.eval()
+    example = torch.rand(2, 3, frames, image_size, image_size, generator=torch.Generator().manual_seed(0))
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        # The encoders' input checks are Python conditionals; tracing them as constants is what we want.
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+            torch.onnx.export(
+                _TupleOutputs(encoder),
+                (example,),
+                str(tmp),
+                input_names=[INPUT_NAME],
+                output_names=list(OUTPUT_RANKS),
+                dynamic_axes={name: {0: "batch"} for name in (INPUT_NAME, *OUTPUT_RANKS)},
+                opset_version=OPSET,
+                dynamo=False,
+            )
+        model = onnx.load(str(tmp))
+        for key, value in {"offenc_bench.image_size": image_size, "offenc_bench.frames": frames,
+                           **{f"offenc_bench.{k}": v for k, v in (metadata or {}).items()}}.items():
+            entry = model.metadata_props.add()
+            entry.key, entry.value = key, str(value)
+        onnx.save(model, str(tmp))
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+        encoder.train(was_training)
+    return out
+
+
+def _check_contract(path: Path, session: Any) -> tuple[int, int, int]:
+    """Raise :class:`OnnxContractError` unless the session's graph follows the contract; returns (T, H, W)."""
+    inputs = session.get_inputs()
+    if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
+        names = [i.name for i in inputs]
+        raise OnnxContractError(f"{path}: inputs are {names}, expected exactly one named {INPUT_NAME!r}; {CONTRACT}")
+    clip = inputs[0]
+    if clip.type != "tensor(float)" or len(clip.shape) != 5:
+        raise OnnxContractError(
+            f"{path}: input {INPUT_NAME!r} is {clip.type} of rank {len(clip.shape)}, expected tensor(float) "
+            f"of rank 5; {CONTRACT}"
+        )
+    channels, frames, height, width = clip.shape[1:]
+    if channels != 3 or not all(isinstance(d, int) for d in (frames, height, width)):
+        raise OnnxContractError(
+            f"{path}: input {INPUT_NAME!r} has shape {clip.shape}; expected (batch, 3, T, H, W) with fixed "
+            f"T, H, W; {CONTRACT}"
+        )
+    outputs = {o.name: o for o in session.get_outputs()}
+    for name, rank in OUTPUT_RANKS.items():
+        output = outputs.get(name)
+        if output is None:
+            raise OnnxContractError(f"{path}: outputs are {sorted(outputs)}, missing {name!r}; {CONTRACT}")
+        if output.type != "tensor(float)" or len(output.shape) != rank:
+            raise OnnxContractError(
+                f"{path}: output {name!r} is {output.type} of rank {len(output.shape)}, expected "
+                f"tensor(float) of rank {rank}; {CONTRACT}"
+            )
+    return frames, height, width
+
+
+class OnnxRuntimeEncoder(torch.nn.Module):
+    """An ONNX encoder file run by onnxruntime behind the torch encoder interface (frozen, CPU tensors).
+
+    ``forward(clips)`` returns ``{"fmap", "proj"}`` like any encoder, so the harness and heads cannot
+    tell it from a torch module. It has no parameters and cannot be trained.
+    """
+
+    backend = "onnxruntime"
+
+    def __init__(self, path: Path, threads: int | None = None) -> None:
+        super().__init__()
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"ONNX encoder file {self.path} not found")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads or torch.get_num_threads()
+        try:
+            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        except Exception as err:  # onnxruntime raises its own exception types for malformed files
+            raise OnnxContractError(f"{self.path}: onnxruntime cannot load it ({err}); {CONTRACT}") from None
+        self.frames, self.height, self.width = _check_contract(self.path, self.session)
+        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+
+    def forward(self, clips: torch.Tensor) -> dict[str, torch.Tensor]:
+        expected = (3, self.frames, self.height, self.width)
+        if clips.dim() != 5 or tuple(clips.shape[1:]) != expected:
+            raise ValueError(f"{self.path.name} expects clips (B, {', '.join(map(str, expected))}), "
+                             f"got {tuple(clips.shape)}")
+        array = np.ascontiguousarray(clips.detach().cpu().numpy(), dtype=np.float32)
+        fmap, proj = self.session.run(list(OUTPUT_RANKS), {INPUT_NAME: array})
+        return {"fmap": torch.from_numpy(fmap), "proj": torch.from_numpy(proj)}
+
+
+def load_onnx_encoder(path: str | Path, threads: int | None = None) -> OnnxRuntimeEncoder:
+    """Open an ONNX encoder file, checking the contract (see the module docstring)."""
+    return OnnxRuntimeEncoder(Path(path), threads)
