@@ -1,0 +1,88 @@
+"""Linear probes: how much driving-relevant state a frozen encoder's features hold.
+
+The paper sets RL score against representation quality; we measure the latter as the held-out R^2 of a
+ridge regression from frozen features to simulator ground truth (lateral offset in the lane, heading
+error, distance to the vehicle ahead). Features are the ones the heads see: ``proj`` and ``fmap``
+averaged over time (flattened, so spatial layout is available to the probe as it is to ``avg2d``).
+
+Rules (written into the result): features and targets are standardised on the training split; the
+ridge strength is picked from ``RIDGES`` by 5-fold cross-validation on the training split; R^2 is
+reported on the held-out split, one number per target and feature tap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+
+import numpy as np
+import torch
+
+#: Ridge strengths tried by cross-validation (on standardised features, per sample).
+RIDGES: tuple[float, ...] = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+RULE = ("ridge regression on standardised features, ridge strength by 5-fold CV on the training split, "
+        "R^2 on the held-out split")
+
+
+def probe_features(taps: Mapping[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    """The probe inputs per tap: ``proj`` as is, ``fmap`` averaged over time and flattened."""
+    return {
+        "proj": taps["proj"].reshape(taps["proj"].shape[0], -1).double().numpy(),
+        "fmap": taps["fmap"].mean(dim=2).reshape(taps["fmap"].shape[0], -1).double().numpy(),
+    }
+
+
+def encode(encoder: torch.nn.Module, clips: Iterable[torch.Tensor]) -> dict[str, np.ndarray]:
+    """Run a frozen encoder over batches of clips; concatenated probe features per tap."""
+    parts: dict[str, list[np.ndarray]] = {}
+    encoder.eval()
+    with torch.inference_mode():
+        for batch in clips:
+            for name, value in probe_features(encoder(batch)).items():
+                parts.setdefault(name, []).append(value)
+    return {name: np.concatenate(values) for name, values in parts.items()}
+
+
+def _standardise(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    mean, std = train.mean(axis=0), train.std(axis=0)
+    std[std < 1e-8] = 1.0  # constant features carry nothing; keep them at zero instead of dividing by 0
+    return (train - mean) / std, (test - mean) / std
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
+    """Closed-form ridge weights; the dual form when there are more features than samples."""
+    n, d = x.shape
+    if d <= n:
+        return np.linalg.solve(x.T @ x + ridge * n * np.eye(d), x.T @ y)
+    return x.T @ np.linalg.solve(x @ x.T + ridge * n * np.eye(n), y)
+
+
+def r2(y: np.ndarray, prediction: np.ndarray) -> np.ndarray:
+    """Coefficient of determination per column (1 = perfect, 0 = the mean, negative = worse)."""
+    residual = ((y - prediction) ** 2).sum(axis=0)
+    total = ((y - y.mean(axis=0)) ** 2).sum(axis=0)
+    return 1.0 - residual / np.maximum(total, 1e-12)
+
+
+def choose_ridge(x: np.ndarray, y: np.ndarray, ridges: Sequence[float] = RIDGES, folds: int = 5) -> float:
+    """The ridge strength with the best mean cross-validated R^2 (contiguous folds: samples are clips in
+    time order, and neighbouring clips are near-duplicates that would leak across random folds)."""
+    bounds = np.linspace(0, len(x), folds + 1).astype(int)
+    scores = []
+    for ridge in ridges:
+        fold_scores = []
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            mask = np.ones(len(x), bool)
+            mask[lo:hi] = False
+            fold_scores.append(r2(y[~mask], x[~mask] @ _ridge(x[mask], y[mask], ridge)).mean())
+        scores.append(np.mean(fold_scores))
+    return float(ridges[int(np.argmax(scores))])
+
+
+def linear_probe(
+    train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """Held-out R^2 per target column and the chosen ridge strength."""
+    train_x, test_x = _standardise(np.asarray(train_x, float), np.asarray(test_x, float))
+    train_y, test_y = _standardise(np.asarray(train_y, float), np.asarray(test_y, float))
+    ridge = choose_ridge(train_x, train_y)
+    return r2(test_y, test_x @ _ridge(train_x, train_y, ridge)), ridge

@@ -1,0 +1,53 @@
+"""The linear probe's statistics: recovers linear structure, reports none where there is none."""
+
+import numpy as np
+import pytest
+import torch
+
+from offenc_bench.probe import _ridge, encode, linear_probe, r2
+
+
+def test_recovers_a_linear_target_on_held_out_data():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 20))
+    y = np.column_stack([x @ rng.normal(size=20), np.sin(x[:, 0])]) + 0.01 * rng.normal(size=(400, 2))
+    scores, ridge = linear_probe(x[:300], y[:300], x[300:], y[300:])
+    assert scores[0] > 0.99  # linear in the features
+    assert 0.3 < scores[1] < 0.95  # only partly linear
+    assert ridge > 0
+
+
+def test_unrelated_features_score_near_zero():
+    rng = np.random.default_rng(1)
+    scores, _ = linear_probe(rng.normal(size=(300, 50)), rng.normal(size=(300, 1)),
+                             rng.normal(size=(200, 50)), rng.normal(size=(200, 1)))
+    assert scores[0] < 0.05
+
+
+def test_dual_form_equals_primal_form():
+    rng = np.random.default_rng(2)
+    x, y = rng.normal(size=(20, 50)), rng.normal(size=(20, 2))  # more features than samples: dual path
+    primal = np.linalg.solve(x.T @ x + 0.1 * 20 * np.eye(50), x.T @ y)
+    assert np.allclose(_ridge(x, y, 0.1), primal)
+
+
+def test_r2_reference_values():
+    y = np.array([[1.0], [2.0], [3.0]])
+    assert r2(y, y)[0] == 1.0 and r2(y, np.full_like(y, 2.0))[0] == 0.0
+
+
+def test_encode_concatenates_batches_per_tap():
+    class Tiny(torch.nn.Module):
+        def forward(self, clips):
+            return {"fmap": clips[:, :2, :, ::8, ::8], "proj": clips.mean(dim=(2, 3, 4))}
+
+    features = encode(Tiny(), [torch.rand(3, 3, 4, 16, 16), torch.rand(2, 3, 4, 16, 16)])
+    assert features["proj"].shape == (5, 3) and features["fmap"].shape == (5, 2 * 2 * 2)
+
+
+@pytest.mark.parametrize("n", [10, 40])
+def test_probe_runs_with_few_samples(n):
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(n, 64))
+    scores, _ = linear_probe(x, x[:, :1], x, x[:, :1])
+    assert scores[0] > 0.9
