@@ -1,12 +1,14 @@
-"""The ``offenc-bench`` command line: ``run``, ``validate``, ``plugins``.
+"""The ``offenc-bench`` command line: ``run``, ``validate``, ``pretrain``, ``plugins``.
 
-Bad input (a suite error, an unknown plugin, a bad ``--set``) prints one message naming the file, the
-field and the fix, and exits with status 2 before any work starts.
+Bad input (a suite error, an unknown plugin or scheme, a bad ``--set``, a missing data folder, a
+checkpoint of another configuration) prints one message naming the file, the field and the fix, and
+exits with status 2 before any work starts.
 """
 
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import os
 import sys
@@ -22,11 +24,16 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from offenc_bench.plugins import PluginError, get_registry  # noqa: E402
-from offenc_bench.suite import SuiteError, load_suite  # noqa: E402
+from offenc_bench.checkpoints import CheckpointError  # noqa: E402
+from offenc_bench.plugins import PluginError, get_registry, unknown_name_message  # noqa: E402
+from offenc_bench.suite import SuiteError, apply_overrides, load_suite, parse_overrides  # noqa: E402
 
 EXIT_USAGE = 2
 console = Console(stderr=True)
+
+
+class UsageError(ValueError):
+    """A bad command-line argument; the message names the flag and the fix."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -51,6 +58,25 @@ def _parser() -> argparse.ArgumentParser:
     validate.add_argument("suite", type=Path)
     validate.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
+    pretrain = commands.add_parser(
+        "pretrain", help="pretrain an encoder scheme on a video folder and write its checkpoint",
+        description="Train an encoder offline with its scheme (moco, byol, vae, dpc, yolopv2, ...) and write "
+                    "an encoder checkpoint for a suite's `checkpoint:`. Loss curves go next to it "
+                    "(.losses.csv, .losses.png); an interrupted run resumes from its .state.pt.")
+    pretrain.add_argument("--scheme", required=True, help="an encoder with a pretraining scheme, e.g. moco")
+    pretrain.add_argument("--data", type=Path, required=True,
+                          help="video folder: BDD100K layout, video files, frame folders, or a make-videos corpus")
+    pretrain.add_argument("--out", type=Path, required=True, help="checkpoint to write, e.g. checkpoints/moco.pt")
+    pretrain.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                          help="a loop option (steps, batch_size, lr, image_size, num_workers, augment.hue, ...), "
+                               "a scheme option (temperature, beta, ...) or an encoder option (width, norm, ...; "
+                               "write encoder.seed for the init seed); YAML value; repeatable")
+    pretrain.add_argument("--steps", type=int, default=None, help="optimizer steps (same as --set steps=N)")
+    pretrain.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    pretrain.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
+    pretrain.add_argument("--restart", action="store_true",
+                          help="ignore an earlier resume state and train from step 0, replacing OUT")
+
     plugins = commands.add_parser("plugins", help="list installed plugins",
                                   description="List every registered encoder, head, env and algorithm.")
     plugins.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
@@ -72,8 +98,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _plugins(registry, args.json)
         if args.command == "validate":
             return _validate(registry, args)
+        if args.command == "pretrain":
+            return _pretrain(registry, args)
         return _run(registry, args)
-    except SuiteError as err:
+    except (SuiteError, UsageError, CheckpointError) as err:
         console.print(f"[red]error:[/] {err}", highlight=False)
         return EXIT_USAGE
 
@@ -107,6 +135,73 @@ def _validate(registry, args) -> int:
     print(f"  frame {tuple(found['frame_shape'])}")
     for name, shapes in found["encoders"].items():
         print(f"  encoder {name}: " + ", ".join(f"{k} {tuple(v)}" for k, v in shapes.items()))
+    for name, block in found["pretrain"].items():
+        print(f"  pretrain {name}: {block['steps']} steps at {block['image_size']} px on {block['data']} "
+              f"({block['videos']} videos) -> OUT/checkpoints/{block['checkpoint']}")
+    return 0
+
+
+def _pretrain_inputs(spec, overrides: list[str], steps: int | None) -> tuple[dict, dict]:
+    """Split ``--set`` values into encoder options and the loop + scheme settings of a pretrain block.
+
+    Loop and scheme names go to the settings; ``encoder.KEY`` and every other name to the encoder,
+    whose ``build`` rejects what it does not know.
+    """
+    from offenc_bench.pretrain import LOOP_FIELDS
+
+    values = apply_overrides({}, parse_overrides(overrides))
+    encoder = values.pop("encoder", {})
+    if not isinstance(encoder, dict):
+        raise UsageError("--set encoder.KEY=VALUE sets one encoder option, e.g. --set encoder.seed=1")
+    settings = {}
+    for key, value in values.items():
+        (settings if key in LOOP_FIELDS or key in spec.pretrain.defaults else encoder)[key] = value
+    if steps is not None:
+        settings["steps"] = steps
+    return encoder, settings
+
+
+def _pretrain(registry, args) -> int:
+    import torch
+
+    from offenc_bench.pretrain import LOOP_FIELDS, OptionError, plan_pretraining, run_plan
+
+    schemes = [n for n in registry.names("encoder") if registry.get("encoder", n).pretrain is not None]
+    if args.scheme not in schemes:
+        if args.scheme in registry.entries["encoder"]:
+            raise UsageError(f"--scheme {args.scheme}: encoder {args.scheme!r} is not pretrained offline "
+                             f"(schemes: {', '.join(schemes)})")
+        raise UsageError(f"--scheme: {unknown_name_message('pretraining scheme', args.scheme, schemes)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    spec = registry.get("encoder", args.scheme)
+    encoder_options, settings = _pretrain_inputs(spec, args.overrides, args.steps)
+    try:
+        plan = plan_pretraining(spec, args.data, encoder_options, settings, args.device)
+    except OptionError as err:
+        flag = "--data" if err.key == "data" else f"--set {err.key}" if err.key else "--set"
+        raise UsageError(f"{flag}: {err}") from None
+    except (ValueError, TypeError) as err:
+        # A name that is neither a loop nor a scheme option went to the encoder, which refused it: it is
+        # most often a misspelt loop or scheme option, so suggest the closest of those as well.
+        known = [*LOOP_FIELDS, *spec.pretrain.defaults]
+        bad = next((k for k in encoder_options if repr(k) in str(err)), None)
+        close = difflib.get_close_matches(bad, known, n=1) if bad else []
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise UsageError(
+            f"--set {bad or ''}: encoder {args.scheme!r}: {err}{hint} (loop options: {', '.join(LOOP_FIELDS)}; "
+            f"{args.scheme} options: {', '.join(spec.pretrain.defaults)})"
+        ) from None
+    try:
+        out = run_plan(plan, args.out, resume=not args.restart, console=console)
+    except FloatingPointError as err:
+        console.print(f"[red]error:[/] {err}", highlight=False)
+        return 1
+    summary = torch.load(out, map_location="cpu", weights_only=True).get("summary", {})
+    print(f"{out}: {args.scheme} encoder, {plan.config.steps} steps; loss {summary.get('loss_start', float('nan')):.4g}"
+          f" -> {summary.get('loss_end', float('nan')):.4g}; {summary.get('clips_per_s', float('nan')):.1f} clips/s "
+          f"on {summary.get('device', '?')}")
+    print(f"  curves: {out.with_name(out.stem + '.losses.csv')}, {out.with_name(out.stem + '.losses.png')}")
     return 0
 
 

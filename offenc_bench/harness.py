@@ -1,25 +1,37 @@
 """Turn one suite entry into a trained agent and its result files.
 
 ``check_suite`` builds every encoder, head and the env once before any training starts, so a bad option
-fails in seconds with the suite line that caused it. ``execute_run`` then does one run:
-seed -> encoder (frozen unless trainable) -> feature shapes -> head -> envs -> algorithm -> results.
+fails in seconds with the suite line that caused it; it also checks each encoder's ``checkpoint`` (the
+file exists and fits the scheme and options) and ``pretrain`` block (options, data folder, objective).
+``prepare_checkpoints`` then pretrains the checkpoints that unfinished runs need and are not cached yet.
+``execute_run`` does one run:
+seed -> encoder (frozen unless trainable; from its checkpoint) -> feature shapes -> head -> envs ->
+algorithm -> results.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
+from rich.console import Console
 
+from offenc_bench.checkpoints import CheckpointError, file_digest
 from offenc_bench.contracts import CLIP_FRAMES, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
 from offenc_bench.plugins import PluginRegistry
+from offenc_bench.pretrain import OptionError, PretrainPlan, plan_pretraining, run_plan
 from offenc_bench.results import build_result, write_result
 from offenc_bench.rl.seeding import seed_everything
-from offenc_bench.runs import run_dir, run_id
-from offenc_bench.suite import PluginRef, RunSpec, Suite
+from offenc_bench.runs import is_finished, run_dir, run_id
+from offenc_bench.suite import EncoderRef, PluginRef, RunSpec, Suite
+
+#: Where a suite's pretrained checkpoints are cached, under the run output directory.
+CHECKPOINT_DIR = "checkpoints"
 
 
 def make_env_factory(registry: PluginRegistry, spec: RunSpec) -> Callable[[int], Any]:
@@ -34,10 +46,16 @@ def make_env_factory(registry: PluginRegistry, spec: RunSpec) -> Callable[[int],
     return factory
 
 
-def build_encoder(registry: PluginRegistry, ref: PluginRef) -> tuple[EncoderSpec, torch.nn.Module]:
-    """Build an encoder; a frozen one is put in eval mode with gradients off (the harness's job)."""
+def build_encoder(
+    registry: PluginRegistry, ref: PluginRef, checkpoint: str | Path | None = None
+) -> tuple[EncoderSpec, torch.nn.Module]:
+    """Build an encoder (from ``checkpoint`` when given); a frozen one is put in eval mode with gradients
+    off (the harness's job)."""
     spec: EncoderSpec = registry.get("encoder", ref.name)
-    module = spec.build(**ref.options)
+    options = dict(ref.options)
+    if checkpoint is not None:
+        options["checkpoint"] = str(checkpoint)
+    module = spec.build(**options)
     if not isinstance(module, torch.nn.Module):
         raise TypeError(f"encoder {ref.name!r}: build() returned {type(module).__name__}, not a torch.nn.Module")
     if not spec.trainable:
@@ -66,11 +84,72 @@ def reduced_shape(head: HeadSpec, shapes: dict[str, list[int]]) -> tuple[int, ..
     return tuple(head.reduce(taps).shape[1:])
 
 
-def check_suite(suite: Suite, registry: PluginRegistry) -> dict[str, Any]:
+def _schemes(registry: PluginRegistry) -> str:
+    return ", ".join(n for n in registry.names("encoder") if registry.get("encoder", n).pretrain is not None)
+
+
+def plan_encoder_pretraining(
+    suite: Suite, registry: PluginRegistry, index: int, device: str | None = None
+) -> PretrainPlan:
+    """The :class:`~offenc_bench.pretrain.PretrainPlan` of encoder entry ``index``'s ``pretrain`` block.
+
+    ``data`` is relative to the suite file; ``image_size`` defaults to the env's. Errors point at the
+    block's line and field.
+    """
+    ref: EncoderRef = suite.config.encoders[index]
+    loc = ("encoders", index, "pretrain")
+    if ref.pretrain is None:
+        raise ValueError(f"encoder entry {index} has no pretrain block")
+    spec: EncoderSpec = registry.get("encoder", ref.name)
+    if spec.pretrain is None:
+        raise suite.error(loc, f"encoder {ref.name!r} has no pretraining scheme; schemes: {_schemes(registry)}")
+    settings = ref.pretrain.model_dump()
+    data = suite.resolve_path(settings.pop("data"))
+    env_size = suite.config.env.options.get("image_size")
+    if "image_size" not in settings and isinstance(env_size, int) and not isinstance(env_size, bool):
+        settings["image_size"] = env_size
+    try:
+        return plan_pretraining(spec, data, ref.options, settings, device)
+    except OptionError as err:
+        raise suite.error((*loc, err.key) if err.key else loc, str(err)) from None
+    except (ValueError, TypeError) as err:
+        raise suite.error(("encoders", index, "options"), f"encoder {ref.name!r}: {err}") from None
+
+
+def plan_suite_pretraining(
+    suite: Suite, registry: PluginRegistry, device: str | None = None
+) -> dict[int, PretrainPlan]:
+    """Plans of every encoder entry with a ``pretrain`` block, by entry index."""
+    return {i: plan_encoder_pretraining(suite, registry, i, device)
+            for i, ref in enumerate(suite.config.encoders) if ref.pretrain is not None}
+
+
+def _checkpoint_file(suite: Suite, registry: PluginRegistry, index: int) -> Path:
+    """An entry's ``checkpoint``, resolved against the suite file; it must exist and have a scheme."""
+    ref: EncoderRef = suite.config.encoders[index]
+    loc = ("encoders", index, "checkpoint")
+    spec: EncoderSpec = registry.get("encoder", ref.name)
+    if spec.pretrain is None:
+        raise suite.error(loc, f"encoder {ref.name!r} is not pretrained, so it loads no checkpoint; "
+                               f"schemes that do: {_schemes(registry)}")
+    path = suite.resolve_path(ref.checkpoint or "")
+    if not path.is_file():
+        raise suite.error(loc, f"checkpoint file {str(path)!r} not found (paths are relative to the suite file); "
+                               f"write one with `offenc-bench pretrain --scheme {ref.name} --out FILE`")
+    return path
+
+
+def check_suite(
+    suite: Suite, registry: PluginRegistry, plans: dict[int, PretrainPlan] | None = None
+) -> dict[str, Any]:
     """Build the env once, every encoder and every head on every encoder's features.
 
-    Returns what it found (frame shape, per-encoder shapes, per-pair feature shapes) and raises the
-    suite's :class:`~offenc_bench.suite.SuiteError` naming the field of the first problem.
+    Each encoder's ``checkpoint`` must exist and load; each ``pretrain`` block is planned (``plans``
+    from :func:`plan_suite_pretraining`, made here when not given): options, data folder, objective.
+
+    Returns what it found (frame shape, per-encoder shapes, per-pair feature shapes, each pretrain
+    block's data and cache file) and raises the suite's :class:`~offenc_bench.suite.SuiteError` naming
+    the field of the first problem.
     """
     spec = suite.runs()[0]
     try:
@@ -85,11 +164,21 @@ def check_suite(suite: Suite, registry: PluginRegistry) -> dict[str, Any]:
             algorithm.validate(spec.algorithm_options)
         except (ValueError, TypeError) as err:
             raise suite.error(("algorithm", "options"), str(err)) from None
-    found: dict[str, Any] = {"frame_shape": list(frame_shape), "encoders": {}, "features": {}}
+    found: dict[str, Any] = {"frame_shape": list(frame_shape), "encoders": {}, "features": {}, "pretrain": {}}
+    plans = plan_suite_pretraining(suite, registry) if plans is None else plans
     for i, ref in enumerate(suite.config.encoders):
+        checkpoint = _checkpoint_file(suite, registry, i) if ref.checkpoint is not None else None
+        if i in plans:
+            plan = plans[i]
+            found["pretrain"][ref.name] = {
+                "data": str(plan.data), "videos": len(plan.source), "steps": plan.config.steps,
+                "image_size": plan.config.image_size, "checkpoint": f"{ref.name}-{plan.key}.pt",
+            }
         try:
-            _, encoder = build_encoder(registry, ref)
+            _, encoder = build_encoder(registry, ref, checkpoint)
             shapes = probe_shapes(encoder, frame_shape)
+        except CheckpointError as err:
+            raise suite.error(("encoders", i, "checkpoint"), str(err)) from None
         except (ValueError, TypeError, RuntimeError) as err:
             raise suite.error(("encoders", i), f"encoder {ref.name!r} with options {ref.options}: {err}") from None
         found["encoders"][ref.name] = shapes
@@ -106,6 +195,59 @@ def check_suite(suite: Suite, registry: PluginRegistry) -> dict[str, Any]:
     return found
 
 
+def _entry_key(ref: PluginRef) -> str:
+    return json.dumps(ref.identity() if isinstance(ref, EncoderRef) else ref.model_dump(), sort_keys=True)
+
+
+def prepare_checkpoints(
+    suite: Suite,
+    registry: PluginRegistry,
+    out: Path,
+    device: str = "cpu",
+    console: Console | None = None,
+    plans: dict[int, PretrainPlan] | None = None,
+) -> list[RunSpec]:
+    """The suite's runs with each encoder's checkpoint filled in, pretraining those still missing.
+
+    An entry's ``checkpoint`` is used as is (identified by its SHA-256). A ``pretrain`` block's
+    checkpoint is ``OUT/checkpoints/<scheme>-<key>.pt``, ``key`` hashing the data fingerprint and the
+    resolved configuration: it is trained (or resumed) only when absent and some run that uses it is not
+    finished, so a rerun skips it. Entries with the same block share one checkpoint.
+    """
+    console = console or Console(stderr=True)
+    plans = plan_suite_pretraining(suite, registry, device) if plans is None else plans
+    weights: dict[str, tuple[str, str]] = {}
+    pending: dict[str, tuple[PretrainPlan, Path]] = {}
+    for i, ref in enumerate(suite.config.encoders):
+        key = _entry_key(ref)
+        if key in weights:
+            continue
+        if ref.checkpoint is not None:
+            path = _checkpoint_file(suite, registry, i)
+            weights[key] = (str(path), f"sha256:{file_digest(path)}")
+        elif i in plans:
+            name = f"{ref.name}-{plans[i].key}"
+            path = Path(out) / CHECKPOINT_DIR / f"{name}.pt"
+            weights[key] = (str(path), name)
+            pending[key] = (plans[i], path)
+    runs = []
+    for run in suite.runs():
+        path, ident = weights.get(_entry_key(run.encoder), (None, None))
+        runs.append(dataclasses.replace(run, checkpoint=path, checkpoint_id=ident))
+    for key, (plan, path) in pending.items():
+        name = plan.spec.name
+        if path.exists():
+            console.print(f"{name}: pretrained checkpoint cached, skipped ({path})", highlight=False)
+            continue
+        if all(is_finished(run_dir(out, r)) for r in runs if _entry_key(r.encoder) == key):
+            console.print(f"{name}: every run using it is finished; not pretraining {path.name}", highlight=False)
+            continue
+        console.print(f"{name}: pretraining {plan.config.steps} steps on {plan.data} "
+                      f"({len(plan.source)} videos) into {path}", highlight=False)
+        run_plan(plan, path, console=console)
+    return runs
+
+
 def execute_run(
     spec: RunSpec,
     registry: PluginRegistry,
@@ -117,8 +259,12 @@ def execute_run(
     started = time.perf_counter()
     directory = run_dir(out, spec)
     directory.mkdir(parents=True, exist_ok=True)
+    ref = spec.encoder
+    if (getattr(ref, "checkpoint", None) or getattr(ref, "pretrain", None)) and spec.checkpoint is None:
+        raise ValueError(f"run {run_id(spec)}: encoder {ref.name!r} needs its checkpoint; get the runs from "
+                         "prepare_checkpoints (offenc-bench run does), not Suite.runs()")
     seed_everything(spec.seed)
-    encoder_spec, encoder = build_encoder(registry, spec.encoder)
+    encoder_spec, encoder = build_encoder(registry, spec.encoder, spec.checkpoint)
     head: HeadSpec = registry.get("head", spec.head.name)
     algorithm = registry.get("algorithm", spec.algorithm)
 

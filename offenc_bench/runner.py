@@ -10,7 +10,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from offenc_bench.contracts import EpisodeRecord
-from offenc_bench.harness import check_suite, execute_run
+from offenc_bench.harness import check_suite, execute_run, plan_suite_pretraining, prepare_checkpoints
 from offenc_bench.leaderboard import HEADER, build_rows, row_cells, rule_text, to_markdown
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results import load_result
@@ -54,11 +54,14 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     """Run every entry of ``suite`` into ``out``; returns the result documents (finished ones reread).
 
     Finished runs (their ``result.json`` exists) are skipped, so an interrupted suite resumes where it
-    stopped. At the end the leaderboard is printed and written to ``out/leaderboard.md``.
+    stopped. Encoders with a ``pretrain`` block are pretrained first into ``out/checkpoints`` unless
+    cached there (see :func:`~offenc_bench.harness.prepare_checkpoints`). At the end the leaderboard is
+    printed and written to ``out/leaderboard.md``.
     """
     console = console or Console(stderr=True)
-    check_suite(suite, registry)
-    runs = suite.runs()
+    plans = plan_suite_pretraining(suite, registry, device)
+    check_suite(suite, registry, plans)
+    runs = prepare_checkpoints(suite, registry, out, device=device, console=console, plans=plans)
     results = []
     with _progress(console) as progress:
         for index, spec in enumerate(runs, start=1):

@@ -8,12 +8,24 @@ encoders x heads x seeds trained by one algorithm under one budget::
     routes: {file: routes_training.xml, ids: ["31", "35", "46"]}
     env: {name: highway, options: {image_size: 64}}
     episode: {max_steps: 400, reward: {lane_invasion: -2.0, collision: -30.0}}
-    encoders: [random, {name: e2e, options: {width: 16}}]
+    encoders:
+      - random
+      - {name: e2e, options: {width: 16}}
+      - {name: moco, options: {width: 16}, checkpoint: checkpoints/moco.pt}
+      - {name: byol, options: {width: 16}, pretrain: {data: videos/, steps: 2000, lr: 1.0e-3}}
     heads: [avg1d_s, pro1d_s]
     algorithm: {name: ppo, options: {learning_rate: 3.0e-4}}
     seeds: [0, 1, 2]
     num_envs: 10
     budget: {episodes: 200}
+
+An encoder entry may name a ``checkpoint`` written by ``offenc-bench pretrain`` (a path relative to the
+suite file), or give a ``pretrain`` block: ``data`` (a video folder, relative to the suite file) plus any
+loop option (``offenc_bench.pretrain.LOOP_FIELDS``: steps, batch_size, lr, ...) and scheme option
+(temperature, queue_size, beta, ...). ``image_size`` defaults to the env's ``image_size``, so the encoder is
+pretrained at the resolution it will see. ``offenc-bench run`` pretrains a missing checkpoint first, into
+``OUT/checkpoints/<scheme>-<hash>.pt`` where the hash covers the data's fingerprint and the resolved
+configuration, so a rerun (or another suite with the same block) reuses it.
 
 Every error raised here is a :class:`SuiteError` whose message names the file, the line, the field and
 what is allowed.
@@ -95,6 +107,37 @@ class PluginRef(_Strict):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+class PretrainBlock(BaseModel):
+    """An encoder's ``pretrain:`` block: ``data`` plus loop and scheme options (checked against the
+    installed scheme when the suite is loaded with a registry)."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    data: str = Field(description="video folder to pretrain on (relative to the suite file)")
+
+
+class EncoderRef(PluginRef):
+    """An encoder entry: ``{name, options}`` plus, for a pretrained scheme, ``checkpoint`` or ``pretrain``."""
+
+    checkpoint: str | None = Field(None, description="encoder checkpoint file (relative to the suite file)")
+    pretrain: PretrainBlock | None = None
+
+    @model_validator(mode="after")
+    def _one_source_of_weights(self) -> EncoderRef:
+        if self.checkpoint is not None and self.pretrain is not None:
+            raise ValueError("give `checkpoint` (a file to load) or `pretrain` (a block to train one), not both")
+        return self
+
+    def identity(self) -> dict[str, Any]:
+        """The entry as plain data, without unset fields (so entries without weights keep their run ids)."""
+        data: dict[str, Any] = {"name": self.name, "options": self.options}
+        if self.checkpoint is not None:
+            data["checkpoint"] = self.checkpoint
+        if self.pretrain is not None:
+            data["pretrain"] = self.pretrain.model_dump()
+        return data
+
+
 class AlgorithmConfig(_Strict):
     name: str = "ppo"
     options: dict[str, Any] = Field(default_factory=dict)
@@ -117,7 +160,7 @@ class SuiteConfig(_Strict):
     routes: RoutesConfig
     env: EnvConfig
     episode: EpisodeConfig = Field(default_factory=EpisodeConfig)
-    encoders: list[PluginRef] = Field(min_length=1)
+    encoders: list[EncoderRef] = Field(min_length=1)
     heads: list[PluginRef] = Field(min_length=1)
     algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
     seeds: list[int] = Field(min_length=1)
@@ -142,10 +185,16 @@ class SuiteConfig(_Strict):
 # ---------------------------------------------------------------------------------------- loading
 @dataclass(frozen=True)
 class RunSpec:
-    """One cell of the matrix: an encoder x head x seed under the suite's env, algorithm and budget."""
+    """One cell of the matrix: an encoder x head x seed under the suite's env, algorithm and budget.
+
+    ``checkpoint`` is the encoder checkpoint file to build with (an entry's ``checkpoint``, or the cache
+    file its ``pretrain`` block trains), filled in by the runner; ``checkpoint_id`` identifies its content
+    (the pretraining cache key, or the file's SHA-256) and is part of the run id, so a run is redone when
+    its encoder's weights change, but not when the file moves.
+    """
 
     suite: str
-    encoder: PluginRef
+    encoder: EncoderRef
     head: PluginRef
     seed: int
     env: EnvConfig
@@ -156,6 +205,8 @@ class RunSpec:
     algorithm_options: dict[str, Any]
     num_envs: int
     budget: Budget
+    checkpoint: str | None = None
+    checkpoint_id: str | None = None
 
     @property
     def reward(self) -> RewardCoefficients:
@@ -163,9 +214,9 @@ class RunSpec:
 
     def resolved_config(self) -> dict[str, Any]:
         """Everything that determines this run's outcome, as plain JSON-able data (hashed into its id)."""
-        return {
+        config = {
             "suite": self.suite,
-            "encoder": self.encoder.model_dump(),
+            "encoder": self.encoder.identity(),
             "head": self.head.model_dump(),
             "seed": self.seed,
             "env": self.env.model_dump(),
@@ -175,6 +226,9 @@ class RunSpec:
             "num_envs": self.num_envs,
             "budget": {"episodes": self.budget.episodes, "env_steps": self.budget.env_steps},
         }
+        if self.checkpoint_id is not None:
+            config["encoder_checkpoint"] = self.checkpoint_id
+        return config
 
 
 @dataclass(frozen=True)
@@ -191,6 +245,11 @@ class Suite:
     def error(self, loc: Sequence[str | int], message: str) -> SuiteError:
         """A :class:`SuiteError` pointing at ``loc`` (a key path such as ``("encoders", 0, "options")``)."""
         return SuiteError(f"{_where(self.path, self.lines, loc)}: {_field(loc)}: {message}")
+
+    def resolve_path(self, value: str) -> Path:
+        """A path written in the suite, relative to the suite file's folder unless absolute."""
+        path = Path(value).expanduser()
+        return path if path.is_absolute() else self.path.parent / path
 
     def runs(self) -> list[RunSpec]:
         """The matrix encoders x heads x seeds, in that nesting order."""

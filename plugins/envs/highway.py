@@ -21,6 +21,12 @@ Per-step ``info`` (all geometric, not pixel-based):
 * ``route_id``, ``route_completion`` (route length driven since the spawn, as a fraction of the route's
   length, in [0, 1]), ``distance_m`` (odometer since the spawn), ``speed`` (m/s).
 
+``driving_state()`` gives the ego's ground truth (lateral offset from its lane centre, heading error,
+gap to the vehicle ahead), for linear probes and the offline video corpus. Two constructor arguments that
+are not suite options serve that corpus (:mod:`offenc_bench.data.corpus`): ``appearance`` (a
+:class:`~offenc_bench_plugins.envs.topdown_render.Appearance`; default the look below) and ``labels=True``
+(each frame's :class:`~offenc_bench_plugins.envs.topdown_render.SceneLabels` in ``env.labels``).
+
 Reward: ``reward.lane_invasion * info["lane_invasion"] + reward.collision * info["collision"]`` (the
 paper: -2 per invasion, -30 per collision). ``max_steps`` steps or the end of the route truncate.
 
@@ -69,9 +75,10 @@ from offenc_bench import EnvSpec, RewardCoefficients, hookimpl  # noqa: E402
 from offenc_bench.routes import Route, load_routes, resolve_route_file  # noqa: E402
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry, RouteNetwork  # noqa: E402
 from offenc_bench_plugins.envs.topdown_render import (  # noqa: E402
-    TRAFFIC_COLOURS,
+    Appearance,
     Car,
     EgoViewRenderer,
+    SceneLabels,
 )
 
 ENV_ID = "offenc_bench/Highway-v0"
@@ -342,6 +349,8 @@ class HighwayDrivingEnv(gymnasium.Env):
         max_steps: steps after which an episode is truncated.
         reward: reward per event; default the paper's (-2 per lane invasion, -30 per collision).
         render_mode: None or ``"rgb_array"`` (``render()`` returns the last observation).
+        appearance: how the camera paints the scene; default the RL look (the video corpus uses others).
+        labels: also compute each frame's :class:`SceneLabels` into ``self.labels`` (costs a little).
         **options: see the module docstring.
     """
 
@@ -355,6 +364,8 @@ class HighwayDrivingEnv(gymnasium.Env):
         max_steps: int = 400,
         reward: RewardCoefficients | None = None,
         render_mode: str | None = None,
+        appearance: Appearance | None = None,
+        labels: bool = False,
         **options: Any,
     ) -> None:
         self.options = validate_options(options)
@@ -370,7 +381,11 @@ class HighwayDrivingEnv(gymnasium.Env):
         self.render_mode = render_mode
         o = self.options
         self.layout = RoadLayout(lanes=o["lanes"], lane_width=o["lane_width"], shoulder=o["shoulder"])
-        self.renderer = EgoViewRenderer(self.layout, o["image_size"], o["view_ahead"], o["view_behind"])
+        self.renderer = EgoViewRenderer(
+            self.layout, o["image_size"], o["view_ahead"], o["view_behind"], appearance=appearance
+        )
+        self.with_labels = bool(labels)
+        self.labels: SceneLabels | None = None
         self.metadata = {**self.metadata, "render_fps": round(1 / o["dt"])}
         size = o["image_size"]
         self.observation_space = gymnasium.spaces.Box(0, 255, (size, size, 3), dtype=np.uint8)
@@ -454,6 +469,41 @@ class HighwayDrivingEnv(gymnasium.Env):
             return None
         return None if self._frame is None else self._frame.copy()
 
+    # -- ground truth --------------------------------------------------------------------------------------
+
+    @property
+    def geometry(self) -> RouteGeometry:
+        """The current route's geometry (Frenet projection and poses); call ``reset()`` first."""
+        if self._active is None:
+            raise RuntimeError("call reset() before asking for the route geometry")
+        return self._active.geometry
+
+    def driving_state(self) -> dict[str, float]:
+        """The ego's situation now, from the simulator (not the pixels).
+
+        Keys: ``lateral_offset`` (m from the centre of the lane it is in, positive to the left),
+        ``heading_error`` (rad, body heading minus road heading, positive = turned left), ``gap_ahead`` (m,
+        bumper to bumper to the nearest vehicle in its path; inf when none), ``lane`` (0 = rightmost),
+        ``s`` and ``d`` (Frenet position, m), ``speed`` (m/s), ``steering`` (the command in [-1, 1]).
+        """
+        ego, geometry, layout = self.ego, self.geometry, self.layout
+        lane = layout.lane_at(ego.d)
+        vehicles = self.road.vehicles
+        gaps = path_gaps(vehicles)[vehicles.index(ego)]
+        j = int(gaps.argmin())
+        gap = float(gaps[j]) - (ego.LENGTH + vehicles[j].LENGTH) / 2 if gaps[j] < math.inf else math.inf
+        heading_error = (ego.heading - geometry.heading_at(ego.s) + math.pi) % (2 * math.pi) - math.pi
+        return {
+            "lateral_offset": float(ego.d - layout.lane_offsets[lane]),
+            "heading_error": float(heading_error),
+            "gap_ahead": max(gap, 0.0),
+            "lane": lane,
+            "s": float(ego.s),
+            "d": float(ego.d),
+            "speed": float(ego.speed),
+            "steering": float(ego.steering / ego.max_steer),
+        }
+
     # -- helpers -------------------------------------------------------------------------------------------
 
     def _route_assets(self, index: int) -> _RouteAssets:
@@ -480,6 +530,7 @@ class HighwayDrivingEnv(gymnasium.Env):
         """
         o, rng, road = self.options, self.np_random, self.road
         stopped_at = s0 + o["stopped_vehicle_ahead"] if o["stopped_vehicle_ahead"] > 0 else None
+        palette = self.renderer.appearance.traffic
         if o["traffic"] > 0:
             travel = o["speed"] * o["dt"] * self.max_steps
             lo, hi = max(s0 - 50.0, 0.0), min(s0 + travel + 60.0, self._active.geometry.length)
@@ -493,12 +544,12 @@ class HighwayDrivingEnv(gymnasium.Env):
                         clear = clear and abs(s - stopped_at) > SPAWN_GAP
                     # Draw speed and colour for every slot, so one option does not reshuffle the others.
                     speed = o["speed"] * float(rng.uniform(*TRAFFIC_SPEED_RANGE))
-                    colour = TRAFFIC_COLOURS[int(rng.integers(len(TRAFFIC_COLOURS)))]
+                    colour = palette[int(rng.integers(len(palette)))]
                     if clear:
                         road.vehicles.append(LaneFollower(road, lane, s, speed, colour))
                     s += SPAWN_GAP + float(rng.exponential(max(mean_gap - SPAWN_GAP, 0.1)))
         if stopped_at is not None:
-            road.vehicles.append(StoppedVehicle(road, ego_lane, stopped_at, 0.0, TRAFFIC_COLOURS[1]))
+            road.vehicles.append(StoppedVehicle(road, ego_lane, stopped_at, 0.0, palette[1 % len(palette)]))
 
     def _markings_spanned(self) -> np.ndarray:
         """Which markings (edges included) lie strictly inside the ego footprint's lateral extent."""
@@ -514,7 +565,11 @@ class HighwayDrivingEnv(gymnasium.Env):
             if v is not ego
         ]
         x, y = ego.position
-        return self.renderer.render(self._active.geometry, float(x), float(y), float(ego.heading), cars)
+        pose = (self._active.geometry, float(x), float(y), float(ego.heading), cars)
+        if self.with_labels:
+            frame, self.labels = self.renderer.render_labelled(*pose)
+            return frame
+        return self.renderer.render(*pose)
 
     def _info(self, invasions: int, collision: int) -> dict[str, Any]:
         length = self._active.geometry.length

@@ -1,0 +1,201 @@
+"""The ``moco`` encoder: momentum contrast (MoCo v2, with v3's in-batch negatives) with temporal persistency.
+
+Pretraining (``sampling="pair"``): a batch holds ``clips`` and ``positives``, two clips of the same
+video at different times (Feichtenhofer et al. 2021: "temporal persistency" makes time the augmentation)::
+
+    q = normalise(encoder(clips).proj)               the query: the RL-facing encoder and its proj head
+    k = normalise(key_encoder(positives).proj)       no gradient; key_encoder = EMA of encoder
+    logits_i = [q_i . k_j for every j in the batch] ++ [q_i . n for the queued keys n]   / temperature
+    loss = cross-entropy(logits_i, i)                (InfoNCE, :func:`info_nce`)
+
+With ``symmetric`` (default) the roles swap too (queries from ``positives``, keys from ``clips``) and the
+two losses are averaged, as in MoCo v3 and Feichtenhofer et al. After every optimizer step
+(``after_step``) the key encoder moves towards the encoder (``momentum``) and the step's keys enter the
+FIFO queue of ``queue_size`` negatives. The queue starts empty and fills up: slots not yet written are
+left out of the softmax (MoCo starts from random vectors, which is noise for a short run).
+
+Normalisation: ``norm`` defaults to ``"group"``. MoCo's key encoder needs shuffled BatchNorm across
+devices (He et al. 2020, section 3.3): with plain BatchNorm the query and its positive key are computed
+from batches with the same statistics while the queued negatives are not, so the network can find the
+positive from the batch statistics alone (the loss falls, the features learn nothing). One device cannot
+shuffle, and GroupNorm is per sample, so nothing leaks; it is also what the ``e2e`` baseline uses.
+Pass ``norm: batch`` for the torchvision layout (in-batch negatives then share statistics too).
+
+Horizontal flips are off (``hflip=False``): the two clips of a pair are augmented independently, so a
+flip of one would teach the encoder that a left curve equals a right one, which steering cannot afford.
+
+Build options: ``checkpoint`` (a moco checkpoint of the shared loop; options not given default to its)
+and the backbone options of :mod:`offenc_bench_plugins.encoders.resnet3d`. The exported encoder is the
+query encoder: ``fmap`` is its last stage, ``proj`` the (un-normalised) query projection.
+Scheme options: :data:`SCHEME_DEFAULTS`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from offenc_bench import EncoderSpec, hookimpl
+from offenc_bench.checkpoints import load_pretrained
+from offenc_bench.contracts import PretrainScheme
+from offenc_bench.pretrain import ema_copy, ema_update
+from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
+
+NAME = "moco"
+
+#: Backbone defaults of this plugin (below presets and the suite's options); see the module docstring.
+DEFAULTS: dict[str, Any] = {"norm": "group"}
+
+#: Scheme options: InfoNCE temperature (MoCo v2/v3: 0.1-0.2; the paper: 0.1), EMA momentum of the key
+#: encoder (0.99: a short run needs a key encoder that keeps up; MoCo's 0.999 suits 200-epoch runs),
+#: negatives kept in the queue (0: in-batch negatives only, as MoCo v3), and the symmetric loss.
+SCHEME_DEFAULTS: dict[str, Any] = {"temperature": 0.1, "momentum": 0.99, "queue_size": 4096, "symmetric": True}
+
+
+def info_nce(
+    queries: torch.Tensor,
+    keys: torch.Tensor,
+    queue: torch.Tensor | None = None,
+    temperature: float = 0.1,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """InfoNCE of L2-normalised ``queries`` (B, D) against their ``keys`` (B, D) and ``queue`` (K, D).
+
+    Row i scores ``q_i`` against every key of the batch (its own, ``k_i``, is the positive; the others
+    are negatives, as in MoCo v3) and every queued key (negatives, as in MoCo v2), divided by
+    ``temperature``; the loss is the mean cross-entropy with target i. Computed in float32 whatever
+    autocast chose (exp of similarity / 0.1 is fragile in half precision).
+
+    Returns:
+        the loss and the (B, B + K) logits.
+    """
+    queries, keys = queries.float(), keys.float()
+    logits = queries @ keys.t()
+    if queue is not None and queue.shape[0]:
+        logits = torch.cat([logits, queries @ queue.float().t()], dim=1)
+    logits = logits / temperature
+    target = torch.arange(queries.shape[0], device=queries.device)
+    return F.cross_entropy(logits, target), logits
+
+
+def resolve_scheme_options(options: Mapping[str, Any]) -> dict[str, Any]:
+    """Validate MoCo's scheme options over :data:`SCHEME_DEFAULTS`; errors name the option and the range."""
+    unknown = sorted(set(options) - set(SCHEME_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown moco option {unknown[0]!r} (allowed: {', '.join(SCHEME_DEFAULTS)})")
+    resolved = {**SCHEME_DEFAULTS, **options}
+    t = resolved["temperature"]
+    if isinstance(t, bool) or not isinstance(t, int | float) or not t > 0:
+        raise ValueError(f"moco option 'temperature' must be a positive number, got {t!r}")
+    m = resolved["momentum"]
+    if isinstance(m, bool) or not isinstance(m, int | float) or not 0 <= m <= 1:
+        raise ValueError(f"moco option 'momentum' must be a number in [0, 1], got {m!r}")
+    q = resolved["queue_size"]
+    if isinstance(q, bool) or not isinstance(q, int) or q < 0:
+        raise ValueError(f"moco option 'queue_size' must be an integer >= 0 (0: no queue), got {q!r}")
+    if not isinstance(resolved["symmetric"], bool):
+        raise ValueError(f"moco option 'symmetric' must be true or false, got {resolved['symmetric']!r}")
+    return resolved
+
+
+def _proj_dim(encoder: nn.Module) -> int:
+    """D of ``proj``, from one tiny forward (works for any module following the encoder contract)."""
+    was_training = encoder.training
+    encoder.eval()
+    with torch.no_grad():
+        dim = encoder(torch.zeros(1, 3, 4, 32, 32))["proj"].shape[1]
+    encoder.train(was_training)
+    return int(dim)
+
+
+class MoCoObjective(nn.Module):
+    """The MoCo loss module (a ``PretrainObjective``): encoder (queries), EMA key encoder, key queue."""
+
+    def __init__(self, encoder: nn.Module, options: Mapping[str, Any]) -> None:
+        super().__init__()
+        resolved = resolve_scheme_options(options)
+        self.encoder = encoder
+        self.key_encoder = ema_copy(encoder)
+        self.temperature = float(resolved["temperature"])
+        self.momentum = float(resolved["momentum"])
+        self.symmetric: bool = resolved["symmetric"]
+        size = resolved["queue_size"]
+        # The queue, its write pointer and fill count are buffers, so resume restores them exactly.
+        self.register_buffer("queue", torch.zeros(size, _proj_dim(encoder)))
+        self.register_buffer("queue_ptr", torch.zeros((), dtype=torch.long))
+        self.register_buffer("queue_len", torch.zeros((), dtype=torch.long))
+        self._pending: torch.Tensor | None = None
+
+    def queued(self) -> torch.Tensor:
+        """The keys written so far (all ``queue_size`` once the queue is full)."""
+        return self.queue[: int(self.queue_len)]
+
+    def forward(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        clips, positives = batch["clips"], batch["positives"]
+        if clips.shape != positives.shape:
+            raise ValueError(
+                f"moco expects batch['clips'] and batch['positives'] of one shape (B, 3, T, H, W), got "
+                f"{tuple(clips.shape)} and {tuple(positives.shape)}"
+            )
+        b = clips.shape[0]
+        views = torch.cat([clips, positives]) if self.symmetric else clips
+        queries = F.normalize(self.encoder(views)["proj"].float(), dim=1)
+        with torch.no_grad():
+            key_views = torch.cat([positives, clips]) if self.symmetric else positives
+            keys = F.normalize(self.key_encoder(key_views)["proj"].float(), dim=1)
+        negatives = self.queued()
+        loss, logits = info_nce(queries[:b], keys[:b], negatives, self.temperature)
+        if self.symmetric:
+            # Each direction separately: in one softmax over 2B keys, k(clips_i) would be a negative of
+            # q(clips_i), which is the same clip seen by the key encoder.
+            other, other_logits = info_nce(queries[b:], keys[b:], negatives, self.temperature)
+            loss = 0.5 * (loss + other)
+            logits = torch.cat([logits, other_logits])
+        self._pending = keys[:b].detach()  # the keys of `positives` join the queue after the step
+        with torch.no_grad():
+            rows = logits.shape[0]
+            top1 = (logits.argmax(dim=1) == torch.arange(rows, device=logits.device) % b).float().mean()
+        return loss, {"top1": float(top1), "queue_fill": float(self.queue_len) / max(1, self.queue.shape[0])}
+
+    @torch.no_grad()
+    def after_step(self, step: int) -> None:
+        """Move the key encoder towards the encoder and enqueue the last batch's keys (FIFO)."""
+        ema_update(self.key_encoder, self.encoder, self.momentum)
+        keys, self._pending = self._pending, None
+        size = self.queue.shape[0]
+        if keys is None or size == 0:
+            return
+        keys = keys[-size:]
+        index = (int(self.queue_ptr) + torch.arange(keys.shape[0], device=keys.device)) % size
+        self.queue[index] = keys.to(self.queue.dtype)
+        self.queue_ptr.fill_((int(self.queue_ptr) + keys.shape[0]) % size)
+        self.queue_len.fill_(min(size, int(self.queue_len) + keys.shape[0]))
+
+
+def build_objective(encoder: nn.Module, options: Mapping[str, Any]) -> MoCoObjective:
+    """The MoCo ``PretrainObjective`` for an encoder made by :func:`build`."""
+    return MoCoObjective(encoder, options)
+
+
+def build(checkpoint: Any = None, **options: Any) -> nn.Module:
+    """A 3D-ResNet18 (GroupNorm by default); with ``checkpoint=PATH`` the weights of a moco checkpoint."""
+    if checkpoint is None:
+        return build_resnet3d(options, DEFAULTS)
+    return load_pretrained(checkpoint, NAME, options, lambda given, saved: build_resnet3d(given, {**DEFAULTS, **saved}))
+
+
+@hookimpl
+def register_encoders(register):
+    register(
+        EncoderSpec(
+            name=NAME,
+            build=build,
+            description="3D-ResNet18 pretrained by MoCo (InfoNCE, EMA key encoder, queue, temporal persistency)",
+            pretrain=PretrainScheme(
+                sampling="pair", build_objective=build_objective, defaults=SCHEME_DEFAULTS, hflip=False
+            ),
+        )
+    )
