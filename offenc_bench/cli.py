@@ -77,6 +77,24 @@ def _parser() -> argparse.ArgumentParser:
     pretrain.add_argument("--restart", action="store_true",
                           help="ignore an earlier resume state and train from step 0, replacing OUT")
 
+    videos = commands.add_parser(
+        "make-videos", help="render a labelled driving-video corpus for pretraining",
+        description="Drive our simulators with an autopilot and a camera whose look differs from the RL envs, "
+                    "and write videos/*.mp4, labels/*.npz (drivable area, lane lines, vehicle boxes, probe "
+                    "targets) and corpus.json.")
+    from offenc_bench.data.corpus import add_arguments as add_video_arguments
+
+    add_video_arguments(videos)
+
+    export = commands.add_parser(
+        "export-onnx", help="export an encoder checkpoint to ONNX (inputs clips, outputs fmap, proj)",
+        description="Export an encoder checkpoint written by `offenc-bench pretrain` to an ONNX file with a "
+                    "dynamic batch axis, input 'clips' and outputs 'fmap', 'proj', normalisation inside.")
+    export.add_argument("checkpoint", type=Path, help="encoder checkpoint (.pt) from `offenc-bench pretrain`")
+    export.add_argument("--out", type=Path, required=True, help="ONNX file to write")
+    export.add_argument("--image-size", type=int, default=None,
+                        help="input size in px (default: the size the checkpoint was trained at)")
+
     plugins = commands.add_parser("plugins", help="list installed plugins",
                                   description="List every registered encoder, head, env and algorithm.")
     plugins.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
@@ -100,10 +118,44 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _validate(registry, args)
         if args.command == "pretrain":
             return _pretrain(registry, args)
+        if args.command == "make-videos":
+            from offenc_bench.data.corpus import run_from_args
+
+            return run_from_args(args)
+        if args.command == "export-onnx":
+            return _export_onnx(registry, args)
         return _run(registry, args)
     except (SuiteError, UsageError, CheckpointError) as err:
         console.print(f"[red]error:[/] {err}", highlight=False)
         return EXIT_USAGE
+
+
+def _export_onnx(registry, args) -> int:
+    from offenc_bench.checkpoints import read_encoder_checkpoint
+    from offenc_bench.onnx_io import export_encoder, load_onnx_encoder
+
+    meta = read_encoder_checkpoint(args.checkpoint)
+    scheme = meta["scheme"]
+    if scheme not in registry.entries["encoder"]:
+        raise UsageError(f"{args.checkpoint}: written by scheme {scheme!r}, which no installed plugin provides "
+                         f"(installed encoders: {', '.join(registry.names('encoder'))})")
+    encoder = registry.get("encoder", scheme).build(checkpoint=str(args.checkpoint))
+    image_size = args.image_size or int(meta.get("config", {}).get("image_size") or 0)
+    if image_size <= 0:
+        raise UsageError(f"{args.checkpoint}: the checkpoint does not record its image size; pass --image-size")
+    export_encoder(encoder, args.out, image_size,
+                   metadata={"encoder": scheme, "checkpoint": args.checkpoint.name})
+    # Check the file against torch once, so a broken export fails here and not in someone's suite.
+    import torch
+
+    clips = torch.rand(2, 3, 4, image_size, image_size, generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        expected = encoder.eval()(clips)
+    got = load_onnx_encoder(args.out)(clips)
+    diff = max((got[k] - expected[k]).abs().max().item() for k in ("fmap", "proj"))
+    print(f"wrote {args.out} ({scheme}, {image_size} px, opset 17, dynamic batch); "
+          f"max |onnxruntime - torch| = {diff:.2e}")
+    return 0
 
 
 def _plugins(registry, as_json: bool) -> int:

@@ -629,9 +629,8 @@ def save_contact_sheet(
     return png
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m offenc_bench.data.corpus --out DIR --hours H`` (what ``offenc-bench make-videos`` runs)."""
-    parser = argparse.ArgumentParser(prog="make-videos", description=__doc__.splitlines()[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The command-line arguments of ``offenc-bench make-videos``."""
     parser.add_argument("--out", required=True, type=Path, help="corpus folder to write")
     parser.add_argument("--hours", required=True, type=float, help="hours of footage (0.05 = 3 minutes)")
     parser.add_argument("--image-size", type=int, default=128, help="frame size in px (default 128)")
@@ -639,7 +638,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--env", default="highway", choices=sorted(RECORDERS), help="simulator")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
-    args = parser.parse_args(argv)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Render the corpus the parsed arguments describe and print what was written."""
     summary = make_videos(
         args.out,
         args.hours,
@@ -654,6 +656,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{summary.out} at {summary.frames_per_second:.0f} frames/s"
     )
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m offenc_bench.data.corpus --out DIR --hours H`` (what ``offenc-bench make-videos`` runs)."""
+    parser = argparse.ArgumentParser(prog="make-videos", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run_from_args(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
