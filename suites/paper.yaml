@@ -9,10 +9,12 @@
 # Deviations from the paper, written here so every table says what it measured:
 # - env: `highway` (our highway-env based top-down ego view) until the first-person `bullet` env lands;
 #   the paper drove CARLA itself.
-# - encoders: `random` (untrained floor) and `e2e` (trained by the RL loss) exist today; the offline-trained
-#   schemes (moco, byol, dpc, vae, yolopv2) join this matrix when their plugins land.
+# - pretraining data: the paper used BDD100K, which cannot be downloaded here. Point `data:` below at a
+#   BDD100K copy (`videos/{train,val}/*.mov`) or render our own corpus first (it must exist before `run`):
+#       offenc-bench make-videos --out data/corpus --hours 10 --image-size 128
+#   `data/` is relative to this file's folder, i.e. suites/data/corpus.
 # - encoder preset `paper`: 3D-ResNet18 at full width with a stem max-pool and a 1x1x1 projection to 2048
-#   channels, so the actor-critic input is (2048, 4, 4) as in the paper's table.
+#   channels, so the actor-critic input is (2048, 4, 4) as in the paper's table (DPC: (128, 1, 8, 8)).
 suite: paper
 description: The paper's study - routes 31/35/46, 128 px, all heads, 3 seeds, 1800 episodes (GPU-sized)
 routes:
@@ -28,6 +30,11 @@ episode:
 encoders:
   - {name: random, options: {preset: paper}}
   - {name: e2e, options: {preset: paper}}
+  - {name: moco, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 64, image_size: 128}}
+  - {name: byol, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 64, image_size: 128}}
+  - {name: dpc, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 16, image_size: 128}}
+  - {name: vae, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 64, image_size: 128}}
+  - {name: yolopv2, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 32, image_size: 128}}
 heads: [pro1d_s, pro1d_xl, avg1d_s, avg1d_xl, avg2d_s, avg2d_xl]
 algorithm:
   name: ppo
