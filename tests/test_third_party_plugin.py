@@ -35,7 +35,7 @@ def test_readme_encoder_plugin_installs_and_registers(tmp_path, monkeypatch):
     monkeypatch.setenv(PLUGINS_ENV_VAR, "my-encoder")
 
     registry = build_registry()
-    assert not [f for f in registry.failures if f.distribution == "my-encoder"], registry.failures
+    assert not registry.failures, registry.failures
     registered = registry.entries["encoder"]["tiny"]
     assert (registered.distribution, registered.version) == ("my-encoder", "0.1.0")
     encoder = registry.get("encoder", "tiny").build(channels=16)
