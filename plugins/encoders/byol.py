@@ -39,7 +39,7 @@ from offenc_bench import EncoderSpec, hookimpl
 from offenc_bench.checkpoints import load_pretrained
 from offenc_bench.contracts import PretrainScheme
 from offenc_bench.pretrain import ema_copy, ema_update
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
+from offenc_bench_plugins.encoders.resnet3d import build_resnet3d, feature_shapes
 
 NAME = "byol"
 
@@ -76,16 +76,6 @@ def resolve_scheme_options(options: Mapping[str, Any]) -> dict[str, Any]:
     return resolved
 
 
-def _proj_dim(encoder: nn.Module) -> int:
-    """D of ``proj``, from one tiny forward (works for any module following the encoder contract)."""
-    was_training = encoder.training
-    encoder.eval()
-    with torch.no_grad():
-        dim = encoder(torch.zeros(1, 3, 4, 32, 32))["proj"].shape[1]
-    encoder.train(was_training)
-    return int(dim)
-
-
 class BYOLObjective(nn.Module):
     """The BYOL loss module (a ``PretrainObjective``): online encoder + predictor, EMA target."""
 
@@ -96,7 +86,7 @@ class BYOLObjective(nn.Module):
         self.target = ema_copy(encoder)
         self.momentum = float(resolved["momentum"])
         self.symmetric: bool = resolved["symmetric"]
-        dim, hidden = _proj_dim(encoder), resolved["predictor_hidden"]
+        dim, hidden = feature_shapes(encoder, 32)["proj"][0], resolved["predictor_hidden"]
         self.predictor = nn.Sequential(
             nn.Linear(dim, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True), nn.Linear(hidden, dim)
         )

@@ -43,7 +43,7 @@ from offenc_bench import EncoderSpec, hookimpl
 from offenc_bench.checkpoints import load_pretrained
 from offenc_bench.contracts import PretrainScheme
 from offenc_bench.pretrain import ema_copy, ema_update
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
+from offenc_bench_plugins.encoders.resnet3d import build_resnet3d, feature_shapes
 
 NAME = "moco"
 
@@ -101,16 +101,6 @@ def resolve_scheme_options(options: Mapping[str, Any]) -> dict[str, Any]:
     return resolved
 
 
-def _proj_dim(encoder: nn.Module) -> int:
-    """D of ``proj``, from one tiny forward (works for any module following the encoder contract)."""
-    was_training = encoder.training
-    encoder.eval()
-    with torch.no_grad():
-        dim = encoder(torch.zeros(1, 3, 4, 32, 32))["proj"].shape[1]
-    encoder.train(was_training)
-    return int(dim)
-
-
 class MoCoObjective(nn.Module):
     """The MoCo loss module (a ``PretrainObjective``): encoder (queries), EMA key encoder, key queue."""
 
@@ -124,7 +114,7 @@ class MoCoObjective(nn.Module):
         self.symmetric: bool = resolved["symmetric"]
         size = resolved["queue_size"]
         # The queue, its write pointer and fill count are buffers, so resume restores them exactly.
-        self.register_buffer("queue", torch.zeros(size, _proj_dim(encoder)))
+        self.register_buffer("queue", torch.zeros(size, feature_shapes(encoder, 32)["proj"][0]))
         self.register_buffer("queue_ptr", torch.zeros((), dtype=torch.long))
         self.register_buffer("queue_len", torch.zeros((), dtype=torch.long))
         self._pending: torch.Tensor | None = None
