@@ -299,6 +299,12 @@ def execute_run(
         device=device,
     )
     outcome = algorithm.train(job)
+    probe = None
+    if spec.probe is not None:  # after training: for e2e this probes the encoder the RL loss trained
+        from offenc_bench.probe import run_probe
+
+        probe = run_probe(encoder, spec.probe_data, spec.probe.clips,
+                                   int(probe_env.observation_space.shape[0]))
     result = build_result(
         run_id=run_id(spec),
         config=spec.resolved_config(),
@@ -309,6 +315,7 @@ def execute_run(
         iterations=outcome.iterations,
         wall_time_s=time.perf_counter() - started,
         extra=outcome.extra,
+        probe=probe,
     )
     write_result(directory, result, episodes)
     return result

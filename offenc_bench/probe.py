@@ -13,6 +13,8 @@ reported on the held-out split, one number per target and feature tap.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -86,3 +88,40 @@ def linear_probe(
     train_y, test_y = _standardise(np.asarray(train_y, float), np.asarray(test_y, float))
     ridge = choose_ridge(train_x, train_y)
     return r2(test_y, test_x @ _ridge(train_x, train_y, ridge)), ridge
+
+
+#: The ground truth a make-videos corpus carries for the probe, in result order.
+PROBE_TARGETS = ("lateral_offset", "heading_error", "gap_ahead")
+
+
+def _labelled(data: Path, split: str, clips: int, image_size: int, seed: int) -> tuple[list, np.ndarray]:
+    from offenc_bench.data import AugmentConfig, make_loader, open_source
+
+    source = open_source(data)
+    if not source.has_labels:
+        raise ValueError(f"{data}: the probe needs a labelled corpus; render one with `offenc-bench make-videos`")
+    loader = make_loader(source, "labelled", image_size=image_size, batch_size=min(32, clips), num_workers=0,
+                         seed=seed, augment=AugmentConfig.none(), hflip=False, split=split, targets=True)
+    batches, targets, count = [], [], 0
+    for batch in loader:
+        batches.append(batch["clips"])
+        targets.append(np.column_stack([batch[k].numpy() for k in PROBE_TARGETS]))
+        count += len(batch["clips"])
+        if count >= clips:
+            break
+    return batches, np.concatenate(targets)[:clips]
+
+
+def run_probe(encoder: torch.nn.Module, data: str | Path, clips: int, image_size: int) -> dict[str, Any]:
+    """Probe ``encoder`` on a corpus: ``clips`` training clips, a quarter as many from its val split.
+
+    Returns the result's ``probe`` entry: the rule, the clip counts and held-out R^2 per tap and target.
+    """
+    train_clips, train_y = _labelled(Path(data), "train", clips, image_size, seed=0)
+    test_clips, test_y = _labelled(Path(data), "val", max(8, clips // 4), image_size, seed=1)
+    train_x, test_x = encode(encoder, train_clips), encode(encoder, test_clips)
+    scores = {}
+    for tap in train_x:
+        values, ridge = linear_probe(train_x[tap][: len(train_y)], train_y, test_x[tap][: len(test_y)], test_y)
+        scores[tap] = {"ridge": ridge, **{t: round(float(v), 4) for t, v in zip(PROBE_TARGETS, values, strict=True)}}
+    return {"rule": RULE, "data": str(data), "clips": {"train": len(train_y), "val": len(test_y)}, "r2": scores}

@@ -11,7 +11,9 @@
 * ``wall_time_s``, ``env_steps``, ``iterations``;
 * ``episodes``: one ``{episode, route_id, reward, steps, lane_invasions, collisions}`` per finished
   training episode, in order;
-* ``summary``: the last-``window`` episode means the leaderboard aggregates (the rule is written in).
+* ``summary``: the last-``window`` episode means the leaderboard aggregates (the rule is written in);
+* ``probe``: with a suite ``probe:`` block, the encoder's held-out linear-probe R^2 per feature tap and
+  target (lateral offset, heading error, gap ahead; see :mod:`offenc_bench.probe`), else null.
 """
 
 from __future__ import annotations
@@ -104,6 +106,7 @@ def build_result(
     iterations: int,
     wall_time_s: float,
     extra: dict[str, Any] | None = None,
+    probe: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Assemble the ``result.json`` document (see the module docstring for the fields)."""
     return {
@@ -124,6 +127,7 @@ def build_result(
         "env_steps": env_steps,
         "iterations": iterations,
         "extra": extra or {},
+        "probe": probe,
         "episodes": [record.as_dict() for record in episodes],
         "summary": {
             "rule": f"mean over the last {LAST_WINDOW} training episodes (a third of them if fewer than "

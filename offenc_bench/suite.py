@@ -154,6 +154,13 @@ class BudgetConfig(_Strict):
         return self
 
 
+class ProbeConfig(_Strict):
+    """Linear probe of each run's encoder on a labelled corpus (``offenc-bench make-videos``)."""
+
+    data: str = Field(description="make-videos corpus folder (relative to the suite file)")
+    clips: int = Field(256, ge=16, le=100_000, description="training clips; a quarter as many held out")
+
+
 class SuiteConfig(_Strict):
     suite: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="suite name (used in directory names)")
     description: str = ""
@@ -166,6 +173,7 @@ class SuiteConfig(_Strict):
     seeds: list[int] = Field(min_length=1)
     num_envs: int = Field(10, gt=0, le=256)
     budget: BudgetConfig
+    probe: ProbeConfig | None = None
 
     @field_validator("encoders", "heads", mode="before")
     @classmethod
@@ -207,6 +215,8 @@ class RunSpec:
     budget: Budget
     checkpoint: str | None = None
     checkpoint_id: str | None = None
+    probe: ProbeConfig | None = None
+    probe_data: str | None = None
 
     @property
     def reward(self) -> RewardCoefficients:
@@ -228,6 +238,8 @@ class RunSpec:
         }
         if self.checkpoint_id is not None:
             config["encoder_checkpoint"] = self.checkpoint_id
+        if self.probe is not None:  # only when asked for, so runs without a probe keep their ids
+            config["probe"] = self.probe.model_dump()
         return config
 
 
@@ -268,6 +280,8 @@ class Suite:
                 algorithm_options=self.algorithm_options,
                 num_envs=c.num_envs,
                 budget=Budget(c.budget.episodes, c.budget.env_steps),
+                probe=c.probe,
+                probe_data=str(self.path.parent / c.probe.data) if c.probe else None,
             )
             for encoder in c.encoders
             for head in c.heads

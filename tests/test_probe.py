@@ -51,3 +51,35 @@ def test_probe_runs_with_few_samples(n):
     x = rng.normal(size=(n, 64))
     scores, _ = linear_probe(x, x[:, :1], x, x[:, :1])
     assert scores[0] > 0.9
+
+
+def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
+    import json
+    import textwrap
+
+    from offenc_bench.cli import main
+    from offenc_bench.data.corpus import make_videos
+
+    make_videos(tmp_path / "corpus", hours=0.008, image_size=32, video_seconds=10, progress=False)
+    suite = tmp_path / "probe.yaml"
+    suite.write_text(textwrap.dedent("""\
+        suite: probe-tiny
+        routes: {file: routes_training.xml, ids: ["31"]}
+        env: {name: highway, options: {image_size: 32}}
+        episode: {max_steps: 20}
+        encoders: [{name: random, options: {width: 8}}]
+        heads: [avg1d_s]
+        algorithm: {name: ppo, options: {num_steps_per_env: 8}}
+        seeds: [0]
+        num_envs: 2
+        budget: {episodes: 1}
+        probe: {data: corpus, clips: 64}
+        """))
+    assert main(["run", str(suite), "--out", str(tmp_path / "out")]) == 0
+    [result_file] = (tmp_path / "out" / "probe-tiny").glob("*/result.json")
+    probe = json.loads(result_file.read_text())["probe"]
+    assert probe["clips"] == {"train": 64, "val": 16}
+    assert set(probe["r2"]) == {"proj", "fmap"}
+    for scores in probe["r2"].values():
+        assert {"lateral_offset", "heading_error", "gap_ahead"} <= set(scores)
+        assert all(np.isfinite(scores[t]) and scores[t] <= 1.0 for t in ("lateral_offset", "heading_error"))
