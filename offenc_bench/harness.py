@@ -164,6 +164,16 @@ def check_suite(
             algorithm.validate(spec.algorithm_options)
         except (ValueError, TypeError) as err:
             raise suite.error(("algorithm", "options"), str(err)) from None
+    if spec.probe is not None:  # fail now, not after the first run has trained
+        from offenc_bench.data import open_source
+
+        try:
+            probe_source = open_source(spec.probe_data)
+        except (OSError, ValueError) as err:
+            raise suite.error(("probe", "data"), f"{err}; render a corpus with `offenc-bench make-videos`") from None
+        if not probe_source.has_labels or "val" not in probe_source.splits:
+            raise suite.error(("probe", "data"), f"{spec.probe_data} is not a labelled corpus with a val split; "
+                                                 "render one with `offenc-bench make-videos` (2 videos or more)")
     found: dict[str, Any] = {"frame_shape": list(frame_shape), "encoders": {}, "features": {}, "pretrain": {}}
     plans = plan_suite_pretraining(suite, registry) if plans is None else plans
     for i, ref in enumerate(suite.config.encoders):

@@ -83,3 +83,16 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     for scores in probe["r2"].values():
         assert {"lateral_offset", "heading_error", "gap_ahead"} <= set(scores)
         assert all(np.isfinite(scores[t]) and scores[t] <= 1.0 for t in ("lateral_offset", "heading_error"))
+
+
+def test_a_missing_probe_corpus_fails_validation(tmp_path, capsys):
+    from offenc_bench.cli import main
+
+    suite = tmp_path / "s.yaml"
+    suite.write_text(
+        'suite: p\nroutes: {file: routes_training.xml, ids: ["31"]}\nenv: {name: highway, options: {image_size: 32}}\n'
+        "encoders: [{name: random, options: {width: 8}}]\nheads: [avg1d_s]\nseeds: [0]\nbudget: {episodes: 1}\n"
+        "probe: {data: nowhere}\n")
+    assert main(["validate", str(suite)]) == 2
+    err = capsys.readouterr().err
+    assert "probe.data" in err and "make-videos" in err
