@@ -29,7 +29,7 @@ from offenc_bench.plugins import PluginError, get_registry, unknown_name_message
 from offenc_bench.suite import SuiteError, apply_overrides, load_suite, parse_overrides  # noqa: E402
 
 EXIT_USAGE = 2
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # errors stay one line: greppable, copyable
 
 
 class UsageError(ValueError):

@@ -23,6 +23,7 @@ from rich.console import Console
 
 from offenc_bench.checkpoints import CheckpointError, file_digest
 from offenc_bench.contracts import CLIP_FRAMES, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
+from offenc_bench.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.pretrain import OptionError, PretrainPlan, plan_pretraining, run_plan
 from offenc_bench.results import build_result, write_result
@@ -177,6 +178,9 @@ def check_suite(
     found: dict[str, Any] = {"frame_shape": list(frame_shape), "encoders": {}, "features": {}, "pretrain": {}}
     plans = plan_suite_pretraining(suite, registry) if plans is None else plans
     for i, ref in enumerate(suite.config.encoders):
+        if ref.backend == "onnxruntime" and registry.get("encoder", ref.name).trainable:
+            raise suite.error(("encoders", i, "backend"), f"encoder {ref.name!r} is trained by the RL loss; "
+                                                          "only frozen encoders can run on onnxruntime")
         checkpoint = _checkpoint_file(suite, registry, i) if ref.checkpoint is not None else None
         if i in plans:
             plan = plans[i]
@@ -280,6 +284,11 @@ def execute_run(
 
     factory = make_env_factory(registry, spec)
     probe_env = factory(0)
+    if spec.encoder.backend == "onnxruntime" and not isinstance(encoder, OnnxRuntimeEncoder):
+        # The same frozen weights, exported once per run and run by onnxruntime instead of torch.
+        onnx_file = export_encoder(encoder, directory / "encoder.onnx", probe_env.observation_space.shape[0],
+                                   metadata={"encoder": spec.encoder.name})
+        encoder = load_onnx_encoder(onnx_file)
     shapes = probe_shapes(encoder, tuple(probe_env.observation_space.shape))
     feature_shape = reduced_shape(head, shapes)
     handed_out = {"probe": probe_env}
@@ -326,6 +335,7 @@ def execute_run(
         wall_time_s=time.perf_counter() - started,
         extra=outcome.extra,
         probe=probe,
+        inference_backend=getattr(encoder, "backend", "torch"),
     )
     write_result(directory, result, episodes)
     return result

@@ -6,7 +6,7 @@
   ``routes`` (file name and ids);
 * ``config``: the fully resolved run config (algorithm defaults included);
 * ``encoder_shapes``: the feature-tap shapes found by one forward pass, and ``feature_shape``: the
-  head's reduced input shape;
+  head's reduced input shape; ``inference_backend``: ``torch`` or ``onnxruntime`` (the frozen path used);
 * ``provenance``: package versions, git commit of the code, python, platform, torch threads;
 * ``wall_time_s``, ``env_steps``, ``iterations``;
 * ``episodes``: one ``{episode, route_id, reward, steps, lane_invasions, collisions}`` per finished
@@ -107,6 +107,7 @@ def build_result(
     wall_time_s: float,
     extra: dict[str, Any] | None = None,
     probe: dict[str, Any] | None = None,
+    inference_backend: str = "torch",
 ) -> dict[str, Any]:
     """Assemble the ``result.json`` document (see the module docstring for the fields)."""
     return {
@@ -121,6 +122,7 @@ def build_result(
         "routes": config["routes"],
         "config": config,
         "encoder_shapes": encoder_shapes,
+        "inference_backend": inference_backend,
         "feature_shape": list(feature_shape),
         "provenance": provenance(),
         "wall_time_s": round(wall_time_s, 3),

@@ -38,7 +38,7 @@ import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -121,6 +121,8 @@ class EncoderRef(PluginRef):
 
     checkpoint: str | None = Field(None, description="encoder checkpoint file (relative to the suite file)")
     pretrain: PretrainBlock | None = None
+    backend: Literal["torch", "onnxruntime"] = Field(
+        "torch", description="frozen inference: torch, or the encoder exported to ONNX and run by onnxruntime")
 
     @model_validator(mode="after")
     def _one_source_of_weights(self) -> EncoderRef:
@@ -135,6 +137,8 @@ class EncoderRef(PluginRef):
             data["checkpoint"] = self.checkpoint
         if self.pretrain is not None:
             data["pretrain"] = self.pretrain.model_dump()
+        if self.backend != "torch":
+            data["backend"] = self.backend
         return data
 
 

@@ -115,3 +115,44 @@ def test_garbage_and_missing_files(tmp_path):
         load_onnx_encoder(garbage)
     with pytest.raises(FileNotFoundError, match="not found"):
         load_onnx_encoder(tmp_path / "missing.onnx")
+
+
+SUITE = """\
+suite: backend
+routes: {file: routes_training.xml, ids: ["31"]}
+env: {name: highway, options: {image_size: 32}}
+episode: {max_steps: 10}
+encoders: [ENCODER]
+heads: [avg1d_s]
+algorithm: {name: ppo, options: {num_steps_per_env: 8}}
+seeds: [0]
+num_envs: 2
+budget: {episodes: 1}
+"""
+
+
+def test_suite_can_run_a_frozen_encoder_on_onnxruntime_and_says_so(tmp_path):
+    import json
+
+    from offenc_bench.cli import main
+
+    results = {}
+    for backend in ("torch", "onnxruntime"):
+        suite = tmp_path / f"{backend}.yaml"
+        suite.write_text(SUITE.replace("ENCODER", f"{{name: random, options: {{width: 8}}, backend: {backend}}}"))
+        assert main(["run", str(suite), "--out", str(tmp_path / backend)]) == 0
+        [run] = (tmp_path / backend / "backend").iterdir()
+        results[backend] = json.loads((run / "result.json").read_text())
+        assert (run / "encoder.onnx").exists() == (backend == "onnxruntime")
+    assert {b: r["inference_backend"] for b, r in results.items()} == {"torch": "torch", "onnxruntime": "onnxruntime"}
+    assert results["torch"]["encoder_shapes"] == results["onnxruntime"]["encoder_shapes"]
+    assert results["torch"]["run_id"] != results["onnxruntime"]["run_id"]
+
+
+def test_trainable_encoder_cannot_use_onnxruntime(tmp_path, capsys):
+    from offenc_bench.cli import main
+
+    suite = tmp_path / "e2e.yaml"
+    suite.write_text(SUITE.replace("ENCODER", "{name: e2e, options: {width: 8}, backend: onnxruntime}"))
+    assert main(["validate", str(suite)]) == 2
+    assert "only frozen encoders can run on onnxruntime" in capsys.readouterr().err
