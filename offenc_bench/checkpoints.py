@@ -217,12 +217,14 @@ def load_encoder_checkpoint(
 
 
 def load_pretrained(
-    path: str | Path,
+    path: str | Path | None,
     scheme: str,
     options: Mapping[str, Any],
     build: Callable[[Mapping[str, Any], Mapping[str, Any]], nn.Module],
 ) -> nn.Module:
-    """Build a module for a checkpoint and load its weights: the usual ``build(checkpoint=...)`` body.
+    """Build a module for a checkpoint and load its weights: the whole ``build(checkpoint=...)`` body.
+
+    With ``path`` None there is no checkpoint: the untrained module ``build(options, {})``.
 
     Options the caller does not give default to the checkpoint's: ``build(options, saved)`` gets the
     caller's options and the checkpoint's resolved options to use as defaults *below* presets and the
@@ -230,6 +232,8 @@ def load_pretrained(
     module's ``options`` (when it has that attribute) must then equal the checkpoint's, else the file is
     refused with both configurations.
     """
+    if path is None:
+        return build(dict(options), {})
     path = Path(path)
     checkpoint = read_encoder_checkpoint(path)
     check_compatible(path, checkpoint, scheme, {k: v for k, v in options.items() if k != "preset"})

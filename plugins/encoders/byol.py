@@ -120,8 +120,6 @@ def build_objective(encoder: nn.Module, options: Mapping[str, Any]) -> BYOLObjec
 
 def build(checkpoint: Any = None, **options: Any) -> nn.Module:
     """A 3D-ResNet18 (BatchNorm by default); with ``checkpoint=PATH`` the weights of a byol checkpoint."""
-    if checkpoint is None:
-        return build_resnet3d(options, DEFAULTS)
     return load_pretrained(checkpoint, NAME, options, lambda given, saved: build_resnet3d(given, {**DEFAULTS, **saved}))
 
 

@@ -260,8 +260,6 @@ def _build(options: Mapping[str, Any], saved: Mapping[str, Any] | None = None) -
 def build(checkpoint: Any = None, **options: Any) -> DPCEncoder:
     """A DPC encoder (see the module doc for options); with ``checkpoint=PATH`` the weights of a dpc
     checkpoint written by the shared loop (options not given default to the checkpoint's)."""
-    if checkpoint is None:
-        return _build(options)
     return load_pretrained(checkpoint, NAME, options, _build)  # type: ignore[return-value]
 
 

@@ -172,8 +172,6 @@ def build_objective(encoder: nn.Module, options: Mapping[str, Any]) -> MoCoObjec
 
 def build(checkpoint: Any = None, **options: Any) -> nn.Module:
     """A 3D-ResNet18 (GroupNorm by default); with ``checkpoint=PATH`` the weights of a moco checkpoint."""
-    if checkpoint is None:
-        return build_resnet3d(options, DEFAULTS)
     return load_pretrained(checkpoint, NAME, options, lambda given, saved: build_resnet3d(given, {**DEFAULTS, **saved}))
 
 

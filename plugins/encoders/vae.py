@@ -186,8 +186,6 @@ def build_objective(encoder: nn.Module, options: Mapping[str, Any]) -> VAEObject
 
 def build(checkpoint: Any = None, **options: Any) -> nn.Module:
     """The VAE's RL-facing encoder (``proj`` = mean of mu); with ``checkpoint=PATH`` a vae checkpoint's weights."""
-    if checkpoint is None:
-        return build_vae_encoder(options, DEFAULTS)
     return load_pretrained(checkpoint, NAME, options, lambda given, saved: build_vae_encoder(given, {**DEFAULTS, **saved}))
 
 

@@ -218,8 +218,6 @@ def build(checkpoint: Any = None, torchscript: Any = None, **options: Any) -> nn
         raise ValueError(
             f"yolopv2 option {misplaced[0]!r} needs 'torchscript' (the path of your own encoder)"
         )
-    if checkpoint is None:
-        return _build(options)
     return load_pretrained(checkpoint, NAME, options, _build)
 
 
