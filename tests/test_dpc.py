@@ -17,14 +17,7 @@ from offenc_bench_plugins.encoders.convgru import ConvGRU
 from offenc_bench_plugins.encoders.resnet3d import feature_shapes
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # These models are tiny and dispatch-bound: one thread is as fast on an idle machine and many
-    # times faster when the two cores are shared with other processes (OpenMP spin-waits).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def moving_squares(generator: torch.Generator, batch: int, blocks: int, size: int = 32) -> torch.Tensor:

@@ -21,13 +21,7 @@ ROAD, LINE, GRASS = (0.45, 0.45, 0.45), (1.0, 1.0, 1.0), (0.15, 0.45, 0.15)
 COLOURS = ((0.9, 0.1, 0.1), (0.1, 0.2, 0.9))  # class 0 red, class 1 blue
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tiny, dispatch-bound models: one thread avoids OpenMP spin-waits when the two cores are shared.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def render_scene(
