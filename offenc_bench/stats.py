@@ -190,6 +190,16 @@ def episodes_to_threshold(rewards: Sequence[float], threshold: float, window: in
     return None
 
 
+def best_smoothed(smoothed: Sequence[float], window: int) -> float:
+    """Best point of a ``window``-episode moving average, over full windows only; NaN if none is full.
+
+    The first points of a trailing average hold one, two, ... episodes, so their maximum is whichever
+    early episode was luckiest, not what the agent learned (the same rule as ``episodes_to_threshold``).
+    """
+    full = np.asarray(smoothed, dtype=float)[max(window, 1) - 1 :]
+    return float(full.max()) if full.size else float("nan")
+
+
 def median_curve(curves: Sequence[Sequence[float]], window: int) -> dict[str, np.ndarray]:
     """The paper's curve: per episode index, the median over seeds of each run's moving average.
 

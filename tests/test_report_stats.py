@@ -11,10 +11,12 @@ import scipy.stats
 
 from offenc_bench.stats import (
     _greater_fraction,
+    best_smoothed,
     episodes_to_threshold,
     iqm,
     median_curve,
     median_of,
+    moving_average,
     probability_of_improvement,
     stratified_bootstrap_ci,
 )
@@ -87,6 +89,15 @@ def test_episodes_to_threshold_on_a_hand_made_curve():
     # A lucky first episode is not a learned policy: the first full window is -5.
     assert episodes_to_threshold([0.0, -10.0, -10.0], 0.0, window=2) is None
     assert episodes_to_threshold([-1.0] * 10, 0.0, window=3) is None
+
+
+def test_best_smoothed_counts_full_windows_only():
+    # Trailing window 3 over [-32, -35, -35, -34, -33]: -32, -33.5, -34, -34.67, -34 -> the full
+    # windows start at the third point, so a lucky first episode (-32) is not the best.
+    smoothed = moving_average([-32.0, -35.0, -35.0, -34.0, -33.0], 3)
+    assert best_smoothed(smoothed, 3) == pytest.approx(-34.0)
+    assert best_smoothed(smoothed, 1) == pytest.approx(-32.0)
+    assert math.isnan(best_smoothed(smoothed[:2], 3))
 
 
 def test_median_of_moving_averages_over_seeds():

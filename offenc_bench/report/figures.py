@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import scipy.stats  # noqa: E402
 
 from offenc_bench.report.aggregate import END_TO_END, Entry, Settings  # noqa: E402
-from offenc_bench.stats import median_curve, run_window  # noqa: E402
+from offenc_bench.stats import best_smoothed, median_curve, run_window  # noqa: E402
 
 #: Per-episode metrics the learning curves show, with their axis titles.
 CURVE_METRICS = (
@@ -68,10 +68,14 @@ def _save(fig: plt.Figure, out: Path, name: str, title: str, caption: str) -> Fi
     return Figure(name, title, caption, png, svg)
 
 
+def _window(entry: Entry, settings: Settings) -> int:
+    # the run's own window, so a curve's last smoothed point is the run's leaderboard cell
+    return run_window(min(len(run.episodes) for run in entry.runs), settings.window)
+
+
 def _curve(entry: Entry, metric: str, settings: Settings) -> dict[str, np.ndarray]:
     curves = [[float(e[metric]) for e in run.episodes] for run in entry.runs]
-    # the run's own window, so a curve's last smoothed point is the run's leaderboard cell
-    return median_curve(curves, run_window(min(len(c) for c in curves), settings.window))
+    return median_curve(curves, _window(entry, settings))
 
 
 def _groups(entries: Sequence[Entry]) -> dict[tuple[str, str], list[Entry]]:
@@ -139,8 +143,9 @@ def heads_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -> li
         best = np.full((len(encoders), len(heads)), np.nan)
         for entry in group:
             curve = _curve(entry, "reward", settings)["median"]
-            if len(curve):
-                best[encoders.index(entry.encoder), heads.index(entry.head)] = curve.max()
+            best[encoders.index(entry.encoder), heads.index(entry.head)] = best_smoothed(
+                curve, _window(entry, settings)
+            )
         low, high = np.nanmin(best), np.nanmax(best)
         norm = (best - low) / (high - low) if high > low else np.where(np.isnan(best), np.nan, 1.0)
         fig, ax = plt.subplots(
@@ -165,7 +170,8 @@ def heads_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -> li
                 out,
                 name,
                 "Head ablation: normalised best reward",
-                "Per encoder x head: the maximum of the median smoothed reward curve, min-max "
+                "Per encoder x head: the maximum of the median smoothed reward curve over full "
+                "windows only (the curve's first points average a handful of episodes), min-max "
                 "normalised over the suite (1 = best cell; raw reward in brackets). The paper's "
                 "Fig. 4.",
             )
