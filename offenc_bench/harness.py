@@ -377,6 +377,7 @@ def execute_run(
         evaluation=evaluation,
         suite_sha256=file_digest(Path(spec.suite_file), 64) if spec.suite_file else None,
         encoder_checkpoint=spec.checkpoint_id,
+        encoder_checkpoint_sha256=file_digest(spec.checkpoint, 64) if spec.checkpoint else None,
     )
     write_result(directory, result, episodes)
     return result

@@ -7,7 +7,9 @@ tools validate against; ``python -m offenc_bench.result_schema`` prints it (a te
 
 Version history: 1 (issue 2-3: config, provenance, episodes, summary, probe); 2 adds the CARLA
 leaderboard route ``records``, the ``evaluation`` block, ``provenance.suite_sha256`` and
-``provenance.encoder_checkpoint``, and the ``digest``. Readers accept both (:data:`READABLE_VERSIONS`).
+``provenance.encoder_checkpoint``, and the ``digest``; the optional ``provenance.encoder_checkpoint_sha256``
+came later within version 2 (files without it stay valid). Readers accept both versions
+(:data:`READABLE_VERSIONS`).
 """
 
 from __future__ import annotations
@@ -81,6 +83,9 @@ class Provenance(_Open):
     torch_threads: int
     suite_sha256: str | None = None
     encoder_checkpoint: str | None = None
+    # SHA-256 of the weights file the run was built from (None for encoders without weights); the id
+    # above names how the weights were made (pretraining cache key), this one what they are.
+    encoder_checkpoint_sha256: str | None = None
 
 
 class Summary(_Open):

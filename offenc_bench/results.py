@@ -139,6 +139,7 @@ def build_result(
     evaluation: dict[str, Any] | None = None,
     suite_sha256: str | None = None,
     encoder_checkpoint: str | None = None,
+    encoder_checkpoint_sha256: str | None = None,
 ) -> dict[str, Any]:
     """Assemble the ``result.json`` document (see the module docstring for the fields), digest included."""
     document = {
@@ -155,7 +156,8 @@ def build_result(
         "encoder_shapes": encoder_shapes,
         "inference_backend": inference_backend,
         "feature_shape": list(feature_shape),
-        "provenance": {**provenance(), "suite_sha256": suite_sha256, "encoder_checkpoint": encoder_checkpoint},
+        "provenance": {**provenance(), "suite_sha256": suite_sha256, "encoder_checkpoint": encoder_checkpoint,
+                       "encoder_checkpoint_sha256": encoder_checkpoint_sha256},
         "wall_time_s": round(wall_time_s, 3),
         "env_steps": env_steps,
         "iterations": iterations,

@@ -7,6 +7,7 @@ and suite tests read a small folder of PNG frame folders through ``offenc_bench.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import textwrap
@@ -328,6 +329,8 @@ def test_suite_pretrains_the_block_once_into_the_cache(suite_run):
     [result] = (out / "pretrain-tiny").glob("*/result.json")
     config = json.loads(result.read_text())["config"]
     assert config["encoder_checkpoint"] == checkpoint.stem
+    provenance = json.loads(result.read_text())["provenance"]
+    assert provenance["encoder_checkpoint_sha256"] == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
     assert config["encoder"]["pretrain"]["steps"] == 4
 
 
