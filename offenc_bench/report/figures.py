@@ -189,29 +189,34 @@ def e2e_vs_frozen(entries: Sequence[Entry], out: Path, settings: Settings) -> li
     ]
     if not panels:
         return []
+    # a grid of at most three panels a row, so six heads stay readable on a page
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(
-        1, len(panels), figsize=(4.6 * len(panels), 3.6), layout="constrained", squeeze=False
+        rows, cols, figsize=(4.6 * cols + 1.8, 3.4 * rows), layout="constrained", squeeze=False
     )
-    for ax, ((suite, head), group) in zip(axes[0], panels, strict=True):
+    legend: dict[str, object] = {}  # one legend for the figure: an encoder has one colour everywhere
+    for ax, ((suite, head), group) in zip(axes.flat, panels, strict=False):
         for entry in sorted(group, key=lambda e: (e.encoder != END_TO_END, e.encoder)):
             curve = _curve(entry, "reward", settings)
             e2e = entry.encoder == END_TO_END
             colour = "black" if e2e else colours[entry.encoder]
-            ax.plot(
-                curve["episode"],
-                curve["median"],
-                color=colour,
-                lw=2.2 if e2e else 1.4,
-                ls="--" if e2e else "-",
-                label=f"{entry.encoder}" + (" (end-to-end)" if e2e else " (frozen)"),
+            label = f"{entry.encoder}" + (" (end-to-end)" if e2e else " (frozen)")
+            [line] = ax.plot(
+                curve["episode"], curve["median"], color=colour, lw=2.2 if e2e else 1.4, ls="--" if e2e else "-"
             )
+            legend.setdefault(label, line)
             if len(entry.runs) > 1:
                 ax.fill_between(curve["episode"], curve["low"], curve["high"], color=colour, alpha=0.12, lw=0)
         ax.set_title(f"head {head}" + (f" ({suite})" if len({s for (s, _), _ in panels}) > 1 else ""))
         ax.set_xlabel("training episode")
         ax.set_ylabel("reward per episode")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, frameon=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    labels = sorted(legend, key=lambda label: (not label.endswith("(end-to-end)"), label))
+    fig.legend([legend[label] for label in labels], labels, loc="outside right upper", fontsize=8,
+               frameon=False)
     fig.suptitle("End-to-end vs frozen encoders")
     return [
         _save(
