@@ -20,6 +20,10 @@ from offenc_bench.suite import RunSpec, Suite
 from offenc_bench.suite_corpus import ensure_corpus
 
 LEADERBOARD_FILE = "leaderboard.md"
+#: ``OUT/<suite>/runs.txt``: the run ids of the suite as it was last run, one a line. The suite folder
+#: can also hold runs of earlier versions of the suite (other options, other encoder weights); this file
+#: says which runs are current (``leaderboard/update.sh`` publishes exactly those).
+MANIFEST_FILE = "runs.txt"
 #: Where ``run`` writes the full report (what ``offenc-bench report`` makes of the suite's runs).
 REPORT_DIR = "report"
 
@@ -61,7 +65,8 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     stopped. A ``corpus:`` block is rendered first unless it exists. Encoders with a ``pretrain`` block
     are pretrained next into ``out/checkpoints`` unless cached there (see
     :func:`~offenc_bench.harness.prepare_checkpoints`). At the end the leaderboard is printed and
-    written to ``out/leaderboard.md``.
+    written to ``out/leaderboard.md``, the run ids to ``out/<suite>/runs.txt`` and the report of these
+    runs (not of older runs left in the folder) to ``out/report``.
     """
     console = console or Console(stderr=True)
     ensure_corpus(suite, console)  # before planning: the pretrain and probe blocks read it
@@ -90,18 +95,19 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
         stdout = Console(width=max(stdout.width, 140))
     stdout.print(table)
     write_atomic(out / LEADERBOARD_FILE, to_markdown(rows))
+    write_atomic(out / suite.config.suite / MANIFEST_FILE, "".join(f"{run_id(spec)}\n" for spec in runs))
     console.print(f"results in {out / suite.config.suite}; table in {out / LEADERBOARD_FILE}")
-    _write_report(out, suite, console)
+    _write_report(out, [run_dir(out, spec) for spec in runs], console)
     return results
 
 
-def _write_report(out: Path, suite: Suite, console: Console) -> None:
+def _write_report(out: Path, directories: list[Path], console: Console) -> None:
     """The full report (tables with CIs, figures, index.html) of this suite's runs into ``OUT/report``."""
     from offenc_bench.report import ReportError, build_report
 
     try:
-        report = build_report([out / suite.config.suite], out / REPORT_DIR)
-    except ReportError as err:  # e.g. an earlier, different version of the suite left runs in OUT
+        report = build_report(directories, out / REPORT_DIR)
+    except ReportError as err:  # e.g. a plugin's result the report cannot read
         console.print(f"no report written: {escape(str(err))}; build one with `offenc-bench report`", highlight=False)
         return
     console.print(f"report: {report.out / 'index.html'} ({len(report.figures)} figures)", highlight=False)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import textwrap
 from pathlib import Path
 
@@ -84,6 +85,21 @@ def test_rerun_skips_finished_runs(finished, capsys):
     assert main(["run", str(suite), "--out", str(out)]) == 0
     assert "finished earlier, skipped" in capsys.readouterr().err
     assert {p: p.stat().st_mtime_ns for p in (out / "cli-tiny").glob("*/result.json")} == before
+
+
+def test_manifest_and_report_cover_the_suite_as_last_run(finished, tmp_path):
+    suite, out = finished
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    assert sorted((copy / "cli-tiny" / "runs.txt").read_text().split()) == sorted(
+        p.name for p in (copy / "cli-tiny").iterdir() if p.is_dir()
+    )
+    # one seed fewer: its run stays in the folder, but the manifest and report leave it out
+    assert main(["run", str(suite), "--out", str(copy), "--set", "seeds=[1]"]) == 0
+    [current] = (copy / "cli-tiny" / "runs.txt").read_text().split()
+    assert current.startswith("random-avg1d_s-s1-") and (copy / "cli-tiny" / current / "result.json").is_file()
+    report = json.loads((copy / "report" / "leaderboard.json").read_text())
+    assert [(row["seeds"], row["seed_list"]) for row in report["rows"]] == [(1, "1")], report["rows"]
 
 
 def test_plugins_json_lists_every_builtin(capsys):

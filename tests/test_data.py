@@ -522,6 +522,22 @@ def test_make_videos_is_deterministic_and_refuses_to_overwrite(corpus, tmp_path)
         make_videos(tmp_path / "x", hours=0.001, image_size=33)
 
 
+def test_a_corpus_is_identified_by_its_recipe_and_labels_not_its_render(corpus, tmp_path):
+    again = tmp_path / "again"
+    make_videos(again, hours=12 / 3600, image_size=48, fps=FPS, seed=3, video_seconds=6, progress=False)
+    first = open_source(corpus).fingerprint()
+    # a fresh render of the same recipe (new mtimes; H.264 bytes may differ) is the same data
+    assert open_source(again).fingerprint() == first
+    video = again / "videos" / "highway-00000.mp4"
+    video.write_bytes(video.read_bytes())  # rewritten: a new mtime
+    assert open_source(again).fingerprint() == first
+    labels = again / "labels" / "highway-00001.npz"
+    data = dict(np.load(labels))
+    data["speed"] = data["speed"] + 1.0
+    np.savez(labels, **data)
+    assert open_source(again).fingerprint() != first
+
+
 def test_labelled_render_draws_the_same_picture():
     from offenc_bench_plugins.envs.highway import HighwayDrivingEnv
 

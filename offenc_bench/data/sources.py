@@ -124,14 +124,28 @@ class VideoSource:
         return chosen
 
     def fingerprint(self) -> str:
-        """A sha256 hex digest of the data: the kind and every file's relative name, size and mtime.
+        """A sha256 hex digest that identifies the data (pretraining cache keys and run ids use it).
 
-        Unreadable files count too, so replacing one changes the fingerprint. Copying the data elsewhere
-        keeps names and sizes but not mtimes, so a copy fingerprints differently (a cache miss, never a
-        wrong hit).
+        A make-videos corpus is identified by what it was rendered from and what it shows: the bytes of
+        ``corpus.json`` (generator, settings, every video's route, options and look) and of every labels
+        file, and the video names. Not by the H.264 files' bytes: two renders of one recipe differ by a
+        few pixel levels in some frames (and so in file size), and hashing them would make every fresh
+        render, on every clone, a cache miss that redoes the pretraining and every run built on it.
+
+        Any other source is identified by every file's relative name, size and mtime (hashing a
+        BDD100K-sized folder on every open is not an option). Unreadable files count too, so replacing
+        one changes the fingerprint; a copy elsewhere keeps names and sizes but not mtimes, so it
+        fingerprints differently (a cache miss, never a wrong hit).
         """
-        digest = hashlib.sha256(f"offenc-bench-source-v1\n{self.kind}\n".encode())
         base = self.root if self.root.is_dir() else self.root.parent
+        if self.kind == "corpus":
+            digest = hashlib.sha256(b"offenc-bench-source-v2\ncorpus\n")
+            for path in sorted(self._files):
+                name = path.relative_to(base).as_posix()
+                content = path.read_bytes() if path.suffix in (".json", ".npz") else b""
+                digest.update(f"{name}\0{len(content)}\n".encode() + content)
+            return digest.hexdigest()
+        digest = hashlib.sha256(f"offenc-bench-source-v1\n{self.kind}\n".encode())
         for path in sorted(self._files):
             stat = path.stat()
             name = path.relative_to(base).as_posix()
