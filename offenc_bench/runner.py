@@ -15,15 +15,11 @@ from offenc_bench.harness import check_suite, execute_run, plan_suite_pretrainin
 from offenc_bench.leaderboard import HEADER, build_rows, row_cells, rule_text, to_markdown
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results import load_result
-from offenc_bench.runs import is_finished, run_dir, run_id, write_atomic
+from offenc_bench.runs import MANIFEST_FILE, is_finished, run_dir, run_id, write_atomic
 from offenc_bench.suite import RunSpec, Suite
 from offenc_bench.suite_corpus import ensure_corpus
 
 LEADERBOARD_FILE = "leaderboard.md"
-#: ``OUT/<suite>/runs.txt``: the run ids of the suite as it was last run, one a line. The suite folder
-#: can also hold runs of earlier versions of the suite (other options, other encoder weights); this file
-#: says which runs are current (``leaderboard/update.sh`` publishes exactly those).
-MANIFEST_FILE = "runs.txt"
 #: Where ``run`` writes the full report (what ``offenc-bench report`` makes of the suite's runs).
 REPORT_DIR = "report"
 

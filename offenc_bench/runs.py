@@ -29,6 +29,28 @@ def run_dir(out: Path, spec: RunSpec) -> Path:
     return out / spec.suite / run_id(spec)
 
 
+#: ``OUT/<suite>/runs.txt``: the run ids of the suite as it was last run, one a line (written by ``run``).
+MANIFEST_FILE = "runs.txt"
+
+
+def current_run_dirs(folder: Path) -> list[Path]:
+    """The runs of a suite output folder as last run: those ``runs.txt`` lists, or ``[folder]`` without one.
+
+    A suite folder also keeps runs of earlier versions of the suite (other options or encoder weights);
+    the manifest says which runs belong to the suite as it is now. Raises ``FileNotFoundError`` naming
+    the manifest when a listed run has no directory.
+    """
+    manifest = Path(folder) / MANIFEST_FILE
+    if not manifest.is_file():
+        return [Path(folder)]
+    dirs = [Path(folder) / line.strip() for line in manifest.read_text().splitlines() if line.strip()]
+    missing = [d.name for d in dirs if not d.is_dir()]
+    if missing:
+        raise FileNotFoundError(f"{manifest}: lists runs with no directory beside it: {', '.join(missing[:5])}; "
+                                "rerun the suite into this folder, or delete the manifest to take every run")
+    return dirs
+
+
 def is_finished(directory: Path) -> bool:
     """A run is finished once its ``result.json`` exists and parses (it is written last, atomically)."""
     try:

@@ -3,7 +3,8 @@
 A published leaderboard directory (``leaderboard/`` in this repository) holds its own runs under
 ``runs/``, accepted submissions under ``submissions/<name>/``, and the report built from both (tables,
 figures, ``index.html``). A submission is a directory of run directories as ``offenc-bench run`` writes
-them (``result.json`` + ``curves.csv`` each). It is accepted only when
+them (``result.json`` + ``curves.csv`` each; where the folder has ``run``'s ``runs.txt``, only the runs it
+lists, the suite as last run). It is accepted only when
 
 * every result passes the report's file checks (schema, content digest, curves and summary agreement);
 * it is schema version 2 (it has the CARLA route records) and its provenance names the offenc-bench
@@ -32,7 +33,7 @@ from offenc_bench.report.load import (
     read_results,
     suite_fingerprint,
 )
-from offenc_bench.runs import CURVES_FILE, RESULT_FILE
+from offenc_bench.runs import CURVES_FILE, RESULT_FILE, current_run_dirs
 
 RUNS_DIR = "runs"
 SUBMISSIONS_DIR = "submissions"
@@ -80,8 +81,8 @@ def check_submission(results: Path, leaderboard: Path, name: str | None = None,
     if not published:
         raise SubmissionError(f"{leaderboard}: no published runs under {RUNS_DIR}/ to check a submission against")
     try:
-        runs = read_results([results])
-    except ReportError as err:
+        runs = read_results(current_run_dirs(results))  # a rerun folder's manifest names the current runs
+    except (ReportError, FileNotFoundError) as err:
         raise SubmissionError(str(err)) from None
     problems: list[str] = []
     reference = suite_fingerprint(published[0].data)

@@ -66,6 +66,23 @@ def refused(capsys, *argv) -> str:
     return capsys.readouterr().err
 
 
+def test_only_the_runs_of_the_suite_as_last_run_are_submitted(board, tmp_path, capsys):
+    root, published = board
+    leaderboard, folder = tmp_path / "leaderboard", tmp_path / "rerun"
+    shutil.copytree(published, leaderboard)
+    shutil.copytree(root / "theirs" / "board", folder)
+    # a run of an earlier version of the suite (another budget) left in the folder is not submitted
+    [stale] = (root / "longer" / "board").glob("random-*-s0-*")
+    shutil.copytree(stale, folder / stale.name)
+    assert main(["submit", str(folder), "--leaderboard", str(leaderboard), "--name", "lab-b"]) == 0
+    assert "2 runs of 1 entries pass the checks" in capsys.readouterr().out
+    (folder / "runs.txt").write_text("random-avg1d_s-s0-0000000000\n")
+    message = " ".join(refused(capsys, str(folder), "--leaderboard", str(leaderboard), "--name", "lab-c").split())
+    assert "runs.txt: lists runs with no directory beside it: random-avg1d_s-s0-0000000000" in message
+    (folder / "runs.txt").unlink()  # without the manifest every run in the folder counts, the stale one too
+    assert "budget" in refused(capsys, str(folder), "--leaderboard", str(leaderboard), "--name", "lab-c")
+
+
 def test_missing_seeds_are_refused(board, capsys):
     root, leaderboard = board
     err = refused(capsys, str(root / "one-seed"), "--leaderboard", str(leaderboard), "--check-only")
