@@ -26,6 +26,7 @@ Results of schema version 1 (no records, no digest) are still read.
 from __future__ import annotations
 
 import csv
+import functools
 import importlib.metadata as md
 import io
 import json
@@ -73,12 +74,19 @@ def git_commit(path: Path | None = None) -> str | None:
     return f"{commit}+dirty" if dirty else commit
 
 
+@functools.cache
+def process_commit() -> str | None:
+    """:func:`git_commit` when this process first asked: the code it imported, even if the checkout moves
+    on while a long suite runs."""
+    return git_commit()
+
+
 def provenance() -> dict[str, Any]:
     import torch
 
     return {
         "versions": package_versions(),
-        "git_commit": git_commit(),
+        "git_commit": process_commit(),
         "python": platform.python_version(),
         "platform": platform.platform(),
         "torch_threads": torch.get_num_threads(),

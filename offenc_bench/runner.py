@@ -14,7 +14,7 @@ from offenc_bench.contracts import EpisodeRecord
 from offenc_bench.harness import check_suite, execute_run, plan_suite_pretraining, prepare_checkpoints
 from offenc_bench.leaderboard import HEADER, build_rows, row_cells, rule_text, to_markdown
 from offenc_bench.plugins import PluginRegistry
-from offenc_bench.results import load_result
+from offenc_bench.results import load_result, process_commit
 from offenc_bench.runs import MANIFEST_FILE, is_finished, run_dir, run_id, write_atomic
 from offenc_bench.suite import RunSpec, Suite
 from offenc_bench.suite_corpus import ensure_corpus
@@ -65,6 +65,7 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     runs (not of older runs left in the folder) to ``out/report``.
     """
     console = console or Console(stderr=True)
+    process_commit()  # pin the commit now: a long suite's results name the code it started with
     ensure_corpus(suite, console)  # before planning: the pretrain and probe blocks read it
     plans = plan_suite_pretraining(suite, registry, device)
     check_suite(suite, registry, plans)

@@ -133,3 +133,16 @@ def test_results_are_readable_back(finished):
     records = load_result(paths[0])["records"]
     assert [r["route_id"] for r in records] == ["RouteScenario_31"]
     assert records[0]["meta"]["steps"] <= 50
+
+
+def test_results_name_the_commit_the_process_started_with(monkeypatch):
+    from offenc_bench import results
+
+    commits = iter(["aaa", "bbb"])
+    monkeypatch.setattr(results, "git_commit", lambda: next(commits))
+    results.process_commit.cache_clear()
+    try:
+        assert results.provenance()["git_commit"] == "aaa"
+        assert results.provenance()["git_commit"] == "aaa"  # a commit made mid-suite does not leak in
+    finally:
+        results.process_commit.cache_clear()
