@@ -64,7 +64,7 @@ def test_run_writes_one_result_per_seed_with_the_documented_fields(finished):
 
 def test_curves_csv_matches_the_result(finished):
     _, out = finished
-    run = sorted((out / "cli-tiny").iterdir())[0]
+    run = sorted(p for p in (out / "cli-tiny").iterdir() if p.is_dir())[0]
     rows = list(csv.DictReader((run / "curves.csv").open()))
     episodes = json.loads((run / "result.json").read_text())["episodes"]
     assert len(rows) == len(episodes)

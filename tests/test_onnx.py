@@ -142,7 +142,7 @@ def test_suite_can_run_a_frozen_encoder_on_onnxruntime_and_says_so(tmp_path):
         suite = tmp_path / f"{backend}.yaml"
         suite.write_text(SUITE.replace("ENCODER", f"{{name: random, options: {{width: 8}}, backend: {backend}}}"))
         assert main(["run", str(suite), "--out", str(tmp_path / backend)]) == 0
-        [run] = (tmp_path / backend / "backend").iterdir()
+        [run] = (p for p in (tmp_path / backend / "backend").iterdir() if p.is_dir())
         results[backend] = json.loads((run / "result.json").read_text())
         assert (run / "encoder.onnx").exists() == (backend == "onnxruntime")
     assert {b: r["inference_backend"] for b, r in results.items()} == {"torch": "torch", "onnxruntime": "onnxruntime"}
