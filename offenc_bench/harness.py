@@ -432,8 +432,9 @@ def evaluate_policy(
         episodes_per_route=settings.episodes_per_route, from_route_start=settings.start == "route_start",
         seed=spec.seed, trainable_encoder=trainable, device=device,
     )
-    lengths = {r.route_id: r.length for r in spec.routes}
-    records = [route_record(e, i, lengths[e.route_id]) for i, e in enumerate(episodes)]
+    by_id = {r.route_id: r for r in spec.routes}
+    records = [route_record(e, i, by_id[e.route_id].leaderboard_length, by_id[e.route_id].length)
+               for i, e in enumerate(episodes)]
     evaluation = {
         "rule": f"{RULES}; the final policy's mean action, {settings.episodes_per_route} episode(s) per route "
                 f"from {'its start' if settings.start == 'route_start' else 'a random spawn'}, "

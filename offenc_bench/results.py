@@ -16,7 +16,7 @@
 * ``summary``: the last-``window`` episode means the leaderboard aggregates (the rule is written in);
 * ``records``: CARLA leaderboard 1.0 route records of the evaluation episodes driven by the final
   policy (:mod:`offenc_bench.carla_scores`), and ``evaluation``: their settings, rule, per-episode event
-  logs and the global record (mean scores, infractions per km);
+  logs and the leaderboard 1.0 global record (mean scores and their sample std dev, infractions per km);
 * ``probe``: with a suite ``probe:`` block, the encoder's held-out linear-probe R^2 per feature tap and
   target (lateral offset, heading error, gap ahead; see :mod:`offenc_bench.probe`), else null.
 

@@ -43,6 +43,9 @@ class Route:
     town: str
     waypoints: np.ndarray
     source: str
+    #: The waypoints' heights ``(N,)`` (the file's ``z``, metres; a waypoint without one reads 0), or None
+    #: where the route was built without them (then all heights are 0).
+    heights: np.ndarray | None = None
 
     @cached_property
     def centerline(self) -> np.ndarray:
@@ -59,6 +62,16 @@ class Route:
     def length(self) -> float:
         """Length of the centre line in metres."""
         return float(self.arc_length[-1])
+
+    @property
+    def leaderboard_length(self) -> float:
+        """The route's length as the CARLA leaderboard 1.0 records it (``meta.route_length``), in metres:
+        the sum of the straight 3-D distances between consecutive waypoints of the file (leaderboard-1.0
+        ``leaderboard/utils/statistics_manager.py``, ``compute_route_length``). It is shorter than
+        :attr:`length` (the curved centre line) wherever the route bends: 1-13 % on the packaged routes."""
+        heights = np.zeros(len(self.waypoints)) if self.heights is None else np.asarray(self.heights, float)
+        points = np.column_stack([self.waypoints[:, :2], heights])
+        return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
     @property
     def carla_waypoints(self) -> np.ndarray:
@@ -183,7 +196,7 @@ def load_routes(file: str | Path) -> dict[str, Route]:
                 f"{where}: route id {route_id!r} appears twice (lines {lines[route_id]} and {element.line}); "
                 "route ids must be unique within a file"
             )
-        points = []
+        points, heights = [], []
         for waypoint in (e for e in element.children if e.tag == "waypoint"):
             values = []
             for key in ("x", "y", "yaw"):
@@ -202,12 +215,22 @@ def load_routes(file: str | Path) -> dict[str, Route]:
             x, y, yaw = values
             # CARLA is left-handed (y to the right); mirror y and yaw into a right-handed frame.
             points.append((x, -y, -math.radians(yaw)))
+            z_text = waypoint.attrs.get("z")
+            try:
+                z = float(z_text) if z_text is not None else 0.0
+            except ValueError:
+                z = math.nan
+            if not math.isfinite(z):
+                raise RouteFileError(f"{path}:{waypoint.line}: route {route_id}: <waypoint> z is {z_text!r}; "
+                                     f"z, where given, must be a number (metres)")
+            heights.append(z)
         if len(points) < 2:
             raise RouteFileError(
                 f"{where}: route {route_id} has {len(points)} waypoint(s); a route needs at least two"
                 f" <waypoint x=... y=... yaw=.../> children"
             )
-        routes[route_id] = Route(route_id, element.attrs.get("town", "unknown"), np.asarray(points), str(path))
+        routes[route_id] = Route(route_id, element.attrs.get("town", "unknown"), np.asarray(points), str(path),
+                                 np.asarray(heights))
         lines[route_id] = element.line
     return routes
 

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from offenc_bench.carla_scores import global_record, route_record
 from offenc_bench.evaluation import EvaluationEpisode
+from offenc_bench.routes import load_routes, select_routes
 
 
 def episode(completion=0.5, terminated=False, events=(), distance=500.0, outside=None, steps=400, route="31"):
@@ -62,13 +65,100 @@ def test_penalties_multiply_and_composed_is_route_times_penalty():
     assert record["scores"]["score_composed"] == pytest.approx(50.0 * 0.60 * 0.65 * 0.90, abs=1e-3)
 
 
-def test_global_record_means_and_rates_per_km():
-    records = [route_record(episode(completion=0.5, distance=500.0), 0, 1000.0),
-               route_record(episode(completion=0.1, terminated=True, events=[collision("vehicle")],
-                                    distance=1500.0), 1, 1000.0)]
+def leaderboard_global_infractions(records):
+    """The leaderboard 1.0 formula (statistics_manager.compute_global_statistics), written out: per kind,
+    the sum over routes with score_route > 0 of count / (score_route / 100 * route_length / 1000)."""
+    totals = {}
+    for record in records:
+        for key, entries in record["infractions"].items():
+            totals.setdefault(key, 0.0)
+            if record["scores"]["score_route"] == 0:
+                continue
+            km = record["scores"]["score_route"] / 100 * record["meta"]["route_length"] / 1000
+            totals[key] += len(entries) / km
+    return totals
+
+
+def three_routes():
+    lanes = [{"kind": "lane_invasion", "count": 3, "step": 5, "distance_m": 4.0, "route_completion": 0.0}]
+    return [
+        # 50 % of 2000 m = 1.0 km: 1 vehicle collision, 3 lane invasions; score 50 x 0.60 = 30
+        route_record(episode(completion=0.5, terminated=True, events=[collision("vehicle"), *lanes],
+                             distance=900.0, route="1"), 0, 2000.0),
+        # 80 % of 500 m = 0.4 km: timed out, 10 % outside the lanes, 2 lane invasions; score 80 x 0.90 = 72
+        route_record(episode(completion=0.8, events=[{**lanes[0], "count": 2}], distance=400.0, outside=40.0,
+                             route="2"), 1, 500.0),
+        # never moved (score_route 0): its pedestrian collision is not counted; score 0 (penalty 0.50)
+        route_record(episode(completion=0.0, terminated=True, events=[collision("pedestrian")], distance=0.0,
+                             route="3"), 2, 1000.0),
+    ]
+
+
+def test_global_record_is_the_leaderboards_compute_global_statistics():
+    records = three_routes()
     summary = global_record(records)
-    assert summary["routes"] == 2 and summary["km_driven"] == pytest.approx(2.0)
-    assert summary["scores"]["score_route"] == pytest.approx(30.0)
-    assert summary["scores"]["score_penalty"] == pytest.approx(0.8)
-    assert summary["scores"]["score_composed"] == pytest.approx((50.0 + 6.0) / 2)
-    assert summary["infractions_per_km"]["collisions_vehicle"] == pytest.approx(0.5)
+    rates = summary["infractions"]
+    assert rates == pytest.approx(leaderboard_global_infractions(records))
+    # by hand: vehicle 1 / 1.0 km; outside lanes and timeout 1 / 0.4 km each; lane invasions 3/1.0 + 2/0.4;
+    # the pedestrian collision of the route that never moved adds nothing (total count / odometer would
+    # give 1 / 1.3 km)
+    assert rates["collisions_vehicle"] == pytest.approx(1.0)
+    assert rates["outside_route_lanes"] == pytest.approx(2.5)
+    assert rates["route_timeout"] == pytest.approx(2.5)
+    assert rates["lane_invasions"] == pytest.approx(8.0)
+    assert rates["collisions_pedestrian"] == 0.0 and rates["collisions_layout"] == 0.0
+    # scores: means over the 3 routes; scores_std_dev: sample standard deviations (n - 1)
+    assert summary["scores"] == pytest.approx(
+        {"score_route": 130.0 / 3, "score_penalty": 2.0 / 3, "score_composed": 34.0}, abs=1e-4)
+    assert summary["scores_std_dev"] == pytest.approx(
+        {"score_route": 40.414519, "score_penalty": 0.208167, "score_composed": 36.166283}, abs=1e-4)
+    assert summary["route_id"] == -1 and summary["index"] == -1 and summary["status"] == "Failed"
+    assert summary["meta"]["total_length"] == pytest.approx(3500.0)
+    assert summary["meta"]["total_routes"] == 3 and summary["meta"]["km_driven"] == pytest.approx(1.3)
+    assert summary["meta"]["exceptions"] == [
+        ["RouteScenario_1", 0, "Failed - Agent collided"], ["RouteScenario_2", 1, "Failed - Agent timed out"],
+        ["RouteScenario_3", 2, "Failed - Agent collided"]]
+
+
+def test_global_rates_are_a_sum_of_route_rates_not_a_ratio_of_totals():
+    # two identical routes, 1 collision per 0.5 km each: the leaderboard reports 4 per km, not 2
+    records = [route_record(episode(completion=0.5, terminated=True, events=[collision("layout")]), i, 1000.0)
+               for i in range(2)]
+    assert global_record(records)["infractions"]["collisions_layout"] == pytest.approx(4.0)
+
+
+def test_one_route_has_nan_std_dev_and_total_routes_divides_the_means():
+    record = route_record(episode(completion=0.995), 0, 2000.0)
+    summary = global_record([record])
+    assert summary["status"] == "Completed" and "exceptions" not in summary["meta"]
+    assert summary["scores_std_dev"] == dict.fromkeys(("score_route", "score_penalty", "score_composed"), "NaN")
+    # the leaderboard divides by the routes it was asked to drive: a missing one counts as 0
+    halved = global_record([record], total_routes=2)
+    assert halved["scores"]["score_route"] == pytest.approx(99.5 / 2)
+    assert halved["scores_std_dev"]["score_route"] == pytest.approx(math.sqrt((99.5 - 49.75) ** 2 / 1))
+    with pytest.raises(ValueError, match="total_routes"):
+        global_record([record, record], total_routes=1)
+
+
+def test_no_route_moved_gives_zero_rates_and_no_records_the_empty_record():
+    still = route_record(episode(completion=0.0, terminated=True, events=[collision("vehicle")]), 0, 1000.0)
+    assert set(global_record([still, still])["infractions"].values()) == {0.0}
+    empty = global_record([])
+    assert empty["scores"] == {"score_route": 0.0, "score_penalty": 0.0, "score_composed": 0.0}
+    assert empty["scores_std_dev"] == empty["scores"] and empty["infractions"]["collisions_vehicle"] == []
+
+
+def test_route_length_is_the_leaderboards_and_the_centre_line_is_kept(tmp_path):
+    path = tmp_path / "r.xml"
+    path.write_text('<routes><route id="7" town="T">'
+                    '<waypoint x="0" y="0" z="0" yaw="0"/><waypoint x="3" y="4" z="12" yaw="90"/>'
+                    '<waypoint x="3" y="10" yaw="90"/></route></routes>')
+    route = load_routes(path)["7"]
+    # 3-4-12 up, then 6 across and 12 down
+    assert route.leaderboard_length == pytest.approx(13.0 + math.sqrt(36 + 144))
+    record = route_record(episode(), 0, route.leaderboard_length, route.length)
+    assert record["meta"]["route_length"] == pytest.approx(route.leaderboard_length, abs=0.01)
+    assert record["meta"]["centerline_length"] == pytest.approx(route.length, abs=0.01)
+    # a packaged route: the straight lines between its 11 waypoints are shorter than the curved centre line
+    town01 = select_routes("routes_training.xml", ["0"])[0]
+    assert town01.leaderboard_length == pytest.approx(737.42, abs=0.01) and town01.length > 745.0
