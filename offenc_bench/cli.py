@@ -89,9 +89,9 @@ def _parser() -> argparse.ArgumentParser:
     add_video_arguments(videos)
 
     export = commands.add_parser(
-        "export-onnx", help="export an encoder checkpoint to ONNX (inputs clips, outputs fmap, proj)",
+        "export-onnx", help="export an encoder checkpoint to ONNX (input clips, outputs fmap and, if it has one, proj)",
         description="Export an encoder checkpoint written by `offenc-bench pretrain` to an ONNX file with a "
-                    "dynamic batch axis, input 'clips' and outputs 'fmap', 'proj', normalisation inside.")
+                    "dynamic batch axis, input 'clips' and outputs 'fmap' and (with a learned projection) 'proj', normalisation inside.")
     export.add_argument("checkpoint", type=Path, help="encoder checkpoint (.pt) from `offenc-bench pretrain`")
     export.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     export.add_argument("--image-size", type=int, default=None,
@@ -205,7 +205,7 @@ def _export_onnx(registry, args) -> int:
     with torch.inference_mode():
         expected = encoder.eval()(clips)
     got = load_onnx_encoder(args.out)(clips)
-    diff = max((got[k] - expected[k]).abs().max().item() for k in ("fmap", "proj"))
+    diff = max((got[k] - expected[k]).abs().max().item() for k in expected)
     print(f"wrote {args.out} ({scheme}, {image_size} px, opset 17, dynamic batch); "
           f"max |onnxruntime - torch| = {diff:.2e}")
     return 0
@@ -354,6 +354,8 @@ def _report(args) -> int:
     for issue in report.issues:
         console.print(f"[yellow]warning:[/] mixed input accepted (--allow-mixed): {escape(issue.message)}",
                       highlight=False)
+    for warning in report.warnings:
+        console.print(f"[red]warning:[/] {escape(warning)}", highlight=False)
     runs = sum(len(e.runs) for e in report.entries)
     print(f"{args.out}: {len(report.entries)} entries from {runs} runs; leaderboard.md, leaderboard.csv, "
           f"leaderboard.json, index.html, {len(report.figures)} figures (PNG + SVG) in {args.out / 'figures'}")

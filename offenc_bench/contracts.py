@@ -3,11 +3,15 @@
 Everything a plugin author needs to know about the shapes of data is written here:
 
 * An **encoder** is a ``torch.nn.Module`` whose forward takes ``clips`` float32 ``(B, 3, T, H, W)``
-  with values in [0, 1] (T = 4 frames, oldest first) and returns a mapping with ``fmap``
-  ``(B, C, T', H', W')`` (the last conv stage) and ``proj`` ``(B, D)`` (a projection vector).
-  Normalisation (mean/std) belongs inside the encoder so an exported file is self-contained.
-* A **head** reduces those feature taps, parameter-free, once per env step (``reduce``), and builds the
-  trainable actor and critic networks for the reduced shape (``build``).
+  with values in [0, 1] (T = 4 frames, oldest first) and returns a mapping of feature taps: always
+  ``fmap`` ``(B, C, T', H', W')`` (the last conv stage) and, when the encoder has a *learned* projection
+  layer, ``proj`` ``(B, D)`` (that layer's output, e.g. MoCo's or BYOL's projector before BYOL's
+  predictor). An encoder without one returns no ``proj``: a pooling of ``fmap`` is not a projection (it
+  would make a ``proj`` head a copy of an ``fmap`` head), and :func:`offenc_bench.taps.check_taps`
+  refuses it. Normalisation (mean/std) belongs inside the encoder so an exported file is self-contained.
+* A **head** reads one tap (:attr:`HeadSpec.tap`), reduces it, parameter-free, once per env step
+  (``reduce``), and builds the trainable actor and critic networks for the reduced shape (``build``). A
+  suite that pairs a head with an encoder lacking its tap is refused before any work starts.
 * An **environment** is a Gymnasium env whose observation is one RGB frame uint8 ``(H, W, 3)``, whose
   action is ``Box(-1, 1, (1,))`` steering, and whose per-step ``info`` carries ``lane_invasion``,
   ``collision``, ``route_id`` and ``route_completion``.
@@ -26,8 +30,12 @@ if TYPE_CHECKING:  # keep `import offenc_bench` light: torch and gymnasium load 
     import torch
 
 
-#: The feature taps an encoder returns: ``{"fmap": (B,C,T',H',W'), "proj": (B,D)}``.
+#: The feature taps an encoder returns: ``{"fmap": (B,C,T',H',W')}`` plus ``"proj": (B,D)`` when it has a
+#: learned projection (see the module docstring).
 FeatureTaps = Mapping[str, "torch.Tensor"]
+
+#: The taps the contract knows, and the rank (batch axis included) of each. ``fmap`` is required.
+TAP_RANKS: dict[str, int] = {"fmap": 5, "proj": 2}
 
 #: Number of RGB frames stacked into one clip, oldest first (the paper's 4-frame input).
 CLIP_FRAMES = 4
@@ -115,17 +123,25 @@ class HeadSpec:
     Attributes:
         name: the name suites use (``heads: [avg2d_xl]``).
         reduce: parameter-free ``reduce(taps) -> Tensor (B, *feature_shape)``, applied once per env step
-            so that rollout storage holds reduced features, never frames.
+            so that rollout storage holds reduced features, never frames. It reads ``taps[tap]`` only.
         build: ``build(feature_shape, output_dim) -> torch.nn.Module`` mapping ``(B, *feature_shape)`` to
             ``(B, output_dim)``; called once for the actor (``output_dim`` = number of actions) and once for
             the critic (``output_dim`` = 1).
         description: one line shown by ``offenc-bench plugins``.
+        tap: the feature tap ``reduce`` reads (a key of :data:`TAP_RANKS`): ``"fmap"`` or ``"proj"``. The
+            harness refuses the head on an encoder without that tap, results record it, and the report
+            sets the head's score against the probe of this tap.
     """
 
     name: str
     reduce: Callable[[FeatureTaps], torch.Tensor]
     build: Callable[[tuple[int, ...], int], torch.nn.Module]
     description: str = ""
+    tap: str = "fmap"
+
+    def __post_init__(self) -> None:
+        if self.tap not in TAP_RANKS:
+            raise ValueError(f"head {self.name!r}: tap must be one of {sorted(TAP_RANKS)}, got {self.tap!r}")
 
 
 @dataclass(frozen=True)

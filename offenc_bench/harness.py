@@ -41,6 +41,7 @@ from offenc_bench.rl.seeding import seed_everything
 from offenc_bench.runs import is_finished, run_dir, run_id, write_json_atomic
 from offenc_bench.suite import EncoderRef, PluginRef, RunSpec, Suite
 from offenc_bench.suite_corpus import is_pending_data
+from offenc_bench.taps import check_taps
 
 #: Where a suite's pretrained checkpoints are cached, under the run output directory.
 CHECKPOINT_DIR = "checkpoints"
@@ -78,22 +79,38 @@ def build_encoder(
 
 
 def probe_shapes(encoder: torch.nn.Module, frame_shape: tuple[int, ...]) -> dict[str, list[int]]:
-    """One forward pass on a zero clip: the shapes of every feature tap, batch axis dropped."""
+    """One forward pass on two random clips, checked against the tap contract
+    (:func:`offenc_bench.taps.check_taps`): the shapes of every feature tap, batch axis dropped.
+
+    Random clips, not zeros: on a constant input a pooled ``proj`` could not be told from a learned one.
+    """
     height, width, channels = frame_shape
-    clips = torch.zeros(1, channels, CLIP_FRAMES, height, width)
+    clips = torch.rand(2, channels, CLIP_FRAMES, height, width, generator=torch.Generator().manual_seed(0))
     was_training = encoder.training
     encoder.eval()
-    with torch.inference_mode():
-        taps = encoder(clips)
-    encoder.train(was_training)
-    missing = {"fmap", "proj"} - set(taps)
-    if missing:
-        raise ValueError(f"the encoder's output lacks {sorted(missing)}; it must return a mapping with fmap and proj")
+    try:
+        with torch.inference_mode():
+            taps = encoder(clips)
+    finally:
+        encoder.train(was_training)
+    check_taps(taps, batch=2)
     return {name: list(t.shape[1:]) for name, t in taps.items()}
 
 
+class MissingTapError(ValueError):
+    """A head reads a feature tap the encoder does not return (e.g. ``pro1d`` on an encoder without ``proj``)."""
+
+
 def reduced_shape(head: HeadSpec, shapes: dict[str, list[int]]) -> tuple[int, ...]:
-    """The shape ``head.reduce`` makes of taps with ``shapes`` (batch axis dropped)."""
+    """The shape ``head.reduce`` makes of taps with ``shapes`` (batch axis dropped).
+
+    Raises :class:`MissingTapError` when the encoder lacks the tap the head reads.
+    """
+    if head.tap not in shapes:
+        raise MissingTapError(
+            f"head {head.name!r} reads the {head.tap!r} tap, and this encoder returns only {sorted(shapes)} "
+            "(it has no learned projection layer)"
+        )
     taps = {name: torch.zeros(1, *shape) for name, shape in shapes.items()}
     return tuple(head.reduce(taps).shape[1:])
 
@@ -232,10 +249,18 @@ def check_suite(
             raise suite.error(("encoders", i), f"encoder {ref.name!r} with options {ref.options}: {err}") from None
         found["encoders"][ref.name] = shapes
         for j, head_ref in enumerate(suite.config.heads):
+            if not suite.config.runs_pair(ref.name, head_ref.name):
+                continue
             head: HeadSpec = registry.get("head", head_ref.name)
             try:
                 shape = reduced_shape(head, shapes)
                 head.build(shape, 1)
+            except MissingTapError as err:
+                raise suite.error(
+                    ("heads", j), f"{err}: encoder {ref.name!r} cannot feed head {head_ref.name!r}. Leave the pair "
+                    f"out with `exclude: [{{encoder: {ref.name}, head: {head_ref.name}}}]` (patterns such as "
+                    f"\"{head_ref.name.split('_')[0]}_*\" work), or drop the head"
+                ) from None
             except (ValueError, TypeError, RuntimeError) as err:
                 raise suite.error(
                     ("heads", j), f"head {head_ref.name!r} on encoder {ref.name!r} features {shapes}: {err}"
@@ -378,6 +403,7 @@ def execute_run(
         suite_sha256=file_digest(Path(spec.suite_file), 64) if spec.suite_file else None,
         encoder_checkpoint=spec.checkpoint_id,
         encoder_checkpoint_sha256=file_digest(spec.checkpoint, 64) if spec.checkpoint else None,
+        head_tap=head.tap,
     )
     write_result(directory, result, episodes)
     return result

@@ -46,10 +46,10 @@ def _labelled(results: Iterable[Mapping[str, Any]]) -> list[tuple[str, str, Mapp
 
 
 def _probe_r2(result: Mapping[str, Any]) -> float:
-    """Mean held-out probe R^2 over the targets, of the tap the head reads (pro1d: proj, else fmap)."""
+    """Mean held-out probe R^2 over the targets, of the tap the head reads (its recorded ``head_tap``)."""
     from offenc_bench.report.aggregate import probe_tap, probe_values
 
-    return probe_values(result.get("probe")).get(probe_tap(str(result["head"])), float("nan"))
+    return probe_values(result.get("probe")).get(probe_tap(result), float("nan"))
 
 
 def _driving_score(result: Mapping[str, Any]) -> float:

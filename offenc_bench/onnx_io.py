@@ -4,8 +4,9 @@ The ONNX encoder contract (what :func:`export_encoder` writes and :func:`load_on
 
 * one input named ``clips``: float32 ``(batch, 3, T, H, W)``, values in [0, 1], T = 4 frames oldest first;
   the batch axis is dynamic, T, H and W are fixed by the file;
-* two outputs named ``fmap`` (float32, rank 5: ``(batch, C, T', H', W')``) and ``proj`` (float32,
-  rank 2: ``(batch, D)``);
+* an output named ``fmap`` (float32, rank 5: ``(batch, C, T', H', W')``) and, for an encoder with a
+  learned projection layer, one named ``proj`` (float32, rank 2: ``(batch, D)``); an encoder without one
+  has no ``proj`` output (see :mod:`offenc_bench.taps`);
 * normalisation (mean/std) happens inside the graph, so the file is self-contained.
 
 :func:`export_encoder` uses torch's TorchScript-based exporter (``dynamo=False``): it gives opset 17 and
@@ -22,14 +23,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from offenc_bench.contracts import CLIP_FRAMES
+from offenc_bench.contracts import CLIP_FRAMES, TAP_RANKS
 
 INPUT_NAME = "clips"
-OUTPUT_RANKS = {"fmap": 5, "proj": 2}
+OUTPUT_RANKS = TAP_RANKS
+REQUIRED_OUTPUTS = ("fmap",)
 OPSET = 17
 CONTRACT = (
-    "an ONNX encoder has one float32 input 'clips' of rank 5 (batch, 3, T, H, W) and float32 outputs "
-    "'fmap' of rank 5 (batch, C, T', H', W') and 'proj' of rank 2 (batch, D)"
+    "an ONNX encoder has one float32 input 'clips' of rank 5 (batch, 3, T, H, W), a float32 output "
+    "'fmap' of rank 5 (batch, C, T', H', W') and, with a learned projection, 'proj' of rank 2 (batch, D)"
 )
 
 
@@ -38,15 +40,16 @@ class OnnxContractError(ValueError):
 
 
 class _TupleOutputs(torch.nn.Module):
-    """ONNX export wants a tuple, the encoder contract returns a mapping."""
+    """ONNX export wants a tuple, the encoder contract returns a mapping: the taps ``names``, in order."""
 
-    def __init__(self, encoder: torch.nn.Module) -> None:
+    def __init__(self, encoder: torch.nn.Module, names: tuple[str, ...]) -> None:
         super().__init__()
         self.encoder = encoder
+        self.names = names
 
-    def forward(self, clips: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, clips: torch.Tensor) -> tuple[torch.Tensor, ...]:
         taps = self.encoder(clips)
-        return taps["fmap"], taps["proj"]
+        return tuple(taps[name] for name in self.names)
 
 
 def export_encoder(
@@ -65,17 +68,19 @@ def export_encoder(
     encoder.eval()
     example = torch.rand(2, 3, frames, image_size, image_size, generator=torch.Generator().manual_seed(0))
     tmp = out.with_name(f".{out.name}.tmp")
+    with torch.no_grad():
+        names = tuple(name for name in OUTPUT_RANKS if name in encoder(example[:1]))
     try:
         # The encoders' input checks are Python conditionals; tracing them as constants is what we want.
         with torch.no_grad(), warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
             torch.onnx.export(
-                _TupleOutputs(encoder),
+                _TupleOutputs(encoder, names),
                 (example,),
                 str(tmp),
                 input_names=[INPUT_NAME],
-                output_names=list(OUTPUT_RANKS),
-                dynamic_axes={name: {0: "batch"} for name in (INPUT_NAME, *OUTPUT_RANKS)},
+                output_names=list(names),
+                dynamic_axes={name: {0: "batch"} for name in (INPUT_NAME, *names)},
                 opset_version=OPSET,
                 dynamo=False,
             )
@@ -92,8 +97,9 @@ def export_encoder(
     return out
 
 
-def _check_contract(path: Path, session: Any) -> tuple[int, int, int]:
-    """Raise :class:`OnnxContractError` unless the session's graph follows the contract; returns (T, H, W)."""
+def _check_contract(path: Path, session: Any) -> tuple[int, int, int, tuple[str, ...]]:
+    """Raise :class:`OnnxContractError` unless the session's graph follows the contract; returns (T, H, W)
+    and the names of the taps it outputs."""
     inputs = session.get_inputs()
     if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
         names = [i.name for i in inputs]
@@ -114,19 +120,21 @@ def _check_contract(path: Path, session: Any) -> tuple[int, int, int]:
     for name, rank in OUTPUT_RANKS.items():
         output = outputs.get(name)
         if output is None:
+            if name not in REQUIRED_OUTPUTS:
+                continue
             raise OnnxContractError(f"{path}: outputs are {sorted(outputs)}, missing {name!r}; {CONTRACT}")
         if output.type != "tensor(float)" or len(output.shape) != rank:
             raise OnnxContractError(
                 f"{path}: output {name!r} is {output.type} of rank {len(output.shape)}, expected "
                 f"tensor(float) of rank {rank}; {CONTRACT}"
             )
-    return frames, height, width
+    return frames, height, width, tuple(name for name in OUTPUT_RANKS if name in outputs)
 
 
 class OnnxRuntimeEncoder(torch.nn.Module):
     """An ONNX encoder file run by onnxruntime behind the torch encoder interface (frozen, CPU tensors).
 
-    ``forward(clips)`` returns ``{"fmap", "proj"}`` like any encoder, so the harness and heads cannot
+    ``forward(clips)`` returns the file's taps (``{"fmap"[, "proj"]}``) like any encoder, so the harness and heads cannot
     tell it from a torch module. It has no parameters and cannot be trained.
     """
 
@@ -145,7 +153,7 @@ class OnnxRuntimeEncoder(torch.nn.Module):
             self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         except Exception as err:  # onnxruntime raises its own exception types for malformed files
             raise OnnxContractError(f"{self.path}: onnxruntime cannot load it ({err}); {CONTRACT}") from None
-        self.frames, self.height, self.width = _check_contract(self.path, self.session)
+        self.frames, self.height, self.width, self.taps = _check_contract(self.path, self.session)
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
 
     def forward(self, clips: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -154,8 +162,8 @@ class OnnxRuntimeEncoder(torch.nn.Module):
             raise ValueError(f"{self.path.name} expects clips (B, {', '.join(map(str, expected))}), "
                              f"got {tuple(clips.shape)}")
         array = np.ascontiguousarray(clips.detach().cpu().numpy(), dtype=np.float32)
-        fmap, proj = self.session.run(list(OUTPUT_RANKS), {INPUT_NAME: array})
-        return {"fmap": torch.from_numpy(fmap), "proj": torch.from_numpy(proj)}
+        values = self.session.run(list(self.taps), {INPUT_NAME: array})
+        return {name: torch.from_numpy(value) for name, value in zip(self.taps, values, strict=True)}
 
 
 def load_onnx_encoder(path: str | Path, threads: int | None = None) -> OnnxRuntimeEncoder:

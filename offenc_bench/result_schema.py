@@ -106,6 +106,9 @@ class ResultDocument(_Closed):
     suite: str
     encoder: str
     head: str
+    # The feature tap the head reads (HeadSpec.tap: fmap or proj); absent in files written before it was
+    # recorded, where readers fall back to the head's name (pro1d heads read proj).
+    head_tap: Literal["fmap", "proj"] | None = None
     algorithm: str
     seed: int
     env: str

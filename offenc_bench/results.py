@@ -148,6 +148,7 @@ def build_result(
     suite_sha256: str | None = None,
     encoder_checkpoint: str | None = None,
     encoder_checkpoint_sha256: str | None = None,
+    head_tap: str | None = None,
 ) -> dict[str, Any]:
     """Assemble the ``result.json`` document (see the module docstring for the fields), digest included."""
     document = {
@@ -156,6 +157,7 @@ def build_result(
         "suite": config["suite"],
         "encoder": config["encoder"]["name"],
         "head": config["head"]["name"],
+        "head_tap": head_tap,
         "algorithm": config["algorithm"]["name"],
         "seed": config["seed"],
         "env": config["env"]["name"],

@@ -107,4 +107,6 @@ def _write_report(out: Path, directories: list[Path], console: Console) -> None:
     except ReportError as err:  # e.g. a plugin's result the report cannot read
         console.print(f"no report written: {escape(str(err))}; build one with `offenc-bench report`", highlight=False)
         return
+    for warning in report.warnings:
+        console.print(f"[red]warning:[/] {escape(warning)}", highlight=False)
     console.print(f"report: {report.out / 'index.html'} ({len(report.figures)} figures)", highlight=False)

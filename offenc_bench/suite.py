@@ -14,6 +14,7 @@ encoders x heads x seeds trained by one algorithm under one budget::
       - {name: moco, options: {width: 16}, checkpoint: checkpoints/moco.pt}
       - {name: byol, options: {width: 16}, pretrain: {data: videos/, steps: 2000, lr: 1.0e-3}}
     heads: [avg1d_s, pro1d_s]
+    exclude: [{encoder: dpc, head: "pro1d_*"}]   # cells not to run (dpc has no proj tap)
     algorithm: {name: ppo, options: {learning_rate: 3.0e-4}}
     seeds: [0, 1, 2]
     num_envs: 10
@@ -34,6 +35,7 @@ what is allowed.
 from __future__ import annotations
 
 import copy
+import fnmatch
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -189,6 +191,18 @@ class CorpusConfig(_Strict):
     env: str = Field("highway", description="simulator that renders (see `offenc-bench make-videos --help`)")
 
 
+class ExcludeRule(_Strict):
+    """A cell of the encoder x head matrix not to run: ``{encoder: dpc, head: "pro1d_*"}`` (shell-style
+    patterns on plugin names), for pairs that cannot be made, such as a ``proj`` head on an encoder
+    without a learned projection."""
+
+    encoder: str = Field(description="encoder name or pattern")
+    head: str = Field(description="head name or pattern")
+
+    def matches(self, encoder: str, head: str) -> bool:
+        return fnmatch.fnmatchcase(encoder, self.encoder) and fnmatch.fnmatchcase(head, self.head)
+
+
 class SuiteConfig(_Strict):
     suite: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="suite name (used in directory names)")
     description: str = ""
@@ -197,6 +211,7 @@ class SuiteConfig(_Strict):
     episode: EpisodeConfig = Field(default_factory=EpisodeConfig)
     encoders: list[EncoderRef] = Field(min_length=1)
     heads: list[PluginRef] = Field(min_length=1)
+    exclude: list[ExcludeRule] = Field(default_factory=list, description="encoder x head pairs not to run")
     algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
     seeds: list[int] = Field(min_length=1)
     num_envs: int = Field(10, gt=0, le=256)
@@ -218,6 +233,10 @@ class SuiteConfig(_Strict):
         if len(set(value)) != len(value):
             raise ValueError(f"seeds must be distinct, got {value}")
         return value
+
+    def runs_pair(self, encoder: str, head: str) -> bool:
+        """False when an ``exclude`` rule removes this encoder x head cell."""
+        return not any(rule.matches(encoder, head) for rule in self.exclude)
 
 
 # ---------------------------------------------------------------------------------------- loading
@@ -249,6 +268,7 @@ class RunSpec:
     probe_data: str | None = None
     evaluation: EvaluationConfig = EvaluationConfig()
     suite_file: str | None = None
+    exclude: tuple[ExcludeRule, ...] = ()
 
     @property
     def reward(self) -> RewardCoefficients:
@@ -273,6 +293,8 @@ class RunSpec:
             config["encoder_checkpoint"] = self.checkpoint_id
         if self.probe is not None:  # only when asked for, so runs without a probe keep their ids
             config["probe"] = self.probe.model_dump()
+        if self.exclude:  # the report needs it to tell a left-out cell from a missing one
+            config["exclude"] = [rule.model_dump() for rule in self.exclude]
         return config
 
 
@@ -297,7 +319,7 @@ class Suite:
         return path if path.is_absolute() else self.path.parent / path
 
     def runs(self) -> list[RunSpec]:
-        """The matrix encoders x heads x seeds, in that nesting order."""
+        """The matrix encoders x heads x seeds, in that nesting order, less the ``exclude`` cells."""
         c = self.config
         return [
             RunSpec(
@@ -317,9 +339,11 @@ class Suite:
                 probe_data=str(self.path.parent / c.probe.data) if c.probe else None,
                 evaluation=c.evaluation,
                 suite_file=str(self.path),
+                exclude=tuple(c.exclude),
             )
             for encoder in c.encoders
             for head in c.heads
+            if c.runs_pair(encoder.name, head.name)
             for seed in c.seeds
         ]
 
@@ -490,6 +514,13 @@ def load_suite(
                 f"route {route_id!r} is not in {route_file.name}; it has ids {', '.join(available)}",
             )
     routes = tuple(available[i] for i in config.routes.ids)
+    pairs = [(e.name, h.name) for e in config.encoders for h in config.heads]
+    for i, rule in enumerate(config.exclude):
+        if not any(rule.matches(*pair) for pair in pairs):
+            raise fail(("exclude", i), f"{{encoder: {rule.encoder}, head: {rule.head}}} matches no encoder x head "
+                                       "pair of this suite; remove the rule or fix its names")
+    if config.exclude and not any(config.runs_pair(*pair) for pair in pairs):
+        raise fail(("exclude",), "these rules remove every encoder x head pair; nothing would run")
 
     algorithm_options = dict(config.algorithm.options)
     if registry is not None:

@@ -135,13 +135,22 @@ def write_run(
     with_probe: bool = False,
     image_size: int = 32,
     encoder_options: dict[str, Any] | None = None,
+    curves_of: tuple[str, str] | None = None,
+    exclude: list[dict[str, str]] | None = None,
 ) -> Path:
-    """Write one run directory ``root/<suite>/<encoder>-<head>-s<seed>`` with the real writer."""
+    """Write one run directory ``root/<suite>/<encoder>-<head>-s<seed>`` with the real writer.
+
+    ``curves_of=(encoder, head)`` gives it exactly the episodes that entry's run of this seed gets.
+    """
     skill = SKILL.get(encoder, 0.5) * HEAD_SKILL.get(head, 0.8)
     run_id = f"{encoder}-{head}-s{seed}"
     directory = root / suite / run_id
     cfg = config(suite, encoder, head, seed, image_size, encoder_options)
-    history = make_episodes(skill, episodes, seed=zlib.crc32(run_id.encode()))
+    if exclude:
+        cfg["exclude"] = exclude
+    source = curves_of or (encoder, head)
+    history = make_episodes(SKILL.get(source[0], 0.5) * HEAD_SKILL.get(source[1], 0.8), episodes,
+                            seed=zlib.crc32(f"{source[0]}-{source[1]}-s{seed}".encode()))
     result = build_result(
         run_id=run_id,
         config=cfg,

@@ -49,6 +49,7 @@ def test_run_writes_one_result_per_seed_with_the_documented_fields(finished):
                 "provenance", "wall_time_s", "episodes"):
         assert key in data, key
     assert data["encoder"] == "random" and data["head"] == "avg1d_s" and data["env"] == "highway"
+    assert data["head_tap"] == "fmap"  # the head plugin's declared tap, which the report reads
     assert data["routes"] == {"file": "routes_training.xml", "ids": ["31"]}
     assert data["config"]["algorithm"]["options"]["gamma"] == 0.9  # paper default resolved in
     assert data["encoder_shapes"]["fmap"][0] == 64  # 8 * width

@@ -12,6 +12,7 @@ import torch
 from offenc_bench.checkpoints import CheckpointError
 from offenc_bench.plugins import build_registry
 from offenc_bench.pretrain import pretrain
+from offenc_bench.taps import check_taps
 from offenc_bench_plugins.encoders import dpc
 from offenc_bench_plugins.encoders.convgru import ConvGRU
 from offenc_bench_plugins.encoders.resnet3d import feature_shapes
@@ -65,8 +66,10 @@ def test_rl_encoder_follows_the_contract():
     with torch.no_grad():
         taps = encoder(torch.rand(3, 3, 4, 32, 32))
     assert taps["fmap"].shape == (3, 64, 1, 2, 2)
-    assert torch.allclose(taps["proj"], taps["fmap"].mean(dim=(2, 3, 4)))
-    assert feature_shapes(dpc.build(width=8, taps="context"), 32) == {"fmap": (64, 1, 2, 2), "proj": (64,)}
+    # DPC trains no projection: no proj tap (a pooled fmap would make pro1d a copy of avg1d)
+    assert set(taps) == {"fmap"}
+    check_taps(taps, batch=3)
+    assert feature_shapes(dpc.build(width=8, taps="context"), 32) == {"fmap": (64, 1, 2, 2)}
     assert "taps" not in encoder.options and encoder.options["gru_kernel"] == 1
     assert "proj_dim" not in encoder.options
 

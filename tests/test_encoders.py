@@ -53,7 +53,8 @@ def test_output_shapes(options, size, fmap):
 def test_paper_preset_reaches_the_paper_shape():
     model = build_resnet3d({"preset": "paper"})
     assert model.options == {**model.options, "width": 64, "maxpool": True, "out_channels": 2048}
-    assert feature_shapes(model, 128) == {"fmap": (2048, 1, 4, 4), "proj": (128,)}
+    # the paper: "the 2048 features from the projection layer"
+    assert feature_shapes(model, 128) == {"fmap": (2048, 1, 4, 4), "proj": (2048,)}
 
 
 def test_explicit_options_override_the_preset():

@@ -12,6 +12,7 @@ from torch import nn
 from offenc_bench.checkpoints import CheckpointError
 from offenc_bench.plugins import build_registry
 from offenc_bench.pretrain import pretrain
+from offenc_bench.taps import check_taps
 from offenc_bench_plugins.encoders import centernet, yolopv2
 from offenc_bench_plugins.encoders.multitask_heads import pyramid_features, segmentation_loss
 from offenc_bench_plugins.encoders.own_encoder import ContractError
@@ -110,7 +111,8 @@ def test_head_shapes(options, grid):
     assert out["drivable"].shape == out["lanes"].shape == (2, 48, 48)
     # The pyramid walk is the backbone's own forward: its last map is the RL-facing fmap.
     assert torch.allclose(fmap, taps["fmap"]) and len(levels) == 3
-    assert torch.allclose(taps["proj"], taps["fmap"].mean(dim=(2, 3, 4)))
+    assert set(taps) == {"fmap"}  # the supervised heads train no projection: no proj tap
+    check_taps(taps, batch=2)
     assert feature_shapes(encoder, 48)["fmap"] == (64, 1, 3 if grid == 12 else 2, 3 if grid == 12 else 2)
 
 
@@ -238,15 +240,16 @@ def test_bad_labels_and_options_name_the_fix():
 
 # ----------------------------------------------------------------------------- own encoder (TorchScript)
 class ClipModel(nn.Module):
-    """A user's clip encoder: (B, 3, T, H, W) -> {"fmap", "proj"}."""
+    """A user's clip encoder with a learned projection: (B, 3, T, H, W) -> {"fmap", "proj"}."""
 
     def __init__(self) -> None:
         super().__init__()
         self.conv = nn.Conv3d(3, 6, 3, stride=(1, 2, 2), padding=1)
+        self.head = nn.Linear(6, 4)
 
     def forward(self, clips: torch.Tensor) -> dict[str, torch.Tensor]:
         fmap = torch.relu(self.conv(clips))
-        return {"fmap": fmap, "proj": fmap.mean(dim=(2, 3, 4))}
+        return {"fmap": fmap, "proj": self.head(fmap.mean(dim=(2, 3, 4)))}
 
 
 class FrameModel(nn.Module):
@@ -268,7 +271,7 @@ class WrongKeys(ClipModel):
 class WrongRank(ClipModel):
     def forward(self, clips: torch.Tensor) -> dict[str, torch.Tensor]:
         fmap = self.conv(clips)
-        return {"fmap": fmap.mean(dim=2), "proj": fmap.mean(dim=(2, 3, 4))}
+        return {"fmap": fmap.mean(dim=2), "proj": self.head(fmap.mean(dim=(2, 3, 4)))}
 
 
 def script(module: nn.Module, path) -> str:
@@ -288,7 +291,7 @@ def test_own_clip_encoder_from_torchscript(tmp_path):
     with torch.no_grad():
         taps, expected = encoder(clips), model(clips)
     assert torch.allclose(taps["fmap"], expected["fmap"]) and torch.allclose(taps["proj"], expected["proj"])
-    assert feature_shapes(encoder, 32) == {"fmap": (6, 4, 16, 16), "proj": (6,)}
+    assert feature_shapes(encoder, 32) == {"fmap": (6, 4, 16, 16), "proj": (4,)}
     encoder.eval().requires_grad_(False)  # what the harness does to a frozen encoder
     with pytest.raises(TypeError, match="already trained"):
         yolopv2.build_objective(encoder, {})
@@ -302,14 +305,14 @@ def test_own_frame_encoder_is_applied_per_frame(tmp_path):
     with torch.no_grad():
         taps = encoder(clips)
         per_frame = torch.stack([model(clips[:, :, t]) for t in range(4)], dim=2)
-    assert taps["fmap"].shape == (2, 5, 4, 8, 8) and taps["proj"].shape == (2, 5)
+    assert taps["fmap"].shape == (2, 5, 4, 8, 8) and set(taps) == {"fmap"}  # a frame backbone has no proj
     assert torch.allclose(taps["fmap"], per_frame, atol=1e-6)
 
 
 @pytest.mark.parametrize(
     ("model", "layout", "message"),
     [
-        (WrongKeys(), "clip", r"(?s)lacks \['fmap', 'proj'\].*a 'clip' encoder must map clips"),
+        (WrongKeys(), "clip", r"(?s)lacks \['fmap'\].*a 'clip' encoder must map clips"),
         (
             WrongRank(),
             "clip",

@@ -15,7 +15,13 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from offenc_bench.report.aggregate import Entry, Settings, build_entries, pairwise_improvements
+from offenc_bench.report.aggregate import (
+    Entry,
+    Settings,
+    build_entries,
+    identical_curve_warnings,
+    pairwise_improvements,
+)
 from offenc_bench.report.figures import Figure, write_figures
 from offenc_bench.report.html import to_html
 from offenc_bench.report.load import (
@@ -51,6 +57,7 @@ class Report:
     entries: list[Entry]
     figures: list[Figure]
     issues: list[Issue]
+    warnings: list[str]  # rows that do not measure what their names say (identical curves)
 
 
 def build_report(
@@ -70,6 +77,7 @@ def build_report(
     rows = flat_rows(entries)
     columns = display_columns(rows, settings)
     meta = metadata(loaded.runs, settings, loaded.issues)
+    meta["warnings"] = identical_curve_warnings(entries)
     pairs = pairwise_improvements(entries, settings)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -86,4 +94,5 @@ def build_report(
         (out / name).chmod(0o644)  # atomic writes create 0600 files; a report is meant to be shared
         files.append(out / name)
     files += [path for figure in figures for path in (figure.png, figure.svg)]
-    return Report(out=out, files=files, entries=entries, figures=figures, issues=loaded.issues)
+    return Report(out=out, files=files, entries=entries, figures=figures, issues=loaded.issues,
+                  warnings=meta["warnings"])

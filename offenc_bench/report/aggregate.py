@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,8 +34,9 @@ from offenc_bench.stats import (
 
 #: The encoder the paper compares the offline-trained ones against (trained by the RL loss).
 END_TO_END = "e2e"
-#: Heads whose network reads the ``proj`` tap; every other head reads ``fmap`` (see the README's heads).
-PROJ_HEAD_PREFIXES = ("pro1d",)
+#: For results written before ``head_tap`` was recorded: heads whose network reads the ``proj`` tap (every
+#: other built-in head reads ``fmap``). Newer results say which tap their head read.
+LEGACY_PROJ_HEAD_PREFIXES = ("pro1d",)
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,7 @@ class Entry:
     probe: dict[str, float] = field(default_factory=dict)  # tap or "tap.target" -> median R^2 over runs
     baseline: str | None = None
     improvement: Interval | None = None  # P(this > baseline with the same head)
+    identical_to: list[str] = field(default_factory=list)  # entries whose curves equal this one's, seed by seed
 
     @property
     def key(self) -> tuple[str, str, str]:
@@ -92,7 +94,7 @@ class Entry:
     @property
     def probe_tap(self) -> str:
         """The feature tap this entry's head reads (the one its probe R^2 is set against)."""
-        return probe_tap(self.head)
+        return probe_tap(self.runs[0].data)
 
 
 def per_route_rewards(run: RunResult, window: int = LAST_WINDOW) -> dict[str, float]:
@@ -116,9 +118,13 @@ def per_route_scores(run: RunResult) -> dict[str, dict[str, float]]:
     }
 
 
-def probe_tap(head: str) -> str:
-    """The feature tap a head reads: ``proj`` for the projection heads, else ``fmap``."""
-    return "proj" if head.startswith(PROJ_HEAD_PREFIXES) else "fmap"
+def probe_tap(result: Mapping[str, Any]) -> str:
+    """The feature tap a result's head read: its recorded ``head_tap`` (the head plugin's ``HeadSpec.tap``);
+    for older results without it, ``proj`` for the built-in projection heads and ``fmap`` otherwise."""
+    tap = result.get("head_tap")
+    if tap:
+        return str(tap)
+    return "proj" if str(result["head"]).startswith(LEGACY_PROJ_HEAD_PREFIXES) else "fmap"
 
 
 def probe_values(probe: dict[str, Any] | None) -> dict[str, float]:
@@ -208,8 +214,46 @@ def build_entries(runs: Sequence[RunResult], settings: Settings | None = None) -
         if base is not None and base is not entry:
             entry.baseline = base.encoder
             entry.improvement = improvement(entry, base, settings)
+    flag_identical_curves(entries)
     entries.sort(key=lambda e: (e.suite, -_sortable(e.last["reward"]), e.encoder, e.head))
     return entries
+
+
+def _curve_key(run: RunResult) -> str:
+    """A digest of a run's per-episode curve (reward, steps, lane invasions, collisions, route)."""
+    import hashlib
+    import json
+
+    rows = [[e["route_id"], e["reward"], e["steps"], e["lane_invasions"], e["collisions"]] for e in run.episodes]
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
+
+
+def flag_identical_curves(entries: Sequence[Entry]) -> None:
+    """Set ``identical_to`` on every pair of entries of one suite whose runs have identical curves for
+    every seed they share: two rows measuring one thing (e.g. a ``proj`` tap that is a pooling of ``fmap``
+    fed to ``pro1d`` and ``avg1d``), which must not be read as two results."""
+    curves = {id(e): {r.seed: _curve_key(r) for r in e.runs} for e in entries}
+    for i, a in enumerate(entries):
+        for b in entries[i + 1 :]:
+            if a.suite != b.suite:
+                continue
+            shared = curves[id(a)].keys() & curves[id(b)].keys()
+            if shared and all(curves[id(a)][s] == curves[id(b)][s] for s in shared):
+                a.identical_to.append(b.name)
+                b.identical_to.append(a.name)
+
+
+def identical_curve_warnings(entries: Sequence[Entry]) -> list[str]:
+    """One sentence per pair of entries with identical curves (see :func:`flag_identical_curves`)."""
+    seen, out = set(), []
+    for e in entries:
+        for other in e.identical_to:
+            pair = tuple(sorted((f"{e.suite}:{e.name}", f"{e.suite}:{other}")))
+            if pair not in seen:
+                seen.add(pair)
+                out.append(f"{e.suite}: {pair[0].split(':', 1)[1]} and {pair[1].split(':', 1)[1]} have identical "
+                           "learning curves for every seed: the two rows measure one thing, not two results")
+    return out
 
 
 def baseline_for(
@@ -309,7 +353,7 @@ def rules(settings: Settings) -> dict[str, str]:
             "Linear-probe R^2 (see offenc_bench.probe): per run and feature tap, the mean held-out R^2 "
             "over the targets (lateral offset, heading error, gap ahead); each row: median over the "
             "runs that have a probe. The scatter sets the paper-view reward against the R^2 of the tap "
-            "the head reads (proj for pro1d heads, fmap otherwise)."
+            "the head reads (the result's head_tap: proj for pro1d heads, fmap for the others)."
         ),
         "sorting": "Rows sorted by suite, then paper-view reward, best first.",
     }

@@ -295,7 +295,7 @@ def probe_vs_score(entries: Sequence[Entry], out: Path, settings: Settings) -> l
             "probe-vs-score",
             "RL score vs probe R^2",
             "Each entry's paper-view reward against the held-out linear-probe R^2 (median over runs) of "
-            "the feature tap its head reads: proj for pro1d heads, fmap otherwise; the title gives "
+            "the feature tap its head reads (the result's head_tap); the title gives "
             "Spearman's rank correlation over the entries.",
         )
     ]

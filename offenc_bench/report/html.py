@@ -21,6 +21,8 @@ body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; margin:
        padding: 0 16px; color: #1d2433; }
 h1 { font-size: 22px; margin-bottom: 4px; } h2 { font-size: 17px; margin-top: 28px; }
 .meta { color: #556; } .issues { background: #fff4e0; border-left: 4px solid #e6a23c; padding: 6px 12px; }
+.warnings { background: #fde8e8; border-left: 4px solid #c0392b; padding: 6px 12px; color: #7b1d1d; }
+tr.flagged td { background: #fde8e8; color: #a31515; }
 .wrap { overflow-x: auto; }
 table { border-collapse: collapse; font-variant-numeric: tabular-nums; }
 th, td { padding: 4px 8px; border-bottom: 1px solid #dde1ea; white-space: nowrap; }
@@ -91,7 +93,8 @@ def table_html(rows: Sequence[dict[str, Any]], columns: Sequence[Column]) -> str
             f"{_cell(c.cell(row))}</td>"
             for c in columns
         )
-        body.append(f"<tr>{cells}</tr>")
+        flagged = ' class="flagged"' if row.get("identical_curves") else ""
+        body.append(f"<tr{flagged}>{cells}</tr>")
     return (
         f'<div class="wrap"><table id="leaderboard"><thead><tr>{head}</tr></thead>'
         f"<tbody>{''.join(body)}</tbody></table></div>"
@@ -138,9 +141,13 @@ def to_html(
 ) -> str:
     """The self-contained report page."""
     issues = ""
+    if meta.get("warnings"):
+        items = "".join(f"<li>{html.escape(w)}</li>" for w in meta["warnings"])
+        issues += (f'<div class="warnings"><b>Warning: these rows do not measure what their names say:</b>'
+                   f"<ul>{items}</ul></div>")
     if meta["accepted_issues"]:
         items = "".join(f"<li>{html.escape(i['message'])}</li>" for i in meta["accepted_issues"])
-        issues = f'<div class="issues"><b>Mixed input, accepted with --allow-mixed:</b><ul>{items}</ul></div>'
+        issues += f'<div class="issues"><b>Mixed input, accepted with --allow-mixed:</b><ul>{items}</ul></div>'
     rules = "".join(
         f"<li><b>{html.escape(k.replace('_', ' '))}</b>: {html.escape(v)}</li>"
         for k, v in meta["rules"].items()

@@ -528,8 +528,11 @@ def find_inconsistencies(runs: Sequence[RunResult]) -> list[Issue]:
         seeds = sorted({run.seed for run in suite_runs})
         encoders = sorted({e for e, _ in entries})
         heads = sorted({h for _, h in entries})
+        excluded = _excluded_cells(suite_runs)
         for encoder in encoders:
             for head in heads:
+                if (encoder, head) in excluded:
+                    continue
                 have = sorted({r.seed for r in entries.get((encoder, head), [])})
                 missing = [s for s in seeds if s not in have]
                 if not missing:
@@ -553,6 +556,21 @@ def find_inconsistencies(runs: Sequence[RunResult]) -> list[Issue]:
                         )
                     )
     return issues
+
+
+def _excluded_cells(runs: Sequence[RunResult]) -> set[tuple[str, str]]:
+    """The (encoder label, head label) cells the suite's ``exclude`` rules leave out (recorded in each
+    result's config), so the completeness check does not count them as missing."""
+    from offenc_bench.suite import ExcludeRule
+
+    rules = {json.dumps(rule, sort_keys=True) for r in runs for rule in r.data["config"].get("exclude", [])}
+    if not rules:
+        return set()
+    parsed = [ExcludeRule.model_validate(json.loads(rule)) for rule in rules]
+    encoders = {r.encoder_label: str(r.data["encoder"]) for r in runs}
+    heads = {r.head_label: str(r.data["head"]) for r in runs}
+    return {(e, h) for e, en in encoders.items() for h, hn in heads.items()
+            if any(rule.matches(en, hn) for rule in parsed)}
 
 
 def _seeds(seeds: Iterable[int]) -> str:

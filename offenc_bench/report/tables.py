@@ -79,6 +79,7 @@ def flat_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
                 _put(row, f"{name}_iqm", e.scores.get(name))
         for key in probes:
             row[f"probe_{key.replace('.', '_')}"] = _number(e.probe.get(key))
+        row["identical_curves"] = " ".join(e.identical_to) or None
         rows.append(row)
     return rows
 
@@ -159,6 +160,11 @@ def display_columns(rows: Sequence[dict[str, Any]], settings: Settings) -> list[
                     lambda r, k=f"{name}_iqm": r[k],
                 )
             )
+    if any(r.get("identical_curves") for r in rows):
+        columns.append(Column(
+            "flag", lambda r: f"IDENTICAL CURVES to {r['identical_curves']}" if r.get("identical_curves") else "",
+            lambda r: r.get("identical_curves"), numeric=False,
+        ))
     # Mean R^2 over targets per tap; the per-target values are in the CSV and JSON.
     for key in (k for k in (rows[0] if rows else {}) if k.startswith("probe_") and k.count("_") == 1):
         title = f"probe R^2 {key.removeprefix('probe_')}"
@@ -294,6 +300,9 @@ def to_markdown(
         f"{', '.join(str(v) for v in meta['schema_versions'])}; {meta['generated_by']}.",
         "",
     ]
+    if meta.get("warnings"):
+        lines += ["**Warning: these rows do not measure what their names say:**", ""]
+        lines += [f"- {_md_escape(w)}" for w in meta["warnings"]] + [""]
     if meta["accepted_issues"]:
         lines += ["**Mixed input, accepted with --allow-mixed:**", ""]
         lines += [f"- {_md_escape(i['message'])}" for i in meta["accepted_issues"]] + [""]

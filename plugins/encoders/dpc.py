@@ -22,8 +22,9 @@ augmentation be consistent across the N blocks, or the future is not predictable
 The RL-facing module (what ``build`` returns) is :class:`DPCEncoder`: the backbone plus the ConvGRU.
 With ``taps: backbone`` (default) ``fmap`` is the backbone's last stage ``(C, T', H', W')``, which is
 the feature the dense InfoNCE shapes; with ``taps: context`` it is the ConvGRU state after one step on
-the clip, ``(C, 1, H', W')``. ``proj`` is the global average of ``fmap`` (``D = C``): DPC trains no
-projection head, so the backbone's projection MLP is dropped rather than left random. The paper's DPC
+the clip, ``(C, 1, H', W')``. There is no ``proj`` tap: DPC trains no projection head, so the backbone's
+projection MLP is dropped rather than left random, and a pooling of ``fmap`` would only copy what the
+``avg1d`` heads read; the ``pro1d`` heads are refused on ``dpc`` (the paper's DPC rows use the map too). The paper's DPC
 actor-critic input is (8, 8, 128): ``preset: paper`` here means width 64, no stem max-pool and a 1x1x1
 projection to 128 channels, which gives ``fmap (128, 1, 8, 8)`` at 128 px (``width: 16`` alone gives
 the same shape with a narrower network).
@@ -71,10 +72,10 @@ SCHEME_DEFAULTS: dict[str, Any] = {"blocks": 8, "pred_steps": 3, "temperature": 
 
 
 class DPCEncoder(nn.Module):
-    """The RL-facing DPC module: clips ``(B, 3, T, H, W)`` -> ``{"fmap", "proj"}`` (see the module doc).
+    """The RL-facing DPC module: clips ``(B, 3, T, H, W)`` -> ``{"fmap"}`` (see the module doc).
 
     Attributes:
-        backbone: the 3D-ResNet18 (its projection MLP replaced by the identity).
+        backbone: the 3D-ResNet18 (its projection MLP dropped).
         aggregator: the ConvGRU over block features, trained by the DPC objective.
         taps: ``"backbone"`` or ``"context"``: which map ``fmap`` is.
         options: the resolved options that determine the weights (backbone and ``gru_kernel``; not
@@ -83,8 +84,7 @@ class DPCEncoder(nn.Module):
 
     def __init__(self, backbone: ResNet3d, taps: str, gru_kernel: int) -> None:
         super().__init__()
-        backbone.proj = nn.Identity()  # DPC trains no projection head; see the module docstring
-        backbone.options.pop("proj_dim", None)
+        backbone.drop_projection()  # DPC trains no projection head; see the module docstring
         self.backbone = backbone
         self.channels = backbone.fmap_channels
         self.aggregator = ConvGRU(self.channels, self.channels, gru_kernel)
@@ -101,7 +101,7 @@ class DPCEncoder(nn.Module):
             fmap = self.aggregator(self.block_features(clips).unsqueeze(1)).unsqueeze(2)
         else:
             fmap = self.backbone(clips)["fmap"]
-        return {"fmap": fmap, "proj": fmap.mean(dim=(2, 3, 4))}
+        return {"fmap": fmap}
 
 
 @dataclass
@@ -245,8 +245,8 @@ def _build(options: Mapping[str, Any], saved: Mapping[str, Any] | None = None) -
         raise ValueError(f"dpc option 'gru_kernel' must be a positive odd integer (1 or 3), got {kernel!r}")
     if "proj_dim" in options:
         raise ValueError(
-            "dpc has no option 'proj_dim': its proj is the global average of fmap (D = C); "
-            "set 'out_channels' to change C"
+            "dpc has no option 'proj_dim': it trains no projection, so it has no proj tap; "
+            "set 'out_channels' to change fmap's C"
         )
     defaults = {**DEFAULTS, **saved}
     preset = options.pop("preset", None)

@@ -3,11 +3,13 @@
 Two layouts (``layout`` option of the ``yolopv2`` plugin's ``build(torchscript=PATH, ...)``):
 
 * ``"clip"``: the scripted module takes ``clips`` float32 ``(B, 3, T, H, W)`` in [0, 1] and returns a
-  dict ``{"fmap": (B, C, T', H', W'), "proj": (B, D)}`` or a tuple ``(fmap, proj)``: the full contract.
+  dict ``{"fmap": (B, C, T', H', W'), "proj": (B, D)}`` or a tuple ``(fmap, proj)``: the full contract;
+  a module without a learned projection returns ``{"fmap": ...}`` alone (or just the tensor).
 * ``"frame"``: the scripted module is a 2-D single-frame backbone, images ``(N, 3, H, W)`` in [0, 1] ->
   a feature map ``(N, C, H', W')`` (a tensor, or a dict/tuple whose first entry or ``"fmap"`` is it). It
   is applied to every frame (the B*T frames in one batch) and the maps are stacked over time:
-  ``fmap (B, C, T, H', W')``, ``proj`` = its global average ``(B, C)``.
+  ``fmap (B, C, T, H', W')``, and no ``proj`` (a pooling of ``fmap`` is not a learned projection, so the
+  ``pro1d`` heads are refused on it; see :mod:`offenc_bench.taps`).
 
 Normalisation (mean/std) is the scripted module's business, as for every encoder. Outputs are checked on
 every call (cheap: type, keys, rank, batch size, dtype) and once at load with a zero clip of
@@ -29,7 +31,8 @@ LAYOUTS = ("clip", "frame")
 
 CLIP_CONTRACT = (
     "a 'clip' encoder must map clips float32 (B, 3, T, H, W) to a dict {'fmap': (B, C, T', H', W'), "
-    "'proj': (B, D)} or a tuple (fmap, proj) of float tensors"
+    "'proj': (B, D)} or a tuple (fmap, proj) of float tensors ('proj' only with a learned projection: "
+    "{'fmap': ...} or the fmap tensor alone otherwise)"
 )
 FRAME_CONTRACT = (
     "a 'frame' encoder must map images float32 (N, 3, H, W) to a float feature map (N, C, H', W') "
@@ -62,22 +65,23 @@ def _check_tensor(name: str, value: Any, rank: int, batch: int, contract: str) -
 
 
 def clip_taps(output: Any, batch: int) -> dict[str, torch.Tensor]:
-    """Check a 'clip' module's output and return it as ``{"fmap", "proj"}``."""
+    """Check a 'clip' module's output and return it as ``{"fmap"[, "proj"]}``."""
     if isinstance(output, Mapping):
-        missing = {"fmap", "proj"} - set(output)
-        if missing:
+        if "fmap" not in output:
             raise ContractError(
-                f"the encoder's output lacks {sorted(missing)} (got {_describe(output)}); {CLIP_CONTRACT}"
+                f"the encoder's output lacks ['fmap'] (got {_describe(output)}); {CLIP_CONTRACT}"
             )
-        fmap, proj = output["fmap"], output["proj"]
+        fmap, proj = output["fmap"], output.get("proj")
     elif isinstance(output, tuple | list) and len(output) == 2:
         fmap, proj = output
+    elif isinstance(output, torch.Tensor):
+        fmap, proj = output, None
     else:
         raise ContractError(f"the encoder returned {_describe(output)}; {CLIP_CONTRACT}")
-    return {
-        "fmap": _check_tensor("fmap", fmap, 5, batch, CLIP_CONTRACT),
-        "proj": _check_tensor("proj", proj, 2, batch, CLIP_CONTRACT),
-    }
+    taps = {"fmap": _check_tensor("fmap", fmap, 5, batch, CLIP_CONTRACT)}
+    if proj is not None:
+        taps["proj"] = _check_tensor("proj", proj, 2, batch, CLIP_CONTRACT)
+    return taps
 
 
 def frame_map(output: Any, batch: int) -> torch.Tensor:
@@ -117,8 +121,7 @@ class FrameEncoder(nn.Module):
         b, _, t, h, w = clips.shape
         frames = clips.transpose(1, 2).reshape(b * t, 3, h, w)
         maps = frame_map(self.module(frames), b * t)
-        fmap = maps.view(b, t, *maps.shape[1:]).transpose(1, 2)  # (B, C, T, H', W')
-        return {"fmap": fmap, "proj": fmap.mean(dim=(2, 3, 4))}
+        return {"fmap": maps.view(b, t, *maps.shape[1:]).transpose(1, 2)}  # (B, C, T, H', W')
 
 
 def load_torchscript(path: str | Path, layout: str = "clip", probe_size: int | None = 64) -> nn.Module:

@@ -14,14 +14,16 @@ Layout (``w`` = ``width``)::
     stage 4  2 x BasicBlock(8w),  stride 2                              -> fmap (8w, T', H', W')
     [out     Conv3d 1x1x1 to ``out_channels`` + norm + ReLU]              -> fmap (out_channels, ...)
     proj     global average of fmap -> Linear(C, C) -> ReLU -> Linear(C, proj_dim)   -> proj (proj_dim,)
+             (the projector MoCo and BYOL train; schemes that train none drop it: fmap only)
 
 With T = 4 the time axis goes 4 -> 4 -> 2 -> 1 -> 1. At 128 px: ``width=64`` gives fmap (512, 1, 8, 8);
 the ``paper`` preset (max-pool + 2048 output channels) gives (2048, 1, 4, 4), the paper's (4, 4, 2048).
 
 Options (all validated; an unknown option or a bad value raises ``ValueError`` naming it and what is allowed):
 
-- ``preset`` (default ``None``): ``"paper"`` = width 64, maxpool true, out_channels 2048; options given
-  explicitly override the preset's fields.
+- ``preset`` (default ``None``): ``"paper"`` = width 64, maxpool true, out_channels 2048, proj_dim 2048
+  (the paper's "2048 features from the projection layer"); options given explicitly override the
+  preset's fields.
 - ``width`` (64): base channels; 64 is the standard r3d_18, CPU tests use 8-16.
 - ``maxpool`` (false): stem max-pool (1,3,3) stride (1,2,2); halves H' and W', keeps time.
 - ``out_channels`` (``None``): 1x1x1 conv (+ norm + ReLU) of fmap to this many channels; ``None`` keeps
@@ -58,7 +60,7 @@ DEFAULTS: dict[str, Any] = {
 
 #: Named option sets; options given explicitly override a preset's fields.
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {"width": 64, "maxpool": True, "out_channels": 2048},
+    "paper": {"width": 64, "maxpool": True, "out_channels": 2048, "proj_dim": 2048},
 }
 
 NORMS = ("batch", "group")
@@ -152,7 +154,8 @@ class BasicBlock3d(nn.Module):
 
 
 class ResNet3d(nn.Module):
-    """3D-ResNet18 encoder: clips ``(B, 3, T, H, W)`` in [0, 1] -> ``{"fmap", "proj"}``.
+    """3D-ResNet18 encoder: clips ``(B, 3, T, H, W)`` in [0, 1] -> ``{"fmap", "proj"}`` (``{"fmap"}`` after
+    :meth:`drop_projection`).
 
     Build it through :func:`build_resnet3d`, which validates options and initialises the weights.
     ``self.options`` holds the resolved options.
@@ -185,8 +188,16 @@ class ResNet3d(nn.Module):
             )
             in_ch = out_channels
         self.fmap_channels = in_ch
-        self.proj = nn.Sequential(nn.Linear(in_ch, in_ch), nn.ReLU(inplace=True), nn.Linear(in_ch, proj_dim))
+        self.proj: nn.Module | None = nn.Sequential(
+            nn.Linear(in_ch, in_ch), nn.ReLU(inplace=True), nn.Linear(in_ch, proj_dim)
+        )
         self.options: dict[str, Any] = {}
+
+    def drop_projection(self) -> None:
+        """Remove the projection MLP: for schemes that train none (DPC, YOLOPv2), whose ``proj`` would be
+        an untrained random map. The encoder then returns ``fmap`` only, and ``proj`` heads refuse it."""
+        self.proj = None
+        self.options.pop("proj_dim", None)
 
     def forward(self, clips: torch.Tensor) -> dict[str, torch.Tensor]:
         if clips.dim() != 5 or clips.shape[1] != 3:
@@ -194,6 +205,8 @@ class ResNet3d(nn.Module):
         if not clips.is_floating_point():
             raise ValueError(f"expected float clips in [0, 1], got dtype {clips.dtype} (divide uint8 by 255)")
         fmap = self.out(self.stages(self.stem(self.normalize(clips))))
+        if self.proj is None:
+            return {"fmap": fmap}
         return {"fmap": fmap, "proj": self.proj(fmap.mean(dim=(2, 3, 4)))}
 
 

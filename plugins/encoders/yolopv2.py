@@ -18,8 +18,9 @@ the stem max-pool), and three heads share it (:mod:`.multitask_heads`)::
 Every part is logged separately (``det_heatmap``, ``det_size``, ``det_offset``, ``drivable_pixel``,
 ``drivable_dice``, ``lanes_pixel``, ``lanes_dice``, and the IoUs ``drivable_iou``, ``lanes_iou`` at
 probability 0.5). Horizontal flips are allowed (``hflip=True``): the sampler mirrors masks and boxes.
-Only the backbone is kept for RL: ``fmap`` is its last stage, and ``proj`` its global average
-(``D = C``; the supervised heads train no projection, so there is no ``proj_dim`` option). With
+Only the backbone is kept for RL: ``fmap`` is its last stage. There is no ``proj`` tap (and no
+``proj_dim`` option): the supervised heads train no projection, and a pooling of ``fmap`` would copy
+what ``avg1d`` reads, so the ``pro1d`` heads are refused on ``yolopv2``. With
 ``preset: paper`` that is ``fmap (2048, 1, 4, 4)`` at 128 px, the paper's (4, 4, 2048).
 
 Scheme options (:data:`SCHEME_DEFAULTS`): ``num_classes`` (box classes; a batch with a larger class
@@ -31,8 +32,8 @@ Your own YOLOPv2-style encoder (see ``docs/yolopv2-own-encoder.md``): ``build(to
 layout="clip"|"frame", probe_size=64)`` loads a TorchScript file instead of building the backbone.
 ``layout: clip`` takes a module with the full encoder contract (clips -> ``fmap``, ``proj``);
 ``layout: frame`` takes a 2-D single-frame backbone (images ``(N, 3, H, W)`` -> ``(N, C, H', W')``),
-applies it to each of the 4 frames and stacks the maps over time (``fmap (C, 4, H', W')``, ``proj`` its
-average). The module is checked with a zero clip of ``probe_size`` px at load (``null`` skips the probe)
+applies it to each of the 4 frames and stacks the maps over time (``fmap (C, 4, H', W')``, no
+``proj``). The module is checked with a zero clip of ``probe_size`` px at load (``null`` skips the probe)
 and on every call; a contract breach raises :class:`~.own_encoder.ContractError` saying what is expected.
 For ONNX, export a clip-level module and use the ``onnx`` encoder plugin. Such an encoder is already
 trained: it is used frozen, and the yolopv2 scheme does not pretrain it.
@@ -186,15 +187,14 @@ def build_objective(encoder: nn.Module, options: Mapping[str, Any]) -> YOLOPv2Ob
 
 
 def _build(options: Mapping[str, Any], saved: Mapping[str, Any] | None = None) -> ResNet3d:
-    """The backbone, its proj the global average of fmap; ``saved`` (a checkpoint's options) sits below."""
+    """The backbone without a projection; ``saved`` (a checkpoint's options) sits below."""
     if "proj_dim" in options:
         raise ValueError(
-            "yolopv2 has no option 'proj_dim': its proj is the global average of fmap (D = C); "
-            "set 'out_channels' to change C"
+            "yolopv2 has no option 'proj_dim': it trains no projection, so it has no proj tap; "
+            "set 'out_channels' to change fmap's C"
         )
     backbone = build_resnet3d(options, {**DEFAULTS, **(saved or {})})
-    backbone.proj = nn.Identity()  # the heads train no projection; a random MLP would only add noise
-    backbone.options.pop("proj_dim", None)
+    backbone.drop_projection()  # the heads train no projection; a random MLP would only add noise
     return backbone
 
 

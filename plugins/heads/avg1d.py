@@ -25,5 +25,6 @@ def register_heads(register):
                 reduce=reduce,
                 build=partial(build_fc_head, size=size),
                 description=f"fmap averaged over time and space -> FC {'/'.join(map(str, layers['fc']))}",
+                tap="fmap",
             )
         )

@@ -30,5 +30,6 @@ def register_heads(register):
                 reduce=reduce,
                 build=partial(build_conv_head, size=size),
                 description=f"fmap averaged over time -> conv {conv} (k2 s1) -> FC {fc}",
+                tap="fmap",
             )
         )

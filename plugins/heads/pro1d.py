@@ -25,5 +25,6 @@ def register_heads(register):
                 reduce=reduce,
                 build=partial(build_fc_head, size=size),
                 description=f"projection vector -> FC {'/'.join(map(str, layers['fc']))}",
+                tap="proj",
             )
         )
