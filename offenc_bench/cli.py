@@ -258,9 +258,13 @@ def _validate(registry, args) -> int:
     suite = load_suite(args.suite, args.overrides, registry)
     found = check_suite(suite, registry)
     runs = suite.runs()
-    print(f"{args.suite}: valid suite {suite.config.suite!r}: {len(runs)} runs "
-          f"({len(suite.config.encoders)} encoders x {len(suite.config.heads)} heads x "
-          f"{len(suite.config.seeds)} seeds) on {suite.config.env.name}, routes "
+    c = suite.config
+    cells = len(runs) // len(c.seeds)
+    left_out = len(c.encoders) * len(c.heads) - cells
+    pairs = f"{len(c.encoders)} encoders x {len(c.heads)} heads"
+    pairs = f"({pairs} - {left_out} excluded pairs)" if left_out else pairs
+    print(f"{args.suite}: valid suite {c.suite!r}: {len(runs)} runs ({pairs} x {len(c.seeds)} seeds) "
+          f"on {c.env.name}, routes "
           f"{', '.join(suite.config.routes.ids)}")
     print(f"  frame {tuple(found['frame_shape'])}")
     for name, shapes in found["encoders"].items():

@@ -35,6 +35,10 @@ encoders:
   - {name: vae, options: {width: 8}, pretrain: {data: data/corpus-paper-cpu, steps: 200, batch_size: 16}}
   - {name: yolopv2, options: {width: 8}, pretrain: {data: data/corpus-paper-cpu, steps: 200, batch_size: 16}}
 heads: [pro1d_s, pro1d_xl, avg1d_s, avg1d_xl, avg2d_s, avg2d_xl]
+# DPC and YOLOPv2 train no projection layer, so they have no proj tap for the pro1d heads.
+exclude:
+  - {encoder: dpc, head: "pro1d_*"}
+  - {encoder: yolopv2, head: "pro1d_*"}
 probe: {data: data/corpus-paper-cpu, clips: 512}
 algorithm:
   name: ppo

@@ -41,6 +41,10 @@ encoders:
   - {name: vae, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 64, image_size: 128}}
   - {name: yolopv2, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 32, image_size: 128}}
 heads: [pro1d_s, pro1d_xl, avg1d_s, avg1d_xl, avg2d_s, avg2d_xl]
+# DPC and YOLOPv2 train no projection layer, so they have no proj tap for the pro1d heads.
+exclude:
+  - {encoder: dpc, head: "pro1d_*"}
+  - {encoder: yolopv2, head: "pro1d_*"}
 probe: {data: data/corpus, clips: 2048}
 algorithm:
   name: ppo

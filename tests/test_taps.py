@@ -155,3 +155,14 @@ def test_report_flags_rows_with_identical_curves(tmp_path):
     rows = json.loads((tmp_path / "out" / "leaderboard.json").read_text())["rows"]
     assert {r["encoder"] + "/" + r["head"]: r["identical_curves"] for r in rows}["moco/avg1d_s"] is None
 
+
+
+def test_an_encoder_without_proj_exports_and_loads_as_fmap_only(tmp_path):
+    from offenc_bench.onnx_io import export_encoder, load_onnx_encoder
+
+    encoder = get_registry().get("encoder", "dpc").build(width=8).eval()
+    loaded = load_onnx_encoder(export_encoder(encoder, tmp_path / "dpc.onnx", 32))
+    clips = torch.rand(2, 3, 4, 32, 32)
+    with torch.no_grad():
+        expected, got = encoder(clips), loaded(clips)
+    assert set(got) == {"fmap"} and torch.allclose(got["fmap"], expected["fmap"], atol=1e-5)
