@@ -162,7 +162,10 @@ class EnvSpec:
     ``make(routes=..., max_steps=..., reward=..., **options) -> gymnasium.Env`` where ``routes`` is a
     non-empty sequence of :class:`offenc_bench.routes.Route` to spawn on, ``max_steps`` truncates an
     episode, ``reward`` is a :class:`RewardCoefficients`, and ``options`` come from the suite's
-    ``env.options`` (for example ``image_size``). The env is seeded through ``reset(seed=...)``.
+    ``env.options`` (for example ``image_size``). The env is seeded through ``reset(seed=...)``. Its
+    ``metadata["render_fps"]`` is its steps per second (``1 / dt``): the harness stacks consecutive steps'
+    frames, so that is the frame interval pretraining and probe clips are sampled at
+    (:mod:`offenc_bench.data.frame_rate`).
     """
 
     name: str

@@ -25,6 +25,7 @@ from rich.console import Console
 from offenc_bench.carla_scores import RULES, global_record, route_record
 from offenc_bench.checkpoints import CheckpointError, file_digest
 from offenc_bench.contracts import CLIP_FRAMES, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
+from offenc_bench.data.frame_rate import env_frame_interval, frame_stride
 from offenc_bench.evaluation import UNLIMITED_STEPS, run_evaluation
 from offenc_bench.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
 from offenc_bench.plugins import PluginRegistry
@@ -119,14 +120,43 @@ def _schemes(registry: PluginRegistry) -> str:
     return ", ".join(n for n in registry.names("encoder") if registry.get("encoder", n).pretrain is not None)
 
 
-def _pretrain_settings(suite: Suite, index: int) -> tuple[Path, dict[str, Any]]:
+#: The env step of each suite env config seen in this process (building an env to ask costs ~0.1-1 s).
+_FRAME_INTERVALS: dict[str, float] = {}
+
+
+def suite_frame_interval(suite: Suite, registry: PluginRegistry) -> float:
+    """Seconds between two steps of the suite's env (``1 / metadata["render_fps"]``): the frame interval
+    of the RL frame stack, which pretraining and probe clips must share (:mod:`offenc_bench.data.frame_rate`)."""
+    key = json.dumps([suite.config.env.model_dump(), str(suite.route_file), suite.config.routes.ids], sort_keys=True)
+    if key not in _FRAME_INTERVALS:
+        try:
+            env = make_env_factory(registry, suite.runs()[0])(0)
+        except (ValueError, TypeError) as err:
+            raise suite.error(("env", "options"), str(err)) from None
+        try:
+            _FRAME_INTERVALS[key] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
+        finally:
+            env.close()
+    return _FRAME_INTERVALS[key]
+
+
+def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple[Path, dict[str, Any]]:
     """Entry ``index``'s pretrain data folder (resolved) and its other settings, ``image_size``
-    defaulting to the env's so the encoder is pretrained at the resolution it will see."""
+    defaulting to the env's so the encoder is pretrained at the resolution it will see, and
+    ``frame_interval`` set to the env's step so it is pretrained on the time scale it will see."""
     settings = suite.config.encoders[index].pretrain.model_dump()
     data = suite.resolve_path(settings.pop("data"))
     env_size = suite.config.env.options.get("image_size")
     if "image_size" not in settings and isinstance(env_size, int) and not isinstance(env_size, bool):
         settings["image_size"] = env_size
+    given = settings.setdefault("frame_interval", frame_interval)
+    if isinstance(given, int | float) and not isinstance(given, bool) and abs(given - frame_interval) > 1e-9:
+        raise suite.error(
+            ("encoders", index, "pretrain", "frame_interval"),
+            f"{given:g} s, but the env {suite.config.env.name!r} steps every {frame_interval:g} s, so the frozen "
+            "encoder would see motion at another speed than it learned; remove frame_interval (it defaults to "
+            "the env's step) or change the env's dt",
+        )
     return data, settings
 
 
@@ -146,7 +176,7 @@ def plan_encoder_pretraining(
     spec: EncoderSpec = registry.get("encoder", ref.name)
     if spec.pretrain is None:
         raise suite.error(loc, f"encoder {ref.name!r} has no pretraining scheme; schemes: {_schemes(registry)}")
-    data, settings = _pretrain_settings(suite, index)
+    data, settings = _pretrain_settings(suite, index, suite_frame_interval(suite, registry))
     try:
         if is_pending_data(suite, data):
             check_pretrain_options(spec, ref.options, settings, device)
@@ -202,6 +232,14 @@ def check_suite(
         env.close()
     except (ValueError, TypeError) as err:
         raise suite.error(("env", "options"), str(err)) from None
+    interval = suite_frame_interval(suite, registry)
+    if suite.config.corpus is not None:  # the corpus `run` renders must have frames on the env's time scale
+        corpus = suite.config.corpus
+        try:
+            frame_stride(corpus.fps, interval, f"the corpus ({corpus.fps} fps) for env {suite.config.env.name!r} "
+                                               f"(one step every {interval:g} s)")
+        except ValueError as err:
+            raise suite.error(("corpus", "fps"), str(err)) from None
     algorithm = registry.get("algorithm", spec.algorithm)
     if algorithm.validate is not None:
         try:
@@ -234,7 +272,7 @@ def check_suite(
             }
         elif ref.pretrain is not None:  # its data is the suite's corpus, rendered by `run` first
             # plan_suite_pretraining already checked its options; only the loop settings are shown here
-            data, settings = _pretrain_settings(suite, i)
+            data, settings = _pretrain_settings(suite, i, suite_frame_interval(suite, registry))
             cfg, _ = split_settings(registry.get("encoder", ref.name), settings)
             found["pretrain"][ref.name] = {
                 "data": str(data), "videos": None, "steps": cfg.steps, "image_size": cfg.image_size,
@@ -414,23 +452,31 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     """The run's linear probe (:func:`offenc_bench.probe.run_probe`).
 
     A frozen encoder is the same for every head and seed of its entry, so its probe is computed once and
-    cached in ``cache`` under a hash of the encoder entry, its checkpoint, the probe settings, the corpus'
-    fingerprint and the image size; an encoder the RL loss trained (``e2e``) is probed every run.
+    cached in ``cache`` under a hash of the encoder entry, its checkpoint, the probe settings and rule, the
+    corpus' fingerprint and the image size; an encoder the RL loss trained (``e2e``) is probed every run.
+    The entry's ``references`` are the probe's two reference rows for this corpus, image size and width
+    (:func:`offenc_bench.probe_references.cached_references`, cached in ``cache`` too).
     """
     from offenc_bench.data import open_source
-    from offenc_bench.probe import run_probe
+    from offenc_bench.probe import RULE, run_probe
+    from offenc_bench.probe_references import cached_references, encoder_width
 
+    fingerprint = open_source(spec.probe_data).fingerprint()
+    references = cached_references(spec.probe_data, spec.probe.clips, image_size,
+                                   encoder_width(spec.encoder.options, encoder), cache, fingerprint)
+    label = f"encoder {spec.encoder.name}"
     if trainable:
-        return run_probe(encoder, spec.probe_data, spec.probe.clips, image_size)
+        return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label),
+                "references": references}
     key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
-                      "probe": spec.probe.model_dump(), "data": open_source(spec.probe_data).fingerprint(),
+                      "probe": spec.probe.model_dump(), "rule": RULE, "data": fingerprint,
                       "image_size": image_size}, sort_keys=True)
     file = cache / f"{spec.encoder.name}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():
-        return json.loads(file.read_text())
-    probe = run_probe(encoder, spec.probe_data, spec.probe.clips, image_size)
+        return {**json.loads(file.read_text()), "references": references}
+    probe = run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label)
     write_json_atomic(file, probe)
-    return probe
+    return {**probe, "references": references}
 
 
 def evaluate_policy(

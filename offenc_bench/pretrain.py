@@ -95,7 +95,8 @@ class LoopConfig:
     precision: str = "auto"
     image_size: int = 64
     frames: int = 4
-    stride: int = 2
+    frame_interval: float | None = None
+    stride: int | None = None
     num_workers: int = 2
     split: str = "train"
     min_gap: int | None = None
@@ -139,7 +140,11 @@ LOOP_FIELDS: dict[str, tuple[str, Any, str]] = {
                                         "a grad scaler; fp32 on cpu), fp32, bf16, fp16"),
     "image_size": ("int", 8, "clip height = width in pixels (default 64; a suite defaults it to the env's)"),
     "frames": ("int", 1, "frames per clip (default 4, the encoder contract)"),
-    "stride": ("int", 1, "take every stride-th video frame (default 2)"),
+    "frame_interval": ("float?", ">0", "seconds between a clip's frames (default null: 0.1 s, the envs' step, "
+                                       "unless stride is given; a suite sets its env's step): with the videos' "
+                                       "frame rate it fixes the stride"),
+    "stride": ("int?", 1, "take every stride-th video frame (default null: frame_interval x the videos' fps; "
+                          "given with frame_interval, the two must agree; frame folders have no fps and need it)"),
     "num_workers": ("int", None, "data loader worker processes (default 2)"),
     "split": ("str", None, "data split to train on: train (default), val, or all"),
     "min_gap": ("int?", 0, "pair sampling: fewest frames between the two clips' starts (default null: one clip)"),
@@ -711,24 +716,33 @@ def plan_pretraining(
         ValueError, TypeError: encoder options the plugin rejects.
     """
     from offenc_bench.data import make_loader, open_source
+    from offenc_bench.data.frame_rate import clip_stride
 
     cfg, options, resolved = check_pretrain_options(spec, encoder_options, settings, device)
     scheme = scheme_of(spec)
     augment = augment_config(cfg)
+    try:
+        source = open_source(data)
+    except (FileNotFoundError, ValueError) as err:
+        raise OptionError("data", f"pretraining data {str(data)!r}: {err}") from None
+    try:
+        stride = clip_stride(source, cfg.frame_interval, cfg.stride)
+    except ValueError as err:
+        raise OptionError("stride" if cfg.stride is not None else "frame_interval", str(err)) from None
     loader_options: dict[str, Any] = {
-        "image_size": cfg.image_size, "frames": cfg.frames, "stride": cfg.stride, "batch_size": cfg.batch_size,
+        "image_size": cfg.image_size, "frames": cfg.frames, "stride": stride, "batch_size": cfg.batch_size,
         "num_workers": cfg.num_workers, "augment": augment, "hflip": scheme.hflip,
         "split": None if cfg.split == "all" else cfg.split, "min_gap": cfg.min_gap, "max_gap": cfg.max_gap,
     }
     if scheme.sampling == "sequence":
         loader_options["blocks"] = options["blocks"]
     try:
-        source = open_source(data)
         # make_loader checks the split and the sampling options against the source; it starts no worker
         make_loader(source, scheme.sampling, seed=cfg.seed, **loader_options)
     except (FileNotFoundError, ValueError) as err:
         raise OptionError("data", f"pretraining data {str(data)!r}: {err}") from None
-    data_config = {"data": str(Path(data)), "augment": augment.as_dict()}
+    # the stride actually used (derived from the frame interval and the videos' fps) names the weights too
+    data_config = {"data": str(Path(data)), "augment": augment.as_dict(), "stride": stride}
     fingerprint = source.fingerprint()
     ident = identity(spec.name, resolved, options, _run_config(cfg, scheme, data_config), fingerprint)
     return PretrainPlan(spec, Path(data), dict(encoder_options), cfg, options, loader_options, data_config,

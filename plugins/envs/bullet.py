@@ -176,7 +176,8 @@ class BulletDrivingEnv(gymnasium.Env):
         self.appearance = self.base_appearance
         self.with_labels = bool(labels)
         self.labels: SceneLabels | None = None
-        self.metadata = {**self.metadata, "render_fps": round(1 / o["dt"])}
+        # steps per second, exactly: the frame interval every clip of the study shares (data/frame_rate.py)
+        self.metadata = {**self.metadata, "render_fps": 1 / o["dt"]}
         size = o["image_size"]
         self.observation_space = gymnasium.spaces.Box(0, 255, (size, size, 3), dtype=np.uint8)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)

@@ -377,7 +377,8 @@ class CarlaDrivingEnv(gymnasium.Env):
             max_steps, reward, render_mode, self.metadata["render_modes"]
         )
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": round(1 / o["dt"])}
+        # steps per second, exactly: the frame interval every clip of the study shares (data/frame_rate.py)
+        self.metadata = {**self.metadata, "render_fps": 1 / o["dt"]}
         size = o["image_size"]
         self.observation_space = gymnasium.spaces.Box(0, 255, (size, size, 3), dtype=np.uint8)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
