@@ -1,13 +1,21 @@
-"""The ``ppo`` plugin: paper defaults, the KL-penalty rule, value clipping, learning, seeding, e2e."""
+"""The ``ppo`` plugin: paper defaults, the KL-penalty rule, value clipping, learning, seeding, e2e.
+
+The paper's RLlib terms (value clip of the squared error, L1/L2 on the heads, an actor with mean and log-std
+outputs, critic output gain 1) are the defaults; each test checks them against a hand computation and the
+plugin's earlier behaviour one option away.
+"""
 
 from __future__ import annotations
 
+import math
 import time
+from functools import partial
 from pathlib import Path
 
 import pytest
 import torch
 from offenc_bench_plugins.algorithms import ppo
+from offenc_bench_plugins.heads.common import build_fc_head
 from test_vecenv import (
     E2E_SPEC,
     FLAT_HEAD,
@@ -15,9 +23,11 @@ from test_vecenv import (
     ColumnEncoder,
     LaneToyEnv,
     TinyConvEncoder,
+    flat_reduce,
 )
+from torch import nn
 
-from offenc_bench import Budget, EpisodeRecord, TrainJob
+from offenc_bench import Budget, EpisodeRecord, HeadSpec, TrainJob
 from offenc_bench.plugins import build_registry
 from offenc_bench.rl.vecenv import EncodedVecEnv
 
@@ -55,13 +65,44 @@ def rollout_and_update(alg: ppo.KLPenaltyPPO, env: EncodedVecEnv, steps: int) ->
     return alg.update()
 
 
-def build(tmp_path: Path, seed: int = 0, **options) -> tuple[ppo.KLPenaltyPPO, EncodedVecEnv]:
+def build(
+    tmp_path: Path, seed: int = 0, head: HeadSpec = FLAT_HEAD, **options
+) -> tuple[ppo.KLPenaltyPPO, EncodedVecEnv]:
     torch.manual_seed(seed)
     opts = ppo.resolve_options({**FAST, **options})
-    env = EncodedVecEnv([LaneToyEnv() for _ in range(4)], ColumnEncoder(), FLAT_HEAD, seeds=[0, 1, 2, 3])
-    alg = ppo.build_algorithm(ppo.rsl_rl_config(opts, 4), env, FLAT_HEAD, None, True, "cpu")
+    env = EncodedVecEnv([LaneToyEnv() for _ in range(4)], ColumnEncoder(), head, seeds=[0, 1, 2, 3])
+    alg = ppo.build_algorithm(ppo.rsl_rl_config(opts, 4), env, head, None, True, "cpu")
     alg.train_mode()
     return alg, env
+
+
+#: One epoch of one minibatch: the update's statistics are the loss terms at the rollout's parameters.
+ONE_MINIBATCH = {"num_learning_epochs": 1, "minibatch_size": 128}  # 4 envs x 32 steps = 128
+
+#: This plugin's PPO before it followed RLlib: each of the four departures, one option away.
+LEGACY = {
+    "value_clip_mode": "ppo2",
+    "l1_coef": 0.0,
+    "l2_coef": 0.0,
+    "free_log_std": True,
+    "critic_output_gain": None,
+}
+
+#: The built-in FC head (``xl``: 400, 100) on the toy's flat features, for init-scale checks.
+FC_XL_HEAD = HeadSpec(name="fc_xl", reduce=flat_reduce, build=partial(build_fc_head, size="xl"))
+
+
+def rollout(alg: ppo.KLPenaltyPPO, env: EncodedVecEnv, steps: int) -> None:
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for _ in range(steps):
+            obs, rewards, dones, extras = env.step(alg.act(obs))
+            alg.process_env_step(obs, rewards, dones, extras)
+        alg.compute_returns(obs)
+
+
+def linear_weights(net: nn.Module) -> list[torch.Tensor]:
+    return [m.weight for m in net.modules() if isinstance(m, nn.Linear)]
 
 
 # -- registration, defaults, options -------------------------------------------------------------------------
@@ -90,6 +131,22 @@ def test_options_are_validated_with_precise_errors():
     assert ppo.resolve_options({"value_clip": None})["value_clip"] is None
 
 
+def test_the_paper_rllib_choices_are_the_defaults_and_validated():
+    d = ppo.DEFAULTS
+    assert (d["value_clip_mode"], d["free_log_std"], d["critic_output_gain"]) == ("rllib", False, 1.0)
+    assert (d["l1_coef"], d["l2_coef"]) == (1e-5, 1e-4)
+    assert ppo.resolve_options(LEGACY) == {**d, **LEGACY}
+    with pytest.raises(ValueError, match="'value_clip_mode' must be 'rllib' or 'ppo2', got 'clip'"):
+        ppo.resolve_options({"value_clip_mode": "clip"})
+    for name in ("l1_coef", "l2_coef"):
+        with pytest.raises(ValueError, match=f"'{name}' must be a number >= 0"):
+            ppo.resolve_options({name: -1e-4})
+    with pytest.raises(ValueError, match="'free_log_std' must be true or false"):
+        ppo.resolve_options({"free_log_std": "yes"})
+    with pytest.raises(ValueError, match="'critic_output_gain' must be a positive number or null"):
+        ppo.resolve_options({"critic_output_gain": 0})
+
+
 def test_budget_without_bounds_is_refused(tmp_path):
     job, _ = make_job(tmp_path, budget=Budget())
     with pytest.raises(ValueError, match="neither episodes nor env_steps"):
@@ -104,6 +161,136 @@ def test_kl_coef_adaptation_rule():
     assert ppo.adapt_kl_coef(0.3, mean_kl=0.01, kl_target=0.03) == pytest.approx(0.15)  # < target / 2
     for kl in (0.015, 0.03, 0.06):  # inside [target / 2, 2 x target]: unchanged
         assert ppo.adapt_kl_coef(0.3, mean_kl=kl, kl_target=0.03) == 0.3
+
+
+def test_rllib_value_clip_clamps_the_squared_error():
+    returns = torch.zeros(4, 1)
+    values = torch.tensor([[1.0], [-2.0], [5.0], [-4.0]], requires_grad=True)
+    loss = ppo.rllib_value_loss(values, returns, value_clip=10.0)
+    # Squared errors 1, 4, 25, 16 -> clamped at 10: 1, 4, 10, 10.
+    assert loss.item() == pytest.approx((1 + 4 + 10 + 10) / 4)
+    loss.backward()
+    # d/dV of (V - R)^2 / 4 where not clamped; no gradient where the squared error is past the clip.
+    assert values.grad.flatten().tolist() == pytest.approx([2 * 1 / 4, 2 * -2 / 4, 0.0, 0.0])
+    assert ppo.rllib_value_loss(values, returns, None).item() == pytest.approx((1 + 4 + 25 + 16) / 4)
+    # The mode picks the rule; ppo2's clip of V - V_old (0 here, 10 allowed) leaves the plain MSE.
+    old = torch.zeros(4, 1)
+    assert ppo.value_loss(values, old, returns, 10.0, "rllib").item() == pytest.approx(25 / 4)
+    assert ppo.value_loss(values, old, returns, 10.0, "ppo2").item() == pytest.approx(46 / 4)
+
+
+@pytest.mark.parametrize("mode", ["rllib", "ppo2"])
+def test_update_uses_the_value_clip_mode(tmp_path, mode):
+    """At the rollout's parameters V = V_old: ppo2's loss is the plain MSE, RLlib's clamps each term at 10."""
+    alg, env = build(tmp_path, value_clip_mode=mode, **ONE_MINIBATCH)
+    rollout(alg, env, steps=32)
+    squared = (alg.storage.values - alg.storage.returns).pow(2).flatten()
+    assert (squared > 10).any() and (squared < 10).any()  # collisions (-30) put some targets far away
+    expected = squared.clamp(max=10.0).mean() if mode == "rllib" else squared.mean()
+    assert alg.update()["value"] == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_l1_l2_penalty_on_the_head_weights_by_hand(tmp_path):
+    l1, l2 = 1e-3, 1e-2
+    alg, env = build(tmp_path, l1_coef=l1, l2_coef=l2, **ONE_MINIBATCH)
+    weights = linear_weights(alg.actor.net) + linear_weights(alg.critic.net)  # 2 + 2 matrices, no biases
+    assert {id(w) for w in alg.head_weights} == {id(w) for w in weights}
+    expected = sum(l1 * w.abs().sum().item() + l2 * w.pow(2).sum().item() for w in weights)
+    rollout(alg, env, steps=32)
+    assert alg.update()["weight_penalty"] == pytest.approx(expected, rel=1e-5)
+
+    # 0 switches each term off; both 0: no penalty at all.
+    for l1_coef, l2_coef in ((0.0, l2), (l1, 0.0), (0.0, 0.0)):
+        alg, env = build(tmp_path, l1_coef=l1_coef, l2_coef=l2_coef, **ONE_MINIBATCH)
+        ws = linear_weights(alg.actor.net) + linear_weights(alg.critic.net)
+        expected = sum(l1_coef * w.abs().sum().item() + l2_coef * w.pow(2).sum().item() for w in ws)
+        rollout(alg, env, steps=32)
+        assert alg.update()["weight_penalty"] == pytest.approx(expected, rel=1e-5)
+    assert alg.head_weights == [] and expected == 0.0
+
+
+def test_l1_l2_gradient_is_added_to_the_head_weights_only(tmp_path):
+    """Same seed with and without the penalty: the gradients differ by l1 sign(w) + 2 l2 w, biases not."""
+    l1, l2 = 1e-3, 1e-2
+    grads = {}
+    for coefs in ((0.0, 0.0), (l1, l2)):
+        alg, env = build(tmp_path, l1_coef=coefs[0], l2_coef=coefs[1], **ONE_MINIBATCH)
+        alg.optimizer.step = lambda: None  # keep the parameters where the gradient was taken
+        rollout(alg, env, steps=32)
+        alg.update()
+        named = {f"actor.{n}": p for n, p in alg.actor.named_parameters()}
+        named |= {f"critic.{n}": p for n, p in alg.critic.named_parameters()}
+        grads[coefs] = {n: (p.detach().clone(), p.grad.clone()) for n, p in named.items()}
+    names = set(grads[(0.0, 0.0)])
+    matrices = {f"{model}.net.{i}.weight" for model in ("actor", "critic") for i in (1, 3)}
+    assert {n for n in names if n.endswith("weight")} == matrices
+    for name in names:
+        w, plain = grads[(0.0, 0.0)][name]
+        _, penalised = grads[(l1, l2)][name]
+        extra = l1 * w.sign() + 2 * l2 * w if name.endswith("weight") else torch.zeros_like(w)
+        torch.testing.assert_close(penalised - plain, extra, rtol=1e-4, atol=1e-5)
+
+
+def test_l1_l2_leave_a_free_log_std_and_an_e2e_encoder_alone(tmp_path):
+    alg, _ = build(tmp_path, free_log_std=True)
+    assert all(p is not alg.actor.distribution.log_std_param for p in alg.head_weights)
+    encoder = TinyConvEncoder()
+    env = EncodedVecEnv([LaneToyEnv() for _ in range(2)], encoder, FLAT_HEAD, trainable_encoder=True)
+    cfg = ppo.rsl_rl_config(ppo.resolve_options(FAST), 2)
+    alg = ppo.build_algorithm(cfg, env, FLAT_HEAD, encoder, True, "cpu")
+    assert {id(w) for w in alg.head_weights} == {
+        id(w) for w in linear_weights(alg.actor.net) + linear_weights(alg.critic.net)
+    }
+    assert not {id(p) for p in encoder.parameters()} & {id(w) for w in alg.head_weights}
+
+
+def test_actor_outputs_mean_and_log_std_by_default(tmp_path):
+    alg, env = build(tmp_path, init_noise_std=0.3)
+    out_layer = linear_weights(alg.actor.net)[-1]
+    assert out_layer.shape[0] == 2  # one steering action: mean and log-std
+    assert alg.actor.net[-1].bias[1].item() == pytest.approx(math.log(0.3))  # init_noise_std via the bias
+    assert not [p for p in alg.actor.distribution.parameters()]  # no free log-std parameter
+    obs = env.get_observations()
+    raw = alg.actor.net(obs["policy"])
+    actions = alg.actor(obs, stochastic_output=True)
+    assert actions.shape == (4, 1)
+    mean, std = raw[:, :1], raw[:, 1:].exp()
+    torch.testing.assert_close(alg.actor.output_mean, mean)
+    torch.testing.assert_close(alg.actor.output_std, std)
+    assert std.min() != std.max()  # state-dependent
+    assert std.flatten().tolist() == pytest.approx([0.3] * 4, rel=0.25)  # small output weights: ~init std
+    by_hand = torch.distributions.Normal(mean, std).log_prob(actions).sum(-1)
+    torch.testing.assert_close(alg.actor.get_output_log_prob(actions), by_hand)
+    torch.testing.assert_close(alg.actor(obs), mean)  # the deterministic policy is the mean
+    # The option keeps the state-independent std: one output, one learnable log-std.
+    alg, env = build(tmp_path, init_noise_std=0.3, free_log_std=True)
+    assert linear_weights(alg.actor.net)[-1].shape[0] == 1
+    assert alg.actor.distribution.log_std_param.tolist() == pytest.approx([math.log(0.3)])
+
+
+def test_critic_output_gain_is_one_by_default(tmp_path):
+    """He-normal (fan_in 100) output weights: std 1 / sqrt(100) at gain 1, 0.01 x that at the head's own."""
+    alg, _ = build(tmp_path, head=FC_XL_HEAD)
+    critic_out, actor_out = linear_weights(alg.critic.net)[-1], linear_weights(alg.actor.net)[-1]
+    assert critic_out.shape == (1, 100)
+    assert critic_out.std().item() == pytest.approx(1.0 / math.sqrt(100), rel=0.3)
+    assert alg.critic.net.fc[-1].bias.abs().max().item() == 0.0
+    assert actor_out.std().item() == pytest.approx(0.01 / math.sqrt(100), rel=0.3)  # actor: the head's 0.01
+    alg, _ = build(tmp_path, head=FC_XL_HEAD, critic_output_gain=None)
+    assert linear_weights(alg.critic.net)[-1].std().item() == pytest.approx(0.01 / math.sqrt(100), rel=0.3)
+    alg, _ = build(tmp_path, head=FC_XL_HEAD, critic_output_gain=0.5)
+    assert linear_weights(alg.critic.net)[-1].std().item() == pytest.approx(0.5 / math.sqrt(100), rel=0.3)
+
+
+def test_a_head_without_a_linear_output_layer_is_refused_with_the_way_out(tmp_path):
+    def build_tanh_mlp(shape, out_dim):
+        return nn.Sequential(nn.Flatten(), nn.Linear(math.prod(shape), out_dim), nn.Tanh())
+
+    head = HeadSpec(name="tanh_out", reduce=flat_reduce, build=build_tanh_mlp)
+    with pytest.raises(ValueError, match="head 'tanh_out'.*must end in an nn.Linear with 2 outputs"):
+        build(tmp_path, head=head)
+    alg, _ = build(tmp_path, head=head, free_log_std=True, critic_output_gain=None)
+    assert linear_weights(alg.actor.net)[-1].shape[0] == 1
 
 
 def test_value_clip_limits_the_value_change_around_the_rollout_value():
@@ -127,7 +314,8 @@ def test_update_adapts_kl_coef_and_reports_the_one_it_used(tmp_path):
     assert stats["kl_coef"] == pytest.approx(0.3)
     assert stats["kl"] < 0.015
     assert alg.kl_coef == pytest.approx(0.15)
-    assert set(stats) == {"surrogate", "value", "entropy", "clip_fraction", "kl", "kl_coef"}
+    losses = {"surrogate", "value", "entropy", "weight_penalty"}
+    assert set(stats) == losses | {"clip_fraction", "kl", "kl_coef"}
 
 
 def test_kl_penalty_holds_the_policy_closer_to_the_old_one(tmp_path):

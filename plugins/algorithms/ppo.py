@@ -1,25 +1,50 @@
-"""PPO as in the paper: rsl-rl's PPO plus an RLlib-style adaptive KL penalty and a wide value clip.
+"""PPO as in the paper: rsl-rl's PPO computing RLlib's PPO loss (the paper trained with RLlib).
 
 The whole training loop is :func:`train`, readable top to bottom (CleanRL-style, rsl-rl's runner is not
 used: it would record git diffs of the repository that contains rsl_rl, and it prints)::
 
     seed everything -> N envs (env i reset with seed*1000+i) -> EncodedVecEnv (frame stack + batched encoder)
-    -> actor = head.build(features, actions) + Gaussian, critic = head.build(features, 1)   (rl/networks.py)
+    -> actor = head.build(features, 2 x actions) + Gaussian, critic = head.build(features, 1)
+                                                                            (rl/networks.py)
     -> until the budget is reached, whole iterations of:
          rollout num_steps_per_env steps in every env   (alg.act / env.step / alg.process_env_step)
          GAE returns                                     (alg.compute_returns)
          num_learning_epochs x num_mini_batches updates  (KLPenaltyPPO.update), then adapt kl_coef
 
-Loss per minibatch (RLlib's PPO, which the paper's hyperparameters come from)::
+Loss per minibatch (RLlib's PPO, which the paper's hyperparameters come from; means over the minibatch)::
 
     loss = -min(r A, clip(r, 1 - clip_param, 1 + clip_param) A)
-           + value_loss_coef * max((V - R)^2, (V_old + clip(V - V_old, -value_clip, value_clip) - R)^2)
+           + value_loss_coef * clip((V - R)^2, 0, value_clip)
            + kl_coef * KL(pi_old || pi) - entropy_coef * H(pi)
+           + l1_coef * sum|w| + l2_coef * sum w^2          (w: the head networks' weights, see below)
 
 after each update, with the mean KL of the last epoch: > 2 kl_target -> kl_coef *= 1.5,
-< kl_target / 2 -> kl_coef *= 0.5.
-Advantages are standardised over the whole batch (rsl-rl's default, as RLlib does). The learning rate is
-fixed. Minibatches are reshuffled every epoch.
+< kl_target / 2 -> kl_coef *= 0.5. Advantages are standardised over the whole batch (rsl-rl's default, as
+RLlib does). The learning rate is fixed. Minibatches are reshuffled every epoch.
+
+The value loss is RLlib's (``vf_clip_param``): it clamps the *squared error* at ``value_clip``, so a sample
+whose |V - R| exceeds sqrt(value_clip) (3.16 for the paper's 10) gives the critic no gradient. RLlib's
+``rllib/algorithms/ppo/ppo_torch_policy.py`` (``PPOTorchPolicy.loss``) and
+``rllib/algorithms/ppo/torch/ppo_torch_learner.py`` (``compute_loss_for_module``) both compute
+``vf_loss = torch.pow(value_fn_out - VALUE_TARGETS, 2.0)``,
+``vf_loss_clipped = torch.clamp(vf_loss, 0, vf_clip_param)`` and add ``vf_loss_coeff * vf_loss_clipped``.
+``value_clip_mode: ppo2`` instead clips the change of V around the rollout's value (the PPO2 / rsl-rl
+rule, this plugin's behaviour before): ``max((V - R)^2, (V_old + clip(V - V_old, -c, c) - R)^2)``.
+
+The L1/L2 penalties (the paper regularises its heads but gives no coefficients; ours are our choice) sum
+over the weight matrices and conv kernels of the actor's and the critic's head networks: not their biases,
+not a state-independent log-std (``free_log_std: true``) and not a trainable e2e encoder. With the default
+``free_log_std: false`` the log-std rows of the actor's output layer are head weights and are included.
+
+The actor's network outputs mean and log-std of the steering action (RLlib's ``DiagGaussian`` with
+``free_log_std: false``); ``init_noise_std`` sets the initial std through the log-std output's bias. The
+critic's output layer is re-drawn with gain ``critic_output_gain`` (1, as RLlib's value branch,
+``normc_initializer(1.0)`` in ``rllib/models/torch/fcnet.py``); the actor's keeps the head's init (the
+built-in heads scale it by 0.01, as RLlib's ``normc_initializer(0.01)`` logits layer).
+
+Each of these four is one option away from this plugin's earlier PPO; all four together reproduce it
+exactly (same seed, same numbers): ``value_clip_mode: ppo2``, ``l1_coef: 0``, ``l2_coef: 0``,
+``free_log_std: true``, ``critic_output_gain: null``.
 
 The e2e baseline (``encoder_spec.trainable``): observations are the uint8 4-frame clips and the encoder
 is trained by the PPO loss. With ``share_encoder`` (the default) actor and critic use one encoder
@@ -36,8 +61,11 @@ option                  default      meaning
 ``minibatch_size``      128          samples per minibatch; num_mini_batches = round(batch / this) (5)
 ``num_learning_epochs`` 3            passes over the batch per iteration
 ``clip_param``          0.1          PPO ratio clip
-``value_clip``          10.0         clip of the value change around the rollout's value; null: none
+``value_clip``          10.0         value-loss clip size (``vf_clip_param``); null: no clip
+``value_clip_mode``     ``rllib``    ``rllib``: clamp (V - R)^2 at value_clip; ``ppo2``: clip V - V_old
 ``value_loss_coef``     1.0          weight of the value loss
+``l1_coef``             1e-5         L1 penalty on the head networks' weights (our choice); 0: off
+``l2_coef``             1e-4         L2 penalty (sum of squares) on the same weights (our choice); 0: off
 ``kl_coef``             0.3          initial KL-penalty coefficient (adapted after every update)
 ``kl_target``           0.03         target KL of the adaptation rule
 ``gamma``               0.9          discount
@@ -45,7 +73,10 @@ option                  default      meaning
 ``entropy_coef``        0.0          entropy bonus
 ``learning_rate``       2e-5         Adam learning rate (fixed schedule)
 ``max_grad_norm``       null         global gradient-norm clip; null: none (RLlib's default grad_clip)
-``init_noise_std``      1.0          initial std of the Gaussian policy (learnable, state-independent)
+``init_noise_std``      1.0          initial std of the Gaussian policy
+``free_log_std``        false        false: the actor outputs mean and log-std; true: one output plus a
+                                     learnable state-independent log-std (rsl-rl's GaussianDistribution)
+``critic_output_gain``  1.0          gain of the critic's output-layer init; null: the head's own (0.01)
 ``share_encoder``       true         e2e only: actor and critic share the trainable encoder
 ``tensorboard``         true         write TensorBoard logs into the run's log_dir
 ``device``              null         torch device; null: the job's device
@@ -88,7 +119,10 @@ DEFAULTS: dict[str, Any] = {
     "num_learning_epochs": 3,
     "clip_param": 0.1,
     "value_clip": 10.0,
+    "value_clip_mode": "rllib",
     "value_loss_coef": 1.0,
+    "l1_coef": 1e-5,
+    "l2_coef": 1e-4,
     "kl_coef": 0.3,
     "kl_target": 0.03,
     "gamma": 0.9,
@@ -97,12 +131,17 @@ DEFAULTS: dict[str, Any] = {
     "learning_rate": 2e-5,
     "max_grad_norm": None,
     "init_noise_std": 1.0,
+    "free_log_std": False,
+    "critic_output_gain": 1.0,
     "share_encoder": True,
     "tensorboard": True,
     "device": None,
     "algorithm_class": "offenc_bench_plugins.algorithms.ppo:KLPenaltyPPO",
     "model_class": "offenc_bench.rl.networks:HeadModel",
 }
+
+#: ``value_clip_mode`` values: RLlib's clamp of the squared error, or PPO2's clip of the value change.
+VALUE_CLIP_MODES = ("rllib", "ppo2")
 
 #: How many recent episodes the TensorBoard ``Train/mean_*`` curves average (rsl-rl's convention).
 LOG_WINDOW = 100
@@ -120,10 +159,22 @@ def adapt_kl_coef(kl_coef: float, mean_kl: float, kl_target: float) -> float:
     return kl_coef
 
 
+def rllib_value_loss(values: torch.Tensor, returns: torch.Tensor, value_clip: float | None) -> torch.Tensor:
+    """RLlib's: mean of ``clamp((V - R)^2, 0, c)``; plain MSE when ``c`` is None.
+
+    A sample whose squared error is past ``c`` contributes ``c`` and no gradient (RLlib's
+    ``vf_loss_clipped``, see the module docstring).
+    """
+    losses = (values - returns).pow(2)
+    if value_clip is None:
+        return losses.mean()
+    return losses.clamp(0.0, value_clip).mean()
+
+
 def clipped_value_loss(
     values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, value_clip: float | None
 ) -> torch.Tensor:
-    """Mean of ``max((V - R)^2, (V_old + clip(V - V_old, -c, c) - R)^2)``; plain MSE when ``c`` is None.
+    """PPO2's: mean of ``max((V - R)^2, (V_old + clip(V - V_old, -c, c) - R)^2)``; MSE when ``c`` is None.
 
     The clip range is separate from the policy's ``clip_param`` (rsl-rl reuses ``clip_param`` for both,
     which with the paper's 0.1 would freeze a critic whose targets are tens of reward units away).
@@ -135,13 +186,43 @@ def clipped_value_loss(
     return torch.max(losses, (clipped - returns).pow(2)).mean()
 
 
+def value_loss(
+    values: torch.Tensor,
+    old_values: torch.Tensor,
+    returns: torch.Tensor,
+    value_clip: float | None,
+    mode: str = "rllib",
+) -> torch.Tensor:
+    """The value loss of ``value_clip_mode`` ``mode``: :func:`rllib_value_loss` or :func:`clipped_value_loss`.
+
+    ``old_values`` (the rollout's V) is used by ``ppo2`` only.
+    """
+    if mode == "rllib":
+        return rllib_value_loss(values, returns, value_clip)
+    if mode == "ppo2":
+        return clipped_value_loss(values, old_values, returns, value_clip)
+    raise ValueError(f"value_clip_mode must be one of {', '.join(VALUE_CLIP_MODES)}, got {mode!r}")
+
+
+def weight_penalty(weights: Iterable[torch.Tensor], l1_coef: float, l2_coef: float) -> torch.Tensor:
+    """``l1_coef * sum|w| + l2_coef * sum w^2`` over every element of every tensor in ``weights``."""
+    weights = list(weights)
+    penalty = torch.zeros((), device=weights[0].device if weights else None)
+    if l1_coef:  # a zero coefficient adds nothing, not even a zero-times-sum graph
+        penalty = penalty + l1_coef * sum(w.abs().sum() for w in weights)
+    if l2_coef:
+        penalty = penalty + l2_coef * sum(w.pow(2).sum() for w in weights)
+    return penalty
+
+
 class KLPenaltyPPO(PPO):
-    """rsl-rl's PPO with an adaptive KL penalty in the loss and a value clip of its own size.
+    """rsl-rl's PPO with RLlib's loss: adaptive KL penalty, value clip of its own size, L1/L2 on the heads.
 
     Uses rsl-rl's rollout storage, ``act``/``process_env_step`` bookkeeping, time-out bootstrapping and GAE
     (``compute_returns``); replaces ``update``. Models are :class:`offenc_bench.rl.networks.HeadModel` (or
-    anything with its ``encode(obs)`` and ``forward(..., features=)``); when actor and critic hold the same
-    encoder module it runs once per batch and the optimizer holds its parameters once.
+    anything with its ``encode(obs)``, ``forward(..., features=)`` and, for the L1/L2 penalties,
+    ``head_weights()``); when actor and critic hold the same encoder module it runs once per batch and the
+    optimizer holds its parameters once.
     Feed-forward, single-device only (no RND, symmetry, recurrent models or multi-GPU).
     """
 
@@ -154,6 +235,9 @@ class KLPenaltyPPO(PPO):
         kl_coef: float = 0.3,
         kl_target: float = 0.03,
         value_clip: float | None = 10.0,
+        value_clip_mode: str = "rllib",
+        l1_coef: float = 0.0,
+        l2_coef: float = 0.0,
         max_grad_norm: float | None = None,
         learning_rate: float = 2e-5,
         optimizer: str = "adam",
@@ -164,6 +248,9 @@ class KLPenaltyPPO(PPO):
                 raise ValueError(f"KLPenaltyPPO does not support {unsupported}")
         if actor.is_recurrent or critic.is_recurrent:
             raise ValueError("KLPenaltyPPO supports feed-forward models only")
+        if value_clip_mode not in VALUE_CLIP_MODES:
+            allowed = ", ".join(VALUE_CLIP_MODES)
+            raise ValueError(f"value_clip_mode must be one of {allowed}, got {value_clip_mode!r}")
         with warnings.catch_warnings():  # the base class lists a shared encoder twice; we rebuild it below
             warnings.filterwarnings("ignore", message="optimizer contains a parameter group with duplicate")
             super().__init__(
@@ -179,10 +266,14 @@ class KLPenaltyPPO(PPO):
         self.kl_coef = kl_coef
         self.kl_target = kl_target
         self.value_clip = value_clip
+        self.value_clip_mode = value_clip_mode
+        self.l1_coef = l1_coef
+        self.l2_coef = l2_coef
         self.max_grad_norm = max_grad_norm
         encoder = getattr(self.actor, "encoder", None)
         self.shared_encoder = encoder is not None and encoder is getattr(self.critic, "encoder", None)
         self.params = _unique(chain(self.actor.parameters(), self.critic.parameters()))
+        self.head_weights = _head_weights(self.actor, self.critic) if l1_coef or l2_coef else []
         self.optimizer = resolve_optimizer(optimizer)(self.params, lr=learning_rate)
 
     def act(self, obs: TensorDict) -> torch.Tensor:
@@ -203,7 +294,7 @@ class KLPenaltyPPO(PPO):
         ``kl`` is the mean KL over the last epoch's minibatches (what RLlib's rule sees); ``kl_coef`` is the
         coefficient this update used (the adapted one is ``self.kl_coef``).
         """
-        totals = {"surrogate": 0.0, "value": 0.0, "entropy": 0.0, "clip_fraction": 0.0}
+        totals = {"surrogate": 0.0, "value": 0.0, "entropy": 0.0, "weight_penalty": 0.0, "clip_fraction": 0.0}
         updates = 0
         last_epoch_kls: list[float] = []
         for _ in range(self.num_learning_epochs):
@@ -235,8 +326,12 @@ class KLPenaltyPPO(PPO):
         advantages = batch.advantages.squeeze(-1)
         clipped_ratio = ratio.clamp(1.0 - self.clip_param, 1.0 + self.clip_param)
         surrogate = -torch.min(ratio * advantages, clipped_ratio * advantages).mean()
-        value_loss = clipped_value_loss(values, batch.values, batch.returns, self.value_clip)
-        loss = surrogate + self.value_loss_coef * value_loss + self.kl_coef * kl - self.entropy_coef * entropy
+        v_loss = value_loss(values, batch.values, batch.returns, self.value_clip, self.value_clip_mode)
+        loss = surrogate + self.value_loss_coef * v_loss + self.kl_coef * kl - self.entropy_coef * entropy
+        penalty = torch.zeros(())
+        if self.head_weights:  # skipped when both coefficients are 0: the loss is then today's exactly
+            penalty = weight_penalty(self.head_weights, self.l1_coef, self.l2_coef)
+            loss = loss + penalty
 
         self.optimizer.zero_grad()
         loss.backward()
@@ -245,8 +340,9 @@ class KLPenaltyPPO(PPO):
         self.optimizer.step()
         return {
             "surrogate": surrogate.item(),
-            "value": value_loss.item(),
+            "value": v_loss.item(),
             "entropy": entropy.item(),
+            "weight_penalty": penalty.item(),
             "kl": kl.item(),
             "clip_fraction": ((ratio - 1.0).abs() > self.clip_param).float().mean().item(),
         }
@@ -257,6 +353,17 @@ class KLPenaltyPPO(PPO):
             return None, None
         features = self.actor.encode(obs)
         return features, features
+
+
+def _head_weights(actor: nn.Module, critic: nn.Module) -> list[nn.Parameter]:
+    """The weights the L1/L2 penalties act on: each model's ``head_weights()``, each tensor once."""
+    for name, model in (("actor", actor), ("critic", critic)):
+        if not hasattr(model, "head_weights"):
+            raise ValueError(
+                f"l1_coef/l2_coef need the {name} model to have head_weights() "
+                f"({type(model).__name__} has not); set both to 0 for this model_class"
+            )
+    return _unique(chain(actor.head_weights(), critic.head_weights()))
 
 
 def _unique(params: Iterable[nn.Parameter]) -> list[nn.Parameter]:
@@ -290,15 +397,17 @@ def resolve_options(options: Mapping[str, Any]) -> dict[str, Any]:
         )
     for name in ("clip_param", "kl_target", "learning_rate", "init_noise_std"):
         check(name, number(opts[name]) and opts[name] > 0, "a positive number")
-    for name in ("kl_coef", "value_loss_coef", "entropy_coef"):
+    for name in ("kl_coef", "value_loss_coef", "entropy_coef", "l1_coef", "l2_coef"):
         check(name, number(opts[name]) and opts[name] >= 0, "a number >= 0")
     for name in ("gamma", "lam"):
         check(name, number(opts[name]) and 0 <= opts[name] <= 1, "a number in [0, 1]")
-    for name in ("value_clip", "max_grad_norm"):
+    for name in ("value_clip", "max_grad_norm", "critic_output_gain"):
         check(
             name, opts[name] is None or (number(opts[name]) and opts[name] > 0), "a positive number or null"
         )
-    for name in ("share_encoder", "tensorboard"):
+    modes = " or ".join(repr(m) for m in VALUE_CLIP_MODES)
+    check("value_clip_mode", opts["value_clip_mode"] in VALUE_CLIP_MODES, modes)
+    for name in ("share_encoder", "tensorboard", "free_log_std"):
         check(name, isinstance(opts[name], bool), "true or false")
     check(
         "device", opts["device"] is None or isinstance(opts["device"], str), "a torch device string or null"
@@ -326,7 +435,10 @@ def rsl_rl_config(opts: Mapping[str, Any], num_envs: int) -> dict[str, Any]:
             ),
             "clip_param": opts["clip_param"],
             "value_clip": opts["value_clip"],
+            "value_clip_mode": opts["value_clip_mode"],
             "value_loss_coef": opts["value_loss_coef"],
+            "l1_coef": opts["l1_coef"],
+            "l2_coef": opts["l2_coef"],
             "kl_coef": opts["kl_coef"],
             "kl_target": opts["kl_target"],
             "gamma": opts["gamma"],
@@ -336,15 +448,22 @@ def rsl_rl_config(opts: Mapping[str, Any], num_envs: int) -> dict[str, Any]:
             "max_grad_norm": opts["max_grad_norm"],
             "optimizer": "adam",
         },
-        "actor": {
-            "class_name": opts["model_class"],
-            "distribution_cfg": {
-                "class_name": "rsl_rl.modules:GaussianDistribution",
-                "init_std": opts["init_noise_std"],
-                "std_type": "log",  # a log-std cannot go negative, so no clamping at 1e-6 is ever hit
-            },
-        },
-        "critic": {"class_name": opts["model_class"]},
+        "actor": {"class_name": opts["model_class"], "distribution_cfg": distribution_cfg(opts)},
+        "critic": {"class_name": opts["model_class"], "output_gain": opts["critic_output_gain"]},
+    }
+
+
+def distribution_cfg(opts: Mapping[str, Any]) -> dict[str, Any]:
+    """The actor's Gaussian: log-std as a second network output (RLlib's default) or a free parameter."""
+    if opts["free_log_std"]:
+        return {
+            "class_name": "rsl_rl.modules:GaussianDistribution",
+            "init_std": opts["init_noise_std"],
+            "std_type": "log",  # a log-std cannot go negative, so no clamping at 1e-6 is ever hit
+        }
+    return {
+        "class_name": "offenc_bench.rl.networks:StateDependentGaussian",
+        "init_std": opts["init_noise_std"],
     }
 
 
@@ -477,7 +596,7 @@ def learn(alg: KLPenaltyPPO, env: EncodedVecEnv, budget: Budget, writer: Any = N
         if writer is not None:
             step = env.total_steps  # x-axis in env steps, comparable across num_envs
             for key, value in stats.items():
-                group = "Loss" if key in ("surrogate", "value", "entropy") else "Policy"
+                group = "Loss" if key in ("surrogate", "value", "entropy", "weight_penalty") else "Policy"
                 writer.add_scalar(f"{group}/{key}", value, step)
             writer.add_scalar("Policy/action_std", alg.actor.output_std.mean().item(), step)
             if recent_rewards:
@@ -508,7 +627,7 @@ def register_algorithms(register) -> None:
             name="ppo",
             train=train,
             defaults=DEFAULTS,
-            description="rsl-rl PPO with the paper's adaptive KL penalty and value clip (RLlib-style)",
+            description="rsl-rl PPO computing the paper's RLlib loss (KL penalty, value clip, L1/L2)",
             validate=resolve_options,
         )
     )

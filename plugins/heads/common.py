@@ -3,9 +3,12 @@
 A head network maps reduced features ``(B, *feature_shape)`` to ``(B, output_dim)``. Hidden layers are
 ReLU with He-normal (``kaiming_normal_``, fan_in) weights and zero biases, as in the paper. The output
 layer is linear; its He-normal weights (gain 1) are scaled by ``output_gain``, 0.01 by default: the
-usual PPO choice (Andrychowicz et al. 2021), so the initial policy mean is ~0 whatever the features and
-the first updates are not dominated by large random actions. The algorithm may pass ``output_gain=1.0``
-for the critic; the head cannot tell actor from critic because steering has one action (output_dim 1).
+usual PPO choice for the policy (Andrychowicz et al. 2021; RLlib's ``normc_initializer(0.01)`` logits
+layer), so the initial policy mean and log-std are ~their biases whatever the features and the first
+updates are not dominated by large random actions. The head cannot tell actor from critic (``build`` gets
+only ``feature_shape`` and ``output_dim``), so the critic's gain is the algorithm's: the ``ppo`` plugin
+re-draws the critic's output layer the same way with gain 1 (the paper's; RLlib's value branch), see its
+``critic_output_gain`` option and :class:`offenc_bench.rl.networks.HeadModel`'s ``output_gain``.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ HEAD_SIZES: dict[str, dict[str, tuple[int, ...]]] = {
     "xl": {"conv": (1024, 512), "fc": (400, 100)},
 }
 
-#: Default scale of the output layer's init (see the module docstring).
+#: Default scale of the output layer's init: the actor's (see the module docstring).
 OUTPUT_GAIN = 0.01
 
 
