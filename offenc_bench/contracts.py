@@ -125,8 +125,11 @@ class HeadSpec:
         reduce: parameter-free ``reduce(taps) -> Tensor (B, *feature_shape)``, applied once per env step
             so that rollout storage holds reduced features, never frames. It reads ``taps[tap]`` only.
         build: ``build(feature_shape, output_dim) -> torch.nn.Module`` mapping ``(B, *feature_shape)`` to
-            ``(B, output_dim)``; called once for the actor (``output_dim`` = number of actions) and once for
-            the critic (``output_dim`` = 1).
+            ``(B, output_dim)``; called once for the actor (``output_dim`` = what its action distribution
+            needs: with the ppo plugin's defaults 2 x the number of actions, mean and log-std as RLlib's
+            DiagGaussian; the number of actions with ``free_log_std: true``) and once for the critic
+            (``output_dim`` = 1). The network's last layer should be an ``nn.Linear`` (the algorithm may
+            re-draw it at another init gain).
         description: one line shown by ``offenc-bench plugins``.
         tap: the feature tap ``reduce`` reads (a key of :data:`TAP_RANKS`): ``"fmap"`` or ``"proj"``. The
             harness refuses the head on an encoder without that tap, results record it, and the report
