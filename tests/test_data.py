@@ -266,7 +266,11 @@ def test_fingerprint_follows_the_files(tmp_path):
     ("sampling", "fixture", "shapes"),
     [
         ("clip", "videos", {"clips": (8, 3, 4, 32, 32)}),
-        ("pair", "frame_folders", {"clips": (8, 3, 4, 32, 32), "positives": (8, 3, 4, 32, 32)}),
+        (
+            "pair",
+            "frame_folders",
+            {"clips": (8, 3, 4, 32, 32), "positives": (8, 3, 4, 32, 32), "video": (8,)},
+        ),
         ("sequence", "bdd", {"blocks": (8, 3, 3, 4, 32, 32)}),
         (
             "labelled",
@@ -282,6 +286,9 @@ def test_batches_have_the_contract_shapes(sampling, fixture, shapes, request):
     for key, value in batch.items():
         if key in ("drivable", "lanes"):
             assert value.dtype == torch.uint8 and set(value.unique().tolist()) <= {0, 1}
+        elif key == "video":
+            assert value.dtype == torch.int64 and set(value.tolist()) <= {0, 1}
+            continue
         else:
             assert value.dtype == torch.float32
         if key != "boxes":
@@ -312,6 +319,16 @@ def test_pairs_come_from_one_video_at_different_times(videos):
     assert all(12 <= abs(g) <= 20 for g in gaps)
     assert min(gaps) < 0 < max(gaps)  # either clip may be the earlier one
     assert {video_id(a) for a in batch["clips"]} == {0, 1}
+
+
+def test_pairs_carry_their_videos_id_unique_across_splits(videos, bdd):
+    batch = first_batch(open_source(videos), "pair", batch_size=32)
+    assert batch["video"].dtype == torch.int64 and batch["video"].shape == (32,)
+    assert batch["video"].tolist() == [video_id(a) for a in batch["clips"]]  # a.mp4 is 0, more/b.mp4 1
+    # The id is the video's index among all the source's videos, so val's one video is 2, not 0.
+    assert set(first_batch(open_source(bdd), "pair", split="val")["video"].tolist()) == {2}
+    train = first_batch(open_source(bdd), "pair", split="train", batch_size=32)
+    assert set(train["video"].tolist()) == {0, 1}
 
 
 def test_default_pairs_share_no_frame(videos):

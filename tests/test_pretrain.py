@@ -158,6 +158,24 @@ def test_resume_continues_the_same_curve(tmp_path, name):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def blobs_of_three_videos(start: int):
+    """Pair blobs whose samples are labelled with 3 video ids, so queued keys of a query's video recur."""
+    for step, batch in enumerate(blob_batches("pair", 4, 32, 0, start), start):
+        yield {**batch, "video": (torch.arange(4) + step) % 3}
+
+
+def test_moco_resume_restores_the_queued_keys_videos(tmp_path):
+    straight = run("moco", tmp_path / "straight" / "ck.pt", blobs_of_three_videos)
+    resumed = tmp_path / "resumed" / "ck.pt"
+    with pytest.raises(Interrupted):
+        run("moco", resumed, interrupted_after(blobs_of_three_videos, 7))
+    run("moco", resumed, blobs_of_three_videos)
+    assert losses_of(resumed) == losses_of(straight)  # the queue's videos were resumed with its keys
+    unmasked = run("moco", tmp_path / "unmasked" / "ck.pt", blobs_of_three_videos,
+                   scheme={"queue_size": 16, "same_video_negatives": True})
+    assert losses_of(unmasked)[0] > losses_of(straight)[0]  # same start: more negatives, higher loss
+
+
 def test_a_resume_state_of_another_configuration_is_refused(tmp_path):
     out = tmp_path / "ck.pt"
     with pytest.raises(Interrupted):
@@ -243,6 +261,7 @@ def test_cli_pretrain_end_to_end(frames, tmp_path, capsys):
     assert f"{out}: moco encoder, 4 steps" in printed and "clips/s" in printed
     data = read_encoder_checkpoint(out)
     assert data["scheme_options"]["queue_size"] == 8 and data["config"]["image_size"] == 32
+    assert data["scheme_options"]["same_video_negatives"] is False  # the pair batches' videos are masked
     assert len(data["data_fingerprint"]) == 64 and data["config"]["data"] == str(frames)
     assert (tmp_path / "moco.losses.png").exists()
     encoder = moco.build(checkpoint=out)

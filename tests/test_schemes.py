@@ -72,6 +72,74 @@ def test_info_nce_matches_a_hand_computed_value():
     assert alone.item() == pytest.approx(expected, rel=1e-6)
 
 
+def test_info_nce_leaves_keys_of_the_querys_own_video_out():
+    # Three samples of videos 5, 7 and 5 again; queued keys of videos 5, 9 and 7. Rows 0 and 1 have a queued
+    # key of their own video at logit 10, row 0 and 2 an in-batch one: as negatives they would dominate.
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]])
+    k = torch.tensor([[0.6, 0.8], [0.0, 1.0], [1.0, 0.0]])
+    queue = torch.tensor([[1.0, 0.0], [0.8, 0.6], [0.0, 1.0]])
+    videos, queue_videos = torch.tensor([5, 7, 5]), torch.tensor([5, 9, 7])
+    loss, logits = moco.info_nce(q, k, queue, 0.1, videos, queue_videos)
+
+    def row(positive: float, negatives: list[float]) -> float:
+        return -math.log(math.exp(positive) / (math.exp(positive) + sum(math.exp(n) for n in negatives)))
+
+    # row 0 (video 5): positive 6; k1 0 (video 7), queued 8 (video 9) and 0 (video 7) count;
+    #   k2 (video 5: 10) and queued n0 (video 5: 10) are left out
+    # row 1 (video 7): positive 10; k0 8, k2 0 (video 5), queued 0 (video 5) and 6 (video 9) count;
+    #   queued n2 (video 7: 10) is left out
+    # row 2 (video 5): positive 6; k1 8 (video 7), queued 9.6 (video 9) and 8 (video 7) count;
+    #   k0 (video 5: 10) and queued n0 (video 5: 6) are left out
+    expected = (row(6, [0, 8, 0]) + row(10, [8, 0, 0, 6]) + row(6, [8, 9.6, 8])) / 3
+    assert loss.item() == pytest.approx(expected, rel=1e-6)
+    masked = torch.tensor([[0, 0, 1, 1, 0, 0], [0, 0, 0, 0, 0, 1], [1, 0, 0, 1, 0, 0]], dtype=torch.bool)
+    assert torch.isneginf(logits[masked]).all() and torch.isfinite(logits[~masked]).all()
+    # Without videos (or with unknown ones) every other key is a negative, as before.
+    plain, _ = moco.info_nce(q, k, queue, 0.1)
+    assert plain.item() == pytest.approx((row(6, [0, 10, 10, 8, 0]) + row(10, [8, 0, 0, 6, 10])
+                                          + row(6, [10, 8, 6, 9.6, 8])) / 3, rel=1e-6)
+    unknown, _ = moco.info_nce(q, k, queue, 0.1, torch.full((3,), -1), torch.full((3,), -1))
+    assert unknown.item() == pytest.approx(plain.item(), rel=1e-6)
+    # Backward through the -inf logits makes no NaN.
+    q.requires_grad_(True)
+    moco.info_nce(q, k, queue, 0.1, videos, queue_videos)[0].backward()
+    assert torch.isfinite(q.grad).all()
+
+
+def test_moco_queue_keeps_each_keys_video_and_masks_it():
+    objective = moco.build_objective(moco.build(**TINY), {"queue_size": 6})
+    batch = blob_batch(0, "pair", batch_size=4)
+    distinct, _ = objective({**batch, "video": torch.tensor([0, 1, 2, 3])})
+    paired, _ = objective({**batch, "video": torch.tensor([0, 0, 1, 1])})
+    assert paired.item() < distinct.item()  # each query lost its in-batch negative of its own video
+    objective.after_step(1)
+    assert objective.queued_videos().tolist() == [0, 0, 1, 1]
+    # The queued keys of video 0 are left out for a query of video 0, the others still count.
+    later = {**blob_batch(1, "pair", batch_size=4), "video": torch.tensor([0, 4, 5, 6])}
+    loss, _ = objective(later)
+    with torch.no_grad():
+        views = torch.cat([later["clips"], later["positives"]])
+        queries = F.normalize(objective.encoder(views)["proj"], dim=1)
+        keys = F.normalize(objective.key_encoder(views.roll(4, dims=0))["proj"], dim=1)
+    halves = [moco.info_nce(queries[s], keys[s], objective.queued(), 0.1, later["video"],
+                            torch.tensor([0, 0, 1, 1]))[0] for s in (slice(0, 4), slice(4, 8))]
+    assert loss.item() == pytest.approx(0.5 * (halves[0] + halves[1]).item(), rel=1e-5)
+    every, _ = moco.info_nce(queries[:4], keys[:4], objective.queued(), 0.1)
+    assert halves[0].item() != pytest.approx(every.item(), rel=1e-4)
+    # The videos are a buffer: a resumed objective has them.
+    fresh = moco.build_objective(moco.build(**TINY), {"queue_size": 6})
+    fresh.load_state_dict(objective.state_dict())
+    assert fresh.queued_videos().tolist() == [0, 0, 1, 1]
+    # `same_video_negatives: true` is the objective without the mask: as if every sample were its own video.
+    unmasked = moco.build_objective(moco.build(**TINY), {"queue_size": 6, "same_video_negatives": True})
+    unmasked.load_state_dict(fresh.state_dict())
+    masked = {**batch, "video": torch.tensor([0, 0, 1, 1])}
+    own = {**batch, "video": torch.tensor([7, 8, 9, 10])}  # none in the queue either
+    assert unmasked(masked)[0].item() == pytest.approx(fresh(own)[0].item(), rel=1e-6)
+    with pytest.raises(ValueError, match=r"batch\['video'\] int64 video ids \(4,\)"):
+        objective({**batch, "video": torch.zeros(4, 1, dtype=torch.long)})
+
+
 def test_byol_loss_is_two_minus_two_cosine():
     p, t = torch.tensor([[3.0, 0.0], [1.0, 1.0]]), torch.tensor([[1.0, 0.0], [-2.0, 0.0]])
     assert torch.allclose(byol.normalized_mse(p, t), torch.tensor([0.0, 2 - 2 * (-1 / math.sqrt(2))]))
@@ -83,18 +151,53 @@ def test_vae_kl_of_the_prior_is_zero_and_grows_with_mu():
     assert vae.kl_divergence(torch.ones(1, 1, 1, 1, 1), torch.zeros(1, 1, 1, 1, 1)).item() == pytest.approx(0.5)
 
 
+def test_vae_loss_of_the_papers_setting_is_the_summed_elbo_per_clip():
+    clips = torch.full((2, 3, 4, 2, 2), 0.5)  # N = 48 values per clip
+    recon = clips + torch.tensor([0.1, 0.2]).view(2, 1, 1, 1, 1)  # squared errors 0.01 and 0.04 per value
+    mu = torch.tensor([[0.5, 1.0], [0.0, 0.0]]).view(2, 2, 1, 1, 1)
+    logvar = torch.tensor([[0.0, 0.0], [math.log(2.0), 0.0]]).view(2, 2, 1, 1, 1)
+    # KL per clip: 0.5 * sum(mu^2 + var - 1 - logvar) = 0.5 * (0.25 + 1) = 0.625 and 0.5 * (1 - log 2)
+    kl = (0.625 + 0.5 * (1 - math.log(2.0))) / 2
+    sse = (48 * 0.01 + 48 * 0.04) / 2  # summed over each clip's 48 values, mean over the batch
+    loss, mse, logged_kl = vae.vae_loss(recon, clips, mu, logvar, beta=1.0, reduction="clip")
+    assert loss.item() == pytest.approx(sse + kl, rel=1e-5)
+    assert mse.item() == pytest.approx(0.025, rel=1e-5) and logged_kl.item() == pytest.approx(kl, rel=1e-5)
+    # Per value, the default: the same terms divided by N, the KL weighted by beta = 0.02.
+    value, _, _ = vae.vae_loss(recon, clips, mu, logvar, beta=0.02)
+    assert value.item() == pytest.approx(0.025 + 0.02 * kl / 48, rel=1e-5)
+    per_value, _, _ = vae.vae_loss(recon, clips, mu, logvar, 1.0, "value")  # the paper's, divided by N
+    assert per_value.item() == pytest.approx((sse + kl) / 48, rel=1e-5)
+
+
+def test_vae_objective_with_the_papers_options_computes_that_loss():
+    assert vae.SCHEME_DEFAULTS["beta"] == 0.02 and vae.SCHEME_DEFAULTS["reduction"] == "value"
+    objective = vae.build_objective(vae.build(**TINY), {"beta": 1.0, "reduction": "clip"}).eval()
+    clips = blob_batch(0, "clip", batch_size=2)["clips"]
+    torch.manual_seed(3)
+    loss, logged = objective({"clips": clips})
+    torch.manual_seed(3)
+    with torch.no_grad():
+        mu, logvar = objective.encode(clips)
+        recon = objective.decoder(mu + torch.randn_like(mu) * (0.5 * logvar).exp(), tuple(clips.shape[2:]))
+    sse = (recon - clips).pow(2).sum(dim=(1, 2, 3, 4)).mean()
+    kl = (0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar)).sum(dim=(1, 2, 3, 4)).mean()
+    assert loss.item() == pytest.approx((sse + kl).item(), rel=1e-4)
+    assert logged["mse"] == pytest.approx(sse.item() / clips[0].numel(), rel=1e-4)
+
+
 def test_moco_queue_is_a_fifo_that_fills_then_wraps():
     objective = moco.build_objective(moco.build(**TINY), {"queue_size": 5})
     batch = blob_batch(0, "pair", batch_size=4)
     pushed = []
     for step in (1, 2):
-        objective(batch)
-        pushed.append(objective._pending.clone())
+        objective({**batch, "video": torch.arange(4) + 10 * step})
+        pushed.append(objective._pending[0].clone())
         objective.after_step(step)
     assert int(objective.queue_len) == 5 and int(objective.queue_ptr) == 3
-    # slots 0-3 held step 1's keys; step 2's four keys went to slots 4, 0, 1, 2
+    # slots 0-3 held step 1's keys; step 2's four keys went to slots 4, 0, 1, 2; their videos with them
     assert torch.equal(objective.queue[4], pushed[1][0]) and torch.equal(objective.queue[:3], pushed[1][1:])
     assert torch.equal(objective.queue[3], pushed[0][3])
+    assert objective.queue_video.tolist() == [21, 22, 23, 13, 20]
 
 
 def test_key_encoder_moves_towards_the_encoder_by_the_momentum():
@@ -131,6 +234,8 @@ def test_vae_proj_is_the_spatial_mean_of_mu():
     ("moco", {"queue_size": -1}, "'queue_size' must be an integer >= 0"),
     ("byol", {"momentum": 1.5}, "'momentum' must be a number in [0, 1]"),
     ("vae", {"beta": -1}, "'beta' must be a number >= 0"),
+    ("vae", {"reduction": "sum"}, "'reduction' must be one of 'value', 'clip', got 'sum'"),
+    ("moco", {"same_video_negatives": 0}, "'same_video_negatives' must be true or false"),
 ])
 def test_objectives_reject_bad_option_values(name, bad, message):
     spec = spec_of(name)

@@ -5,9 +5,10 @@ square of the shorter side, or the augmentation's random resized crop), float32 
 Where a clip starts is uniform over all the frames of the split (longer videos are drawn more often).
 
 * ``"clip"``: ``{"clips"}``.
-* ``"pair"`` (temporal persistency): ``{"clips", "positives"}``, two clips of one video whose starts are
-  ``min_gap`` to ``max_gap`` frames apart (default: from one clip span, so they share no frame, up to the
-  whole video), which of the two comes first at random, each augmented independently.
+* ``"pair"`` (temporal persistency): ``{"clips", "positives", "video"}``, two clips of one video whose
+  starts are ``min_gap`` to ``max_gap`` frames apart (default: from one clip span, so they share no frame,
+  up to the whole video), which of the two comes first at random, each augmented independently, and
+  ``video``, the int64 video id (below; so a contrastive scheme can tell which keys are not negatives).
 * ``"sequence"`` (DPC): ``{"blocks"}`` ``(N, 3, T, H, W)``, ``blocks`` consecutive non-overlapping clips
   (block ``j`` starts ``j * frames * stride`` frames after the first) with one augmentation for the whole
   sequence, so predicting the next block's features is about motion, not a change of colour.
@@ -15,8 +16,11 @@ Where a clip starts is uniform over all the frames of the split (longer videos a
   ``(H, W)`` and the boxes float32 ``(max_boxes, 5)`` (class, cx, cy, w, h in [0, 1]; class -1 pads) of
   the clip's last frame, cropped and flipped with it. ``targets=True`` adds that frame's ground truth
   ``lateral_offset`` (m, positive left), ``heading_error`` (rad, positive left) and ``gap_ahead`` (m,
-  capped), float32 scalars, mirrored in sign by a flip, and ``video``, the int64 index of the clip's
-  video in the source (so a probe can keep one video's near-duplicate clips in one cross-validation fold).
+  capped), float32 scalars, mirrored in sign by a flip, and ``video``, the int64 video id (so a probe can
+  keep one video's near-duplicate clips in one cross-validation fold).
+
+A **video id** is the index of the video among all the source's videos (``VideoSource.videos``, sorted by
+name), whatever the split: unique across the corpus, the same in every worker and every loader.
 
 The DataLoader collates these into batches (a leading ``B``). Workers are separate processes, each with
 its own frame reader and random stream ``(seed, worker, epoch)``, so for a seed the batches are the same
@@ -28,7 +32,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -90,9 +94,19 @@ class ClipDataset(IterableDataset):
     """
 
     def __init__(
-        self, videos: list[Video], config: SamplingConfig, augment: AugmentConfig, seed: int = 0
+        self,
+        videos: list[Video],
+        config: SamplingConfig,
+        augment: AugmentConfig,
+        seed: int = 0,
+        video_ids: Mapping[str, int] | None = None,
     ) -> None:
+        """``video_ids``: each video's id by name (:func:`make_loader`: the source-wide ids of the module
+        docstring); ``None`` numbers ``videos`` in order."""
         self.config, self.augment, self.seed = config, augment, seed
+        if video_ids is None:
+            video_ids = {v.name: i for i, v in enumerate(videos)}
+        self._video_index = dict(video_ids)
         need = config.needed()
         if config.sampling == "labelled":
             unlabelled = [v for v in videos if v.labels is None]
@@ -116,7 +130,6 @@ class ClipDataset(IterableDataset):
                 f"no video is long enough for {config.sampling!r} sampling: it needs {need} frames; "
                 "lower stride, frames, blocks or min_gap, or use longer videos"
             )
-        self._video_index = {v.name: i for i, v in enumerate(videos)}
         self._epoch = 0
         self._reader: FrameReader | None = None
         self._labels: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
@@ -164,7 +177,7 @@ class ClipDataset(IterableDataset):
             starts = [first, first + gap] if rng.random() < 0.5 else [first + gap, first]
             a, _ = self._clip(video, self._indices(starts[0]), rng)
             b, _ = self._clip(video, self._indices(starts[1]), rng)
-            return {"clips": a, "positives": b}
+            return {"clips": a, "positives": b, "video": self._video_id(video)}
         if cfg.sampling == "sequence":
             block = cfg.frames * cfg.stride
             first = int(rng.integers(0, video.frames - cfg.needed() + 1))
@@ -206,8 +219,11 @@ class ClipDataset(IterableDataset):
             for key, mirrored in TARGETS.items():
                 value = float(labels[key][index]) * (mirrored if aug.flip else 1.0)
                 out[key] = torch.tensor(value, dtype=torch.float32)
-            out["video"] = torch.tensor(self._video_index[video.name], dtype=torch.int64)
+            out["video"] = self._video_id(video)
         return out
+
+    def _video_id(self, video: Video) -> torch.Tensor:
+        return torch.tensor(self._video_index[video.name], dtype=torch.int64)
 
     def _load_labels(self, video: Video) -> dict[str, np.ndarray]:
         labels = self._labels.pop(video.name, None)
@@ -325,7 +341,9 @@ def make_loader(
     config = SamplingConfig(
         sampling, image_size, frames, stride, blocks, min_gap, max_gap, hflip, max_boxes, targets
     )
-    dataset = ClipDataset(source.select(split), config, augment or AugmentConfig(), seed)
+    # Ids from every video of the source, not the split's: a val video's id is not a train video's.
+    ids = {v.name: i for i, v in enumerate(source.videos)}
+    dataset = ClipDataset(source.select(split), config, augment or AugmentConfig(), seed, ids)
     return DataLoader(
         dataset,
         batch_size=batch_size,

@@ -7,14 +7,27 @@ Pretraining (``sampling="clip"``): a batch holds ``clips`` ``(B, 3, T, H, W)`` i
     logvar = 1x1x1 conv(fmap)                       (D, T', H', W')   (objective only, not exported)
     z    = mu + exp(logvar / 2) * eps               reparameterisation
     recon = decoder(z)                              (3, T, H, W) in [0, 1]
-    loss = mse + beta * kl
-    mse  = mean over every value of (recon - clips)^2
-    kl   = KL(q(z|x) || N(0, I)), summed over the latent, per input value (divided by 3 T H W)
+    sse  = sum over the clip's N = 3 T H W values of (recon - clips)^2
+    kl   = KL(q(z|x) || N(0, I)), summed over the latent
+    loss = mean over the batch of (sse + beta * kl) / N     reduction "value" (the default)
+    loss = mean over the batch of  sse + beta * kl          reduction "clip"
 
-Dividing the KL by the number of input values makes ``beta`` independent of the image size, and makes
-the loss the negative ELBO per value of a Gaussian decoder with variance ``beta / 2``: ``beta = 0.02`` (the
-default) is a pixel noise of 0.1 on [0, 1] images, tight enough that the latent carries the scene rather
-than collapsing to the prior (``beta = 1`` assumes noise of 0.7 and loses most of it).
+The two reductions differ by the constant factor N only. ``"value"`` (mse + beta * kl / N, the default)
+keeps the loss, its gradient norm (for ``grad_clip``) and ``beta`` independent of the image size;
+``"clip"`` is the ELBO's own scale, one clip's summed error. Either way ``sse + beta * kl`` is ``beta``
+times the negative ELBO of a Gaussian decoder with variance ``sigma^2 = beta / 2`` (whose log-likelihood
+is ``-sse / (2 sigma^2)`` + a constant), so ``beta`` says how much pixel noise the decoder may assume.
+
+The paper's KL weight: its Eq. 4 is the plain VAE loss, reconstruction + KL with weight 1, per clip, no
+beta. ``reduction: clip, beta: 1.0`` is that loss exactly, with squared error as the reconstruction
+(summed over the 4 frames' values, KL summed over the latent, averaged over the batch); the ``paper``
+suite sets it. In our per-value normalisation the paper's weight is ``beta = 1`` as well (``reduction:
+value, beta: 1.0`` is the same loss divided by N: the same minimiser and, with AdamW, the same steps up
+to its epsilon; prefer it with ``grad_clip``, whose threshold would otherwise have to scale with N). So
+the paper's weight is *not* our default 0.02: per value its KL weighs 50 times more. Weight 1 assumes a
+pixel noise of 0.7 on [0, 1] images, which lets the latent drop most of the scene towards the prior;
+``beta = 0.02`` (noise 0.1) is tight enough that the latent carries the scene. The plugin's default stays
+``beta: 0.02, reduction: value`` for that, and so that results made with it stay reproducible.
 
 The latent is a *map* (from ``fmap``), not one vector: a 3D-ResNet's global average would discard where
 things are, which is what lane keeping needs, and a map keeps the encoder fully convolutional.
@@ -59,9 +72,13 @@ NAME = "vae"
 #: Backbone defaults of this plugin (below presets and the suite's options).
 DEFAULTS: dict[str, Any] = {"norm": "batch"}
 
-#: Scheme options: the KL weight (see the module docstring for its meaning), and the decoder's
-#: narrowest width (null: the backbone's ``width``).
-SCHEME_DEFAULTS: dict[str, Any] = {"beta": 0.02, "decoder_width": None}
+#: Scheme options: the KL weight and how the loss is normalised (see the module docstring for both and
+#: for the paper's setting, ``beta: 1.0, reduction: clip``), and the decoder's narrowest width (null: the
+#: backbone's ``width``).
+SCHEME_DEFAULTS: dict[str, Any] = {"beta": 0.02, "reduction": "value", "decoder_width": None}
+
+#: ``reduction``: divide the clip's summed error and KL by its number of values, or keep the sums.
+REDUCTIONS: tuple[str, ...] = ("value", "clip")
 
 #: logvar is clamped to this range: exp(+-10) covers any useful variance and keeps exp() finite in fp16.
 LOGVAR_RANGE = (-10.0, 10.0)
@@ -76,6 +93,11 @@ def resolve_scheme_options(options: Mapping[str, Any]) -> dict[str, Any]:
     beta = resolved["beta"]
     if isinstance(beta, bool) or not isinstance(beta, int | float) or not beta >= 0:
         raise ValueError(f"vae option 'beta' must be a number >= 0, got {beta!r}")
+    if resolved["reduction"] not in REDUCTIONS:
+        raise ValueError(
+            f"vae option 'reduction' must be one of {', '.join(map(repr, REDUCTIONS))}, "
+            f"got {resolved['reduction']!r}"
+        )
     width = resolved["decoder_width"]
     if width is not None and (isinstance(width, bool) or not isinstance(width, int) or width < 1):
         raise ValueError(f"vae option 'decoder_width' must be a positive integer or null, got {width!r}")
@@ -98,6 +120,31 @@ def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     """KL(N(mu, exp(logvar)) || N(0, 1)) summed over all but the batch axis, shape (B,)."""
     kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar)
     return kl.flatten(1).sum(dim=1)
+
+
+def vae_loss(
+    recon: torch.Tensor,
+    clips: torch.Tensor,
+    mu: torch.Tensor,
+    logvar: torch.Tensor,
+    beta: float,
+    reduction: str = "value",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The loss of the module docstring, in float32, and what is logged: the mse per value and the KL
+    per clip (both batch means, whatever the reduction, so curves of the two compare).
+
+    Returns:
+        ``(loss, mse, kl)``, scalars.
+    """
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be one of {', '.join(REDUCTIONS)}, got {reduction!r}")
+    recon, clips = recon.float(), clips.float()
+    mse = F.mse_loss(recon, clips)
+    kl = kl_divergence(mu.float(), logvar.float()).mean()
+    if reduction == "value":
+        return mse + beta * kl / clips[0].numel(), mse, kl
+    sse = F.mse_loss(recon, clips, reduction="sum") / clips.shape[0]  # summed per clip, batch mean
+    return sse + beta * kl, mse, kl
 
 
 class VAEDecoder(nn.Module):
@@ -150,6 +197,7 @@ class VAEObjective(nn.Module):
         resolved = resolve_scheme_options(options)
         self.encoder = encoder
         self.beta = float(resolved["beta"])
+        self.reduction: str = resolved["reduction"]
         channels, doublings = _fmap_geometry(encoder)
         latent = encoder.proj.out_features
         self.logvar = nn.Conv3d(channels, latent, 1)
@@ -170,9 +218,7 @@ class VAEObjective(nn.Module):
         mu, logvar = self.encode(clips)
         z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
         recon = self.decoder(z, tuple(clips.shape[2:]))
-        mse = F.mse_loss(recon.float(), clips.float())
-        kl = kl_divergence(mu.float(), logvar.float()).mean()
-        loss = mse + self.beta * kl / clips[0].numel()
+        loss, mse, kl = vae_loss(recon, clips, mu, logvar, self.beta, self.reduction)
         return loss, {"mse": float(mse.detach()), "kl": float(kl.detach())}
 
     def after_step(self, step: int) -> None:
