@@ -53,7 +53,8 @@ class PretrainObjective(Protocol):
 
     * ``"clip"``: ``clips`` float32 ``(B, 3, T, H, W)`` in [0, 1];
     * ``"pair"``: ``clips`` and ``positives`` ``(B, 3, T, H, W)``, two clips of the same video at different
-      times, each augmented independently (temporal persistency);
+      times, each augmented independently (temporal persistency), and ``video`` int64 ``(B,)``, the
+      video's id in the corpus (so a contrastive loss never treats a clip of the same video as a negative);
     * ``"sequence"``: ``blocks`` ``(B, N, 3, T, H, W)``, N consecutive non-overlapping clips (DPC);
     * ``"labelled"``: ``clips`` plus labels of each clip's last frame: ``drivable`` and ``lanes`` uint8
       ``(B, H, W)`` masks, ``boxes`` float32 ``(B, K, 5)`` (class, cx, cy, w, h in [0, 1]; class -1 pads).
