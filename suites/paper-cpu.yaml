@@ -1,4 +1,5 @@
-# The paper's matrix at CPU size: every encoder, all six heads, 3 seeds, about two hours on 2 cores.
+# The paper's matrix at CPU size: every encoder, all six heads (less pro1d on dpc/yolopv2), 3 seeds, about
+# two hours on 2 cores.
 # This is the suite of the published leaderboard (leaderboard/): its structure is suites/paper.yaml's.
 #
 # Deviations from the paper (suites/paper.yaml), so every table says what it measured:
@@ -12,6 +13,11 @@
 #   on BDD100K dashcam video.
 # - the linear probe on 512 training clips (of 40 videos) and 128 held-out clips (of 5 other videos).
 # - evaluation as in the paper suite: the final policy drives each whole route once from its start.
+# - as in suites/paper.yaml (see its header): PPO with RLlib's semantics (squared value error clamped at
+#   10, an actor with mean and log-std outputs, critic output gain 1, our L1 1e-5 / L2 1e-4 on the head
+#   weights), clips one env step (0.1 s) apart in pretraining, probe and RL, MoCo without same-video
+#   negatives, and no pro1d rows for dpc and yolopv2 (no learned projection). The VAE keeps the plugin's
+#   beta 0.02 per value (the paper's weight 1 is 50x more KL) so that 200 steps learn a reconstruction.
 suite: paper-cpu
 description: The paper's matrix at CPU size - 7 encoders (width 8) x 6 heads x 3 seeds, highway 48 px, 9,600 env steps per run
 routes:

@@ -15,6 +15,8 @@
 #   lateral offset, heading error and gap ahead on the corpus' 3 held-out videos) runs on both encoders.
 # - evaluation (the CARLA-style route records): one 400-step drive from the start of each route instead
 #   of the whole 2.4-2.9 km route.
+# - as in suites/paper.yaml: PPO with RLlib's semantics (the ppo plugin's defaults) and clips one env step
+#   (0.1 s) apart; the VAE keeps the plugin's beta 0.02 per value instead of the paper's weight 1.
 suite: quick
 description: CPU smoke run - random and VAE-pretrained 3D-ResNet18 (width 16, 64 px) x avg2d_s on routes 31/35/46
 routes:
