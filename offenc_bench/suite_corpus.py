@@ -9,8 +9,9 @@ the user to run ``offenc-bench make-videos`` first::
     probe: {data: data/corpus-quick}
 
 ``run`` renders the corpus when its folder holds none (or only the remains of an interrupted render) and
-reuses it when ``corpus.json`` records the same settings; a corpus rendered with other settings is an
-error rather than silently reused, because every checkpoint's cache key depends on the data.
+reuses it when ``corpus.json`` records the same settings and make-videos version; a corpus rendered with
+other settings or by another version is an error rather than silently reused, because every checkpoint's
+cache key depends on the data.
 """
 
 from __future__ import annotations
@@ -49,6 +50,14 @@ def corpus_is_rendered(suite: Suite) -> bool:
         rendered = json.loads(record.read_text())
     except (OSError, ValueError) as err:
         raise suite.error(("corpus", "dir"), f"{record} is unreadable ({err}); delete {folder} to re-render it") from None
+    from offenc_bench.data.corpus import CORPUS_VERSION
+
+    if rendered.get("version") != CORPUS_VERSION:  # an older autopilot and labels: not the data this code means
+        raise suite.error(
+            ("corpus", "dir"),
+            f"{folder} holds a corpus of make-videos version {rendered.get('version')!r} ({record.name}), not "
+            f"{CORPUS_VERSION}; delete the folder to re-render it, or point corpus.dir at another folder",
+        )
     block = suite.config.corpus.model_dump()
     for field, key in RECORDED_FIELDS.items():
         if rendered.get(key) != block[field]:

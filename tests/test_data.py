@@ -20,7 +20,7 @@ import torch
 
 from offenc_bench.data import AugmentConfig, UnreadableVideoWarning, make_loader, open_source
 from offenc_bench.data.augment import ClipAugment, apply_colour, centre_box, crop_boxes, crop_mask, draw
-from offenc_bench.data.corpus import GAP_CAP, make_videos
+from offenc_bench.data.corpus import CORPUS_VERSION, GAP_CAP, GAP_CAP_FRACTION, PROBE_LABELS, make_videos
 from offenc_bench.data.sources import Box, FrameReader
 
 FPS = 10
@@ -487,7 +487,8 @@ def test_labelled_masks_match_the_frames(corpus, augment):
 
 def test_make_videos_writes_videos_labels_and_an_index(corpus):
     info = json.loads((corpus / "corpus.json").read_text())
-    assert info["format"] == "offenc-bench-video-corpus" and info["version"] == 1
+    assert info["format"] == "offenc-bench-video-corpus" and info["version"] == CORPUS_VERSION == 2
+    assert info["probe_units"] == {"lateral_offset": "px", "heading_error": "px", "gap_ahead": "px", "road_offset": "px"}
     assert (info["env"], info["seed"], info["image_size"], info["fps"], info["frames"]) == (
         "highway",
         3,
@@ -515,8 +516,12 @@ def test_make_videos_writes_videos_labels_and_an_index(corpus):
         assert labels["drivable"].dtype == np.uint8 and labels["mask_size"].tolist() == [48, 48]
         assert labels["boxes"].dtype == np.float32 and labels["boxes"].shape[::2] == (60, 5)
         assert (labels["boxes"][..., 0] == 1).sum(axis=1).tolist() == [1] * 60  # the ego, every frame
-        for key in ("lateral_offset", "heading_error", "gap_ahead", "speed", "steering", "s"):
+        for key in ("lateral_offset", "heading_error", "gap_ahead", "speed", "steering", "s", *PROBE_LABELS):
             assert labels[key].shape == (60,) and labels[key].dtype == np.float32
+        # the probe's targets are the ground truth in pixels of this frame
+        px = (options["view_ahead"] + options["view_behind"]) / 48
+        assert np.allclose(labels["probe_lateral_offset"] * px, labels["lateral_offset"], atol=1e-4)
+        assert (labels["probe_gap_ahead"] <= GAP_CAP_FRACTION * 48 + 1e-4).all()
         # The autopilot keeps to the road, and the ground truth is in range.
         half_lane = options["lane_width"] / 2
         assert np.abs(labels["lateral_offset"]).max() <= half_lane + 1e-4

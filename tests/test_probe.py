@@ -1,27 +1,43 @@
-"""The linear probe's statistics: recovers linear structure, reports none where there is none."""
+"""The linear probe's statistics: recovers linear structure, reports none where there is none, says how
+sure it is (intervals over held-out videos), flags penalties at the grid's edge, and sits between its two
+reference rows."""
 
 import numpy as np
 import pytest
 import torch
 
-from offenc_bench.probe import _ridge, encode, linear_probe, r2
+from offenc_bench.probe import (
+    PROBE_TARGETS,
+    RIDGES,
+    ProbeWarning,
+    _ridge,
+    bootstrap_r2,
+    encode,
+    linear_probe,
+    probe_features,
+    r2,
+    ridge_path,
+    run_probe,
+    score_taps,
+)
+from probe_synthetic import synthetic_batches, synthetic_probe
 
 
 def test_recovers_a_linear_target_on_held_out_data():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(400, 20))
     y = np.column_stack([x @ rng.normal(size=20), np.sin(x[:, 0])]) + 0.01 * rng.normal(size=(400, 2))
-    scores, ridge = linear_probe(x[:300], y[:300], x[300:], y[300:])
-    assert scores[0] > 0.99  # linear in the features
-    assert 0.3 < scores[1] < 0.95  # only partly linear
-    assert ridge > 0
+    fit = linear_probe(x[:300], y[:300], x[300:], y[300:])
+    assert fit.r2[0] > 0.99  # linear in the features
+    assert 0.3 < fit.r2[1] < 0.95  # only partly linear
+    assert (fit.ridges > 0).all()
 
 
 def test_unrelated_features_score_near_zero():
     rng = np.random.default_rng(1)
-    scores, _ = linear_probe(rng.normal(size=(300, 50)), rng.normal(size=(300, 1)),
-                             rng.normal(size=(200, 50)), rng.normal(size=(200, 1)))
-    assert scores[0] < 0.05
+    fit = linear_probe(rng.normal(size=(300, 50)), rng.normal(size=(300, 1)),
+                       rng.normal(size=(200, 50)), rng.normal(size=(200, 1)))
+    assert fit.r2[0] < 0.05
 
 
 def test_dual_form_equals_primal_form():
@@ -29,6 +45,8 @@ def test_dual_form_equals_primal_form():
     x, y = rng.normal(size=(20, 50)), rng.normal(size=(20, 2))  # more features than samples: dual path
     primal = np.linalg.solve(x.T @ x + 0.1 * 20 * np.eye(50), x.T @ y)
     assert np.allclose(_ridge(x, y, 0.1), primal)
+    test = rng.normal(size=(5, 50))  # the SVD path the cross-validation uses gives the same fits
+    assert np.allclose(ridge_path(x, y, test, [0.1, 10.0]), [test @ _ridge(x, y, 0.1), test @ _ridge(x, y, 10.0)])
 
 
 def test_r2_reference_values():
@@ -45,22 +63,97 @@ def test_encode_concatenates_batches_per_tap():
     assert features["proj"].shape == (5, 3) and features["fmap"].shape == (5, 2 * 2 * 2)
 
 
+def test_an_encoder_without_proj_is_probed_on_fmap_alone():
+    features = probe_features({"fmap": torch.rand(3, 4, 1, 2, 2)})
+    assert list(features) == ["fmap"] and features["fmap"].shape == (3, 16)
+
+
 @pytest.mark.parametrize("n", [10, 40])
 def test_probe_runs_with_few_samples(n):
     rng = np.random.default_rng(n)
     x = rng.normal(size=(n, 64))
-    scores, _ = linear_probe(x, x[:, :1], x, x[:, :1])
-    assert scores[0] > 0.9
+    fit = linear_probe(x, x[:, :1], x, x[:, :1])
+    if n == 10:  # folds of 2 samples cannot show that any penalty beats the mean: the mean predictor, flagged
+        assert np.isfinite(fit.r2[0]) and fit.ridges[0] == max(RIDGES)
+    else:
+        assert fit.r2[0] > 0.9
 
 
-def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
+@pytest.fixture(scope="module")
+def synthetic():
+    return synthetic_probe()
+
+
+def _random_encoder():
+    from offenc_bench_plugins.encoders.random import build
+
+    return build(width=8)
+
+
+def test_a_random_resnet_reads_the_lateral_offset_better_than_the_training_mean(synthetic):
+    probe = run_probe(_random_encoder(), "synthetic", 0, 32, probe=synthetic)
+    low, high = probe["ci"]["fmap"]["lateral_offset"]
+    assert probe["r2"]["fmap"]["lateral_offset"] > 0.1 and low > 0.0  # the interval excludes the mean's 0
+    assert probe["videos"] == {"train": 40, "val": 20} and probe["units"]["lateral_offset"] == "px"
+
+
+def test_the_supervised_reference_beats_random_features_and_raw_pixels(synthetic):
+    from offenc_bench.probe_references import reference_probes
+
+    references = reference_probes("synthetic", synthetic, width=8, image_size=32, steps=80,
+                                  batches=synthetic_batches())
+    random = run_probe(_random_encoder(), "synthetic", 0, 32, probe=synthetic)["r2"]["fmap"]
+    supervised, pixels = references["supervised"]["r2"]["fmap"], references["pixels"]["r2"]["pixels"]
+    # the stripe is lighter than the ground in some videos and darker in others: no linear map of the
+    # pixels finds it, random ReLU features a little, features trained on the target well
+    assert supervised["lateral_offset"] > max(random["lateral_offset"], pixels["lateral_offset"]) + 0.3
+    visible = ("lateral_offset", "heading_error", "gap_ahead")
+    assert np.mean([supervised[t] for t in visible]) > np.mean([random[t] for t in visible])
+    assert set(references["pixels"]["ci"]["pixels"]) == set(PROBE_TARGETS)
+
+
+def test_a_pure_noise_target_is_flagged_at_the_edge_of_the_grid():
+    rng = np.random.default_rng(3)
+    videos = np.repeat(np.arange(40), 10)
+    x = rng.normal(size=(400, 30))
+    signal = x[:, :3] @ rng.normal(size=(3, 3))
+    y = np.column_stack([signal + 0.5 * rng.normal(size=(400, 3)), rng.normal(size=400)])  # road_offset: noise
+    train, test = videos < 30, videos >= 30
+    with pytest.warns(ProbeWarning, match="target road_offset.*largest of the grid"):
+        out = score_taps("a test", {"x": x[train]}, y[train], {"x": x[test]}, y[test], videos[train], videos[test])
+    assert out["ridge_at_edge"]["x"] == {"road_offset": "largest"}
+    assert out["ridges"]["x"]["road_offset"] == max(RIDGES) and out["r2"]["x"]["ridge"] == max(RIDGES)
+    assert all(out["ridges"]["x"][t] < max(RIDGES) for t in ("lateral_offset", "heading_error", "gap_ahead"))
+    assert abs(out["r2"]["x"]["road_offset"]) < 0.05 and out["r2"]["x"]["lateral_offset"] > 0.5
+
+
+def test_the_bootstrap_interval_holds_the_estimate_and_resamples_videos_not_clips():
+    rng = np.random.default_rng(4)
+    videos = np.repeat(np.arange(20), 5)
+    y = rng.normal(size=(100, 2)) + rng.normal(size=(20, 2))[videos]  # clips of a video alike
+    prediction = y + rng.normal(size=(100, 2)) * [0.5, 1.0]
+    point = r2(y, prediction)
+    low, high = bootstrap_r2(y, prediction, videos)
+    assert (low < point).all() and (point < high).all()
+    assert np.array_equal(bootstrap_r2(y, prediction, videos)[0], low)  # seeded
+    # a video counts once however many clips it has: four copies of every clip change nothing (a bootstrap
+    # over clips would narrow the interval by half)
+    copies = bootstrap_r2(np.repeat(y, 4, 0), np.repeat(prediction, 4, 0), np.repeat(videos, 4))
+    assert np.allclose(copies, (low, high))
+    with pytest.raises(ValueError, match="two held-out videos"):
+        bootstrap_r2(y, prediction, np.zeros(100))
+
+
+def test_suite_probe_block_writes_r2_into_the_result(tmp_path, monkeypatch):
     import json
     import textwrap
 
+    import offenc_bench.probe_references
     from offenc_bench.cli import main
     from offenc_bench.data.corpus import make_videos
 
-    make_videos(tmp_path / "corpus", hours=0.008, image_size=32, video_seconds=10, progress=False)
+    monkeypatch.setattr(offenc_bench.probe_references, "SUPERVISED_STEPS", 3)  # the plumbing, not the training
+    make_videos(tmp_path / "corpus", hours=0.012, image_size=32, video_seconds=5, progress=False)
     suite = tmp_path / "probe.yaml"
     suite.write_text(textwrap.dedent("""\
         suite: probe-tiny
@@ -81,12 +174,25 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     probe = json.loads(first.read_text())["probe"]
     # the frozen encoder is the same under both heads: probed once, cached, the same numbers in both results
     assert len(list((tmp_path / "out" / "probes").glob("random-*.json"))) == 1
+    assert len(list((tmp_path / "out" / "probes").glob("references-*.json"))) == 1  # per corpus, size, width
     assert json.loads(second.read_text())["probe"] == probe
-    assert probe["clips"] == {"train": 64, "val": 16}
+    assert probe["clips"] == {"train": 64, "val": 16} and probe["videos"]["val"] >= 2
     assert set(probe["r2"]) == {"proj", "fmap"}
-    for scores in probe["r2"].values():
-        assert {"lateral_offset", "heading_error", "gap_ahead"} <= set(scores)
-        assert all(np.isfinite(scores[t]) and scores[t] <= 1.0 for t in ("lateral_offset", "heading_error"))
+    assert probe["units"] == {"lateral_offset": "px", "heading_error": "px", "gap_ahead": "px", "road_offset": "px"}
+    for tap, scores in probe["r2"].items():
+        assert set(PROBE_TARGETS) | {"ridge"} == set(scores) and scores["ridge"] in RIDGES
+        assert all(np.isfinite(scores[t]) and scores[t] <= 1.0 for t in PROBE_TARGETS)
+        assert all(ci is None or ci[0] <= ci[1] for ci in probe["ci"][tap].values())
+    references = probe["references"]
+    assert set(references["pixels"]["r2"]) == {"pixels"} and set(references["supervised"]["r2"]) == {"fmap"}
+    assert references["supervised"]["width"] == 8
+    # the report's probe table: the encoder between its two reference rows, edges of the grid marked
+    report = (tmp_path / "out" / "report" / "leaderboard.md").read_text()
+    table = report[report.index("## Linear probe"):report.index("## Rules")]
+    rows = [line.split(" | ")[0].lstrip("| ") for line in table.splitlines() if line.startswith("| ")][1:]
+    assert rows == ["*supervised (reference)*", "random", "random", "*pixels (reference)*"]
+    edges = [(tap, t) for tap, targets in probe["ridge_at_edge"].items() for t in targets]
+    assert table.count("(ridge max)") + table.count("(ridge min)") >= len(edges)
 
 
 def test_a_missing_probe_corpus_fails_validation(tmp_path, capsys):

@@ -16,8 +16,10 @@ Where a clip starts is uniform over all the frames of the split (longer videos a
   ``(H, W)`` and the boxes float32 ``(max_boxes, 5)`` (class, cx, cy, w, h in [0, 1]; class -1 pads) of
   the clip's last frame, cropped and flipped with it. ``targets=True`` adds that frame's ground truth
   ``lateral_offset`` (m, positive left), ``heading_error`` (rad, positive left) and ``gap_ahead`` (m,
-  capped), float32 scalars, mirrored in sign by a flip, and ``video``, the int64 video id (so a probe can
-  keep one video's near-duplicate clips in one cross-validation fold).
+  capped), and where the corpus has them (make-videos version 2) the probe's targets in image units
+  ``probe_lateral_offset``, ``probe_heading_error``, ``probe_gap_ahead``, ``probe_road_offset`` (see
+  ``corpus.json``'s ``probe_units``), float32 scalars, mirrored in sign by a flip, and ``video``, the
+  int64 video id (so a probe can keep one video's near-duplicate clips in one cross-validation fold).
 
 A **video id** is the index of the video among all the source's videos (``VideoSource.videos``, sorted by
 name), whatever the split: unique across the corpus, the same in every worker and every loader.
@@ -46,7 +48,8 @@ from offenc_bench.data.sources import DecodeError, FrameReader, Video, VideoSour
 
 #: Ground-truth arrays of a corpus' labels that ``targets=True`` adds to labelled samples (and their sign
 #: under a horizontal flip).
-TARGETS = {"lateral_offset": -1.0, "heading_error": -1.0, "gap_ahead": 1.0}
+TARGETS = {"lateral_offset": -1.0, "heading_error": -1.0, "gap_ahead": 1.0, "probe_lateral_offset": -1.0,
+           "probe_heading_error": -1.0, "probe_gap_ahead": 1.0, "probe_road_offset": -1.0}
 #: Labels files kept decoded per worker (a corpus video's labels are a few MB).
 LABEL_CACHE = 6
 
@@ -217,6 +220,8 @@ class ClipDataset(IterableDataset):
         out["boxes"] = torch.from_numpy(boxes)
         if self.config.targets:
             for key, mirrored in TARGETS.items():
+                if key not in labels:  # a corpus rendered before the probe labels existed
+                    continue
                 value = float(labels[key][index]) * (mirrored if aug.flip else 1.0)
                 out[key] = torch.tensor(value, dtype=torch.float32)
             out["video"] = self._video_id(video)

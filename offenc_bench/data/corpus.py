@@ -1,8 +1,9 @@
 """``make-videos``: a labelled driving-video corpus rendered from our simulators, for offline pretraining.
 
-An autopilot drives the simulator (lane keeping with curvature feed-forward and pure-pursuit feedback, a
-slowly wandering aim inside the lane, steering noise, occasional lane changes when there is room; a
-collision ends a video early) while a camera whose **appearance
+An autopilot drives the simulator (:class:`LaneKeepingAutopilot`: lane keeping with curvature
+feed-forward and pure-pursuit feedback, weaving across the lane, lapses it recovers from, lane changes
+towards traffic when there is room, steering noise; some videos start off-centre and turned, the others
+after an unrecorded warm-up; a collision ends a video early) while a camera whose **appearance
 differs from the RL environment's** records: every video draws its own scene look (ground, asphalt,
 barrier and marking colours from one of several "biomes", car colours, world-fixed noise textures, light
 level and colour, vignette, car shadows) and its own camera range (metres seen ahead of and behind the
@@ -20,17 +21,23 @@ Written under ``out``:
     (road between the edge lines / lane paint, not under a vehicle), bit-packed along the last axis with
     ``np.packbits``: uint8 ``(N, H, ceil(W / 8))``; ``mask_size`` = ``(H, W)``;
   - ``boxes``: float32 ``(N, K, 5)``: class (0 vehicle, 1 ego), cx, cy, w, h in [0, 1]; class -1 pads;
-  - ground truth for linear probes, float32 ``(N,)``: ``lateral_offset`` (m from the lane centre,
-    positive left), ``heading_error`` (rad, positive left), ``gap_ahead`` (m bumper to bumper to the
-    vehicle in the ego's path, capped at :data:`GAP_CAP`), ``speed`` (m/s), ``steering`` (command in
-    [-1, 1]), ``s`` (m along the route); int8 ``lane`` (0 = rightmost);
+  - ground truth, float32 ``(N,)``: ``lateral_offset`` (m from the lane centre, positive left),
+    ``heading_error`` (rad, positive left), ``gap_ahead`` (m bumper to bumper to the vehicle in the
+    ego's path, capped at :data:`GAP_CAP`), ``speed`` (m/s), ``steering`` (command in [-1, 1]), ``s`` (m
+    along the route); int8 ``lane`` (0 = rightmost);
+  - the linear probe's targets (:data:`PROBE_LABELS`), float32 ``(N,)``, in units the frame shows:
+    ``probe_lateral_offset``, ``probe_heading_error``, ``probe_gap_ahead``, ``probe_road_offset`` (from
+    the road's centre line). ``highway``: pixels of the top-down frame (:func:`highway_probe_targets`;
+    the gap capped at :data:`GAP_CAP_FRACTION` of the frame); ``bullet``: pixels of the first-person
+    image but for the gap, in metres (:func:`bullet_probe_targets` says why). ``corpus.json`` describes
+    each (``labels``) and gives its unit (``probe_units``);
 
 * ``corpus.json``: what was rendered: format and version, env, seed, requested hours, size, fps, codec,
   label formats, the RL env's appearance for comparison, and per video its file, frames, split, route,
   seed, env options, appearance and why it ended. Written last: a folder without it is not a corpus.
 
-Every 10th video (and the last one of a corpus under ten videos) is in split ``"val"``, held out for
-probes. The whole corpus is a function of ``seed`` (and the package version).
+Every 4th video (:data:`VAL_EVERY`; the last one of a corpus under four videos) is in split ``"val"``,
+held out for probes. The whole corpus is a function of ``seed`` (and the package version).
 
 Two simulators record (:data:`RECORDERS`, ``--env``): ``highway`` (the top-down view described above) and
 ``bullet``, the first-person camera of the pybullet env, mounted differently from the RL env's camera
@@ -56,15 +63,17 @@ import numpy as np
 
 from offenc_bench.data.sources import CORPUS_FORMAT
 
-CORPUS_VERSION = 1
+#: 2: the autopilot weaves, lapses, follows traffic and warms up; probe labels in image units; val 1 in 4.
+CORPUS_VERSION = 2
 #: ``gap_ahead`` is capped here (m): about the farthest the camera sees ahead.
 GAP_CAP = 30.0
 #: Videos cut short (a crash) below this many seconds are discarded.
 MIN_VIDEO_SECONDS = 5.0
 #: make-videos gives up after this many short videos in a row (a recorder that always crashes).
 MAX_DISCARDS = 20
-#: Every ``VAL_EVERY``-th video is held out as ``"val"``.
-VAL_EVERY = 10
+#: Every ``VAL_EVERY``-th video is held out as ``"val"``: a probe's confidence interval resamples held-out
+#: videos, and needs some 20 of them (a suite's corpus of 90 short videos holds 22).
+VAL_EVERY = 4
 #: Route files whose routes the corpus drives (all of them: the look, not the road, is what differs).
 ROUTE_FILES = ("routes_training.xml", "routes_devtest.xml")
 
@@ -196,7 +205,8 @@ def _sample_road(rng: np.random.Generator, image_size: int) -> dict[str, Any]:
         "lanes": int(rng.integers(2, 5)),
         "lane_width": round(float(rng.uniform(3.0, 4.0)), 3),
         "shoulder": round(float(rng.uniform(0.6, 2.0)), 3),
-        "traffic": round(float(rng.uniform(0.5, 3.0)), 3),
+        # log-uniform 2-8 cars per 100 m of lane: from open road to following someone most of the time
+        "traffic": round(float(np.exp(rng.uniform(math.log(2.0), math.log(8.0)))), 3),
     }
 
 
@@ -208,7 +218,7 @@ def sample_highway_options(rng: np.random.Generator, image_size: int, fps: int) 
         "dt": 1.0 / fps,
         "view_ahead": round(float(rng.uniform(32.0, 44.0)), 3),
         "view_behind": round(float(rng.uniform(6.0, 10.0)), 3),
-        "spawn_jitter": 0.3,
+        "spawn_jitter": round(float(rng.uniform(0.3, 1.5)), 3),  # some start off-centre and turned
     }
 
 
@@ -217,22 +227,40 @@ def _wrap(angle: float) -> float:
 
 
 class LaneKeepingAutopilot:
-    """Steers a highway-env ego along a lane, wandering a little inside it and now and then changing lanes.
+    """Steers an ego along its lane, weaving across it, now and then drifting off and changing lanes.
 
     The commanded path curvature is the lane's own (feed-forward, so curves are not cut) plus a
     pure-pursuit-style correction towards the aim ``lookahead`` metres on: ``2 * lateral error / L^2 +
     2 * heading error / L``, with the heading of the car's centre (it leads the body by the slip angle in
-    bends). highway-env's bicycle model turns that curvature into a steering angle. The aim wanders slowly
-    within the lane (a driver is never exactly centred), the command gets a little noise, and about every
-    ``change_every`` seconds the car moves to a neighbouring lane if that lane has room.
+    bends). highway-env's bicycle model turns that curvature into a steering angle.
+
+    What it does is drawn per video, so the probe's targets vary by several pixels (a centred driver
+    would leave the lateral offset and heading error under one pixel of a 48 px frame):
+
+    * the aim **weaves** across the lane (a sine of 3-8 s period, reaching 70-100% of the room, plus a
+      slow Ornstein-Uhlenbeck wander), up to the lane markings where the next lane is free (the car's
+      body then crosses them), else only as far as keeps the body in the lane; never near a barrier;
+    * it **lapses** about every 5-12 s: for 0.5-1.5 s it holds a small steering bias instead of
+      correcting (it drifts off with a heading error, then recovers), cut short at the edge of the band
+      the weave may use;
+    * about every 4-10 s it may **change lanes**, to a neighbour with room: to the lane with the
+      nearest vehicle ahead (so it often drives behind someone and the gap ahead varies), or to a
+      random one when nobody is within 60 m ahead;
+    * the command gets a little noise.
+
+    Both recorders drive with it; the env's ``spawn_jitter`` (per video) starts some videos off-centre and
+    turned, so they begin with a recovery.
     """
 
-    def __init__(self, rng: np.random.Generator, change_every: float = 15.0) -> None:
+    def __init__(self, rng: np.random.Generator, change_every: float | None = None) -> None:
         self.rng = rng
-        self.change_every = change_every
         self.lookahead_gain = rng.uniform(0.6, 1.0)  # seconds of travel; driving styles differ by video
         self.wander_scale = rng.uniform(0.1, 0.45)
         self.noise_scale = rng.uniform(0.0, 0.04)
+        self.weave_reach = rng.uniform(0.7, 1.0)  # fraction of the room the weave's sine reaches
+        self.weave_period = rng.uniform(3.0, 8.0)  # s
+        self.lapse_every = rng.uniform(5.0, 12.0)  # s, mean time between lapses
+        self.change_every = rng.uniform(4.0, 10.0) if change_every is None else change_every
         self.target: int | None = None
 
     def __call__(self, env) -> np.ndarray:
@@ -241,19 +269,32 @@ class LaneKeepingAutopilot:
         if self.target is None:
             self.target = layout.lane_at(ego.d)
             self.wander, self.noise = 0.0, 0.0
+            self.phase = rng.uniform(0, 2 * math.pi)
             self.next_change = rng.exponential(self.change_every)
+            self.next_lapse = rng.exponential(self.lapse_every)
+            self.lapse_until, self.lapse_bias = -1.0, 0.0
             self.clock = 0.0
         self.clock += dt
         if self.clock >= self.next_change and layout.lanes > 1:
-            lane = self.target + int(rng.choice([-1, 1]))
-            if 0 <= lane < layout.lanes and self._lane_has_room(env, lane):
-                self.target = lane
+            self.target = self._pick_lane(env)
             self.next_change = self.clock + rng.exponential(self.change_every)
         # Ornstein-Uhlenbeck wander (about 3 s memory) of the aim, and faster noise on the command.
         self.wander += -self.wander * dt / 3.0 + self.wander_scale * math.sqrt(2 * dt / 3.0) * rng.normal()
         self.noise += -self.noise * dt / 0.5 + self.noise_scale * math.sqrt(2 * dt / 0.5) * rng.normal()
-        room = max(layout.lane_width / 2 - ego.WIDTH / 2 - 0.1, 0.0)  # the wander stays in the lane
-        aim = float(layout.lane_offsets[self.target]) + min(max(self.wander, -room), room)
+        self.phase += 2 * math.pi * dt / self.weave_period
+        centre = float(layout.lane_offsets[self.target])
+        low, high = self._band(env, centre)
+        sway = self.weave_reach * math.sin(self.phase) + self.wander
+        aim = centre + min(max(sway, -1.0), 1.0) * ((high - centre) if sway > 0 else (centre - low))
+
+        if self.clock >= self.next_lapse and self.clock > self.lapse_until:  # a lapse begins
+            self.lapse_until = self.clock + rng.uniform(0.5, 1.5)
+            self.lapse_bias = float(rng.choice([-1, 1]) * rng.uniform(0.04, 0.12))
+            self.next_lapse = self.lapse_until + rng.exponential(self.lapse_every)
+        if self.clock <= self.lapse_until and low <= ego.d <= high:  # drifting: no correction
+            return np.array([np.clip(ego.steering / ego.max_steer + self.lapse_bias * dt, -1, 1)],
+                            dtype=np.float32)
+        self.lapse_until = min(self.lapse_until, self.clock)  # out of the band: the lapse ends
 
         lookahead = max(4.0, self.lookahead_gain * ego.speed)
         at = ego.s + 0.25 * lookahead  # the bend a little ahead: steering takes a moment to act
@@ -269,13 +310,53 @@ class LaneKeepingAutopilot:
         steer = math.atan(2 * math.tan(beta))
         return np.array([np.clip(steer / ego.max_steer + self.noise, -1, 1)], dtype=np.float32)
 
+    def _band(self, env, centre: float) -> tuple[float, float]:
+        """How far (``d``) the aim may go on either side of the lane centre: to 0.15 m short of the
+        markings where no vehicle is alongside in the next lane, else keeping the body in the lane; and
+        always keeping the body 0.5 m off the barriers."""
+        ego, layout = env.ego, env.layout
+        inside = layout.lane_width / 2 - ego.WIDTH / 2 - 0.1
+        free = layout.lane_width / 2 - 0.15
+        wall = layout.barrier_offset - ego.WIDTH / 2 - 0.5
+        low = centre - (free if self._side_is_free(env, centre - layout.lane_width) else inside)
+        high = centre + (free if self._side_is_free(env, centre + layout.lane_width) else inside)
+        return max(low, -wall), min(high, wall)
+
+    def _side_is_free(self, env, centre: float) -> bool:
+        """No vehicle near alongside in the lane centred at ``centre`` (beyond the road: free)."""
+        ego = env.ego
+        for vehicle in _vehicles(env):
+            if vehicle is not ego and abs(vehicle.d - centre) < 0.75 * env.layout.lane_width:
+                if abs(vehicle.s - ego.s) < ego.LENGTH + 6.0:
+                    return False
+        return True
+
+    def _pick_lane(self, env) -> int:
+        """At a lane-change opportunity: the lane (this one or a neighbour with room) with the nearest
+        vehicle ahead, so the ego often drives behind someone and the gap ahead varies; a random
+        neighbour with room when no lane has anyone within 60 m ahead."""
+        lanes = [self.target] + [
+            lane for lane in (self.target - 1, self.target + 1)
+            if 0 <= lane < env.layout.lanes and self._lane_has_room(env, lane)
+        ]
+        ahead = {lane: self._nearest_ahead(env, lane) for lane in lanes}
+        best = min(lanes, key=lambda lane: ahead[lane])
+        if ahead[best] < 60.0:
+            return best
+        return int(self.rng.choice(lanes[1:])) if len(lanes) > 1 else self.target
+
+    def _nearest_ahead(self, env, lane: int) -> float:
+        """Metres (centre to centre) to the nearest vehicle ahead in ``lane``; inf when none."""
+        ego, centre = env.ego, env.layout.lane_offsets[lane]
+        gaps = [v.s - ego.s for v in _vehicles(env)
+                if v is not ego and abs(v.d - centre) < 0.75 * env.layout.lane_width and v.s > ego.s]
+        return min(gaps, default=math.inf)
+
     def _lane_has_room(self, env, lane: int) -> bool:
         """No vehicle in ``lane`` close ahead, or close behind given how fast it is catching up."""
         ego, layout = env.ego, env.layout
         centre = layout.lane_offsets[lane]
-        # The highway env's vehicles live on its highway-env road; the bullet env keeps a plain list.
-        vehicles = env.cars if hasattr(env, "cars") else env.road.vehicles
-        for vehicle in vehicles:
+        for vehicle in _vehicles(env):
             if vehicle is ego or abs(vehicle.d - centre) >= 0.75 * layout.lane_width:
                 continue
             ahead = vehicle.s - ego.s
@@ -283,6 +364,12 @@ class LaneKeepingAutopilot:
             if -(10.0 + 3.0 * max(closing, 0.0)) < ahead < 12.0 + 3.0 * max(-closing, 0.0):
                 return False
         return True
+
+
+def _vehicles(env) -> list:
+    """Every vehicle of a recorder's env: the highway env's live on its highway-env road, the bullet
+    env keeps a plain list."""
+    return env.cars if hasattr(env, "cars") else env.road.vehicles
 
 
 @functools.cache
@@ -310,24 +397,74 @@ def record_highway(plan: VideoPlan) -> Iterator[FrameRecord]:
         env_options=options,
         appearance=look.as_dict(),
     )
-    env = HighwayDrivingEnv(routes=[route], max_steps=plan.frames, appearance=look, labels=True, **options)
-    yield from _drive(env, plan)
+    warmup = _warmup_steps(plan)
+    env = HighwayDrivingEnv(routes=[route], max_steps=plan.frames + warmup, appearance=look, labels=True,
+                            **options)
+    yield from _drive(env, plan, warmup, highway_probe_targets)
 
 
-def _drive(env: Any, plan: VideoPlan) -> Iterator[FrameRecord]:
-    """Drive a labelled env with :class:`LaneKeepingAutopilot` for ``plan.frames`` frames (fewer when a
-    crash or the route's end stops it: ``plan.ended`` says which); the env is closed at the end."""
+#: ``probe_gap_ahead`` of the top-down view is capped at this fraction of the frame height (px): inside
+#: the view ahead of the ego's front bumper in every corpus video (at least 0.70 of the frame: 32 of at
+#: most 42 m ahead, less half a car), so a capped value means "nobody within the cap", never "out of view".
+GAP_CAP_FRACTION = 0.65
+
+
+def highway_probe_targets(env: Any, state: dict[str, float]) -> dict[str, float]:
+    """The probe's targets in pixels of the top-down frame (``metres_per_px`` of the video's view range).
+
+    ``probe_lateral_offset``: px the ego's centre sits left of its lane's centre line (a lane is only 3-4
+    px wide at 48 px, so this stays within about +-2 px); ``probe_road_offset``: px it sits left of the
+    road's centre line (which lane it is in, and where in it); ``probe_heading_error``: px the road's
+    direction, drawn from the ego's centre up to the top edge, leans right of the car's axis
+    (``tan(heading error) * rows above the ego``, clipped to half the frame; positive = car turned left);
+    ``probe_gap_ahead``: px bumper to bumper to the vehicle in the ego's path, capped at
+    :data:`GAP_CAP_FRACTION` of the frame.
+    """
+    view = env.renderer
+    half = view.size / 2
+    return {
+        "probe_lateral_offset": state["lateral_offset"] / view.metres_per_px,
+        "probe_road_offset": state["d"] / view.metres_per_px,
+        "probe_heading_error": min(max(math.tan(state["heading_error"]) * view.ego_row, -half), half),
+        "probe_gap_ahead": min(state["gap_ahead"] / view.metres_per_px, GAP_CAP_FRACTION * view.size),
+    }
+
+
+def _warmup_steps(plan: VideoPlan) -> int:
+    """Unrecorded steps before a video's first frame: none for a quarter of the videos (they show the
+    spawn, often off-centre and turned, and the recovery), else 3-15 s, in which the ego catches up with
+    the traffic ahead (it spawns with its lane clear for 30 m, so a video from the spawn on would rarely
+    show anyone close ahead)."""
+    rng = plan.rng
+    seconds = 0.0 if rng.random() < 1 / 4 else rng.uniform(3.0, 15.0)
+    plan.meta["warmup_seconds"] = round(seconds, 3)
+    return round(seconds * plan.fps)
+
+
+def _drive(
+    env: Any, plan: VideoPlan, warmup: int, targets: Callable[[Any, dict[str, float]], dict[str, float]]
+) -> Iterator[FrameRecord]:
+    """Drive a labelled env with :class:`LaneKeepingAutopilot`: ``warmup`` steps unrecorded, then
+    ``plan.frames`` frames (fewer when a crash or the route's end stops it: ``plan.ended`` says which),
+    each with the ground truth, ``targets(env, state)`` (the probe's, in the recorder's image units)
+    included; the env is closed at the end."""
     rng = plan.rng
     frame, _ = env.reset(seed=int(rng.integers(2**31)))
     driver = LaneKeepingAutopilot(rng)
 
     def record(frame: np.ndarray) -> FrameRecord:
         state = env.driving_state()
+        state.update(targets(env, state))
         state["gap_ahead"] = min(state["gap_ahead"], GAP_CAP)
         labels = env.labels
         return FrameRecord(frame, labels.drivable, labels.lanes, labels.boxes, state)
 
     try:
+        for _ in range(warmup):
+            frame, _, terminated, truncated, _ = env.step(driver(env))
+            if terminated or truncated:  # nothing recorded: make-videos discards the video
+                plan.ended = "collision" if terminated else "route_end"
+                return
         yield record(frame)
         for step in range(1, plan.frames):
             frame, _, terminated, truncated, _ = env.step(driver(env))
@@ -357,7 +494,7 @@ def sample_bullet_options(rng: np.random.Generator, image_size: int, fps: int) -
             float(rng.uniform(1.2, 1.45) if rng.random() < 0.5 else rng.uniform(1.75, 2.4)), 3
         ),
         "camera_pitch": round(float(rng.uniform(0.0, 10.0)), 3),
-        "spawn_jitter": 0.3,
+        "spawn_jitter": round(float(rng.uniform(0.3, 1.5)), 3),  # some start off-centre and turned
     }
 
 
@@ -383,12 +520,80 @@ def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
         env_options=options,
         appearance=look.as_dict(),
     )
-    env = BulletDrivingEnv(routes=[route], max_steps=plan.frames, appearance=look, labels=True, **options)
-    yield from _drive(env, plan)
+    warmup = _warmup_steps(plan)
+    env = BulletDrivingEnv(routes=[route], max_steps=plan.frames + warmup, appearance=look, labels=True,
+                           **options)
+    yield from _drive(env, plan, warmup, bullet_probe_targets)
+
+
+def bullet_probe_targets(env: Any, state: dict[str, float]) -> dict[str, float]:
+    """The probe's targets for the first-person camera, in its image (px from the centre column,
+    positive right, through the video's field of view, height and pitch).
+
+    ``probe_lateral_offset``: where the ego lane's centre line crosses the bottom image row (the nearest
+    ground the camera sees, 1-4 m ahead; the crossing may lie beyond the frame's sides): positive when
+    the car is left of the lane centre; ``probe_road_offset``: the same for the road's centre line;
+    ``probe_heading_error``: the column of the vanishing point of the road's direction at the ego
+    (positive = car turned left); ``probe_gap_ahead`` stays in metres (capped at :data:`GAP_CAP`): a
+    perspective camera shows distance only through ``1 / distance`` (a car 30 m ahead sits a pixel or two
+    below the horizon at 48 px), so no image row measures it evenly.
+    """
+    from offenc_bench_plugins.envs.bullet_render import CAMERA_FORWARD
+
+    o, ego, geometry = env.options, env.ego, env.geometry
+    size, half = o["image_size"], math.tan(math.radians(o["fov"]) / 2)
+    pitch = math.radians(o["camera_pitch"])
+    # The bottom row's ray (1, 0, up) in the camera frame meets the ground `depth` m along the optical axis.
+    up = (-1 + 1 / size) * half
+    depth = o["camera_height"] / (math.sin(pitch) - up * math.cos(pitch))
+    ahead = (math.cos(pitch) + up * math.sin(pitch)) * depth  # metres ahead of the camera, on the ground
+    c, s = math.cos(ego.heading), math.sin(ego.heading)
+    eye = np.asarray(ego.position, float) + CAMERA_FORWARD * np.array([c, s])
+
+    def column(d: float) -> float:
+        """Px right of the centre column where the line ``d`` (Frenet) crosses the bottom row."""
+        points = np.array([geometry.position(ego.s + k, d) for k in np.arange(-2.0, ahead + 8.0, 0.5)]) - eye
+        forward, left = points @ np.array([c, s]), points @ np.array([-s, c])
+        return -float(np.interp(ahead, forward, left)) / (depth * half) * size / 2
+
+    return {
+        "probe_lateral_offset": column(float(env.layout.lane_offsets[state["lane"]])),
+        "probe_road_offset": column(0.0),
+        "probe_heading_error": math.tan(state["heading_error"]) / (math.cos(pitch) * half) * size / 2,
+        "probe_gap_ahead": min(state["gap_ahead"], GAP_CAP),
+    }
 
 
 #: Env name -> recorder. A new simulator adds its own (same frames, labels and ground truth).
 RECORDERS: dict[str, Recorder] = {"bullet": record_bullet, "highway": record_highway}
+
+#: The label arrays that hold the linear probe's targets (:mod:`offenc_bench.probe`), in the units the
+#: recorder's frame shows them in; every recorder writes them.
+PROBE_LABELS = ("probe_lateral_offset", "probe_heading_error", "probe_gap_ahead", "probe_road_offset")
+#: Env name -> what each probe label means, with its unit (corpus.json ``labels`` and ``probe_units``).
+PROBE_LABEL_DOCS: dict[str, dict[str, tuple[str, str]]] = {
+    "highway": {
+        "probe_lateral_offset": ("px", "px of the frame the ego's centre sits left of its lane's centre "
+                                 "line (lateral_offset / metres per px of the video's view range)"),
+        "probe_heading_error": ("px", "px the road's direction, drawn from the ego's centre to the top "
+                                "edge, leans right of the car's axis: tan(heading_error) * rows above the "
+                                "ego, clipped to half the frame (positive = car turned left)"),
+        "probe_gap_ahead": ("px", "px bumper to bumper to the vehicle in the ego's path, capped at "
+                            f"{GAP_CAP_FRACTION:g} x the frame height (inside the view ahead in every video)"),
+        "probe_road_offset": ("px", "px of the frame the ego's centre sits left of the road's centre line "
+                              "(d / metres per px)"),
+    },
+    "bullet": {
+        "probe_lateral_offset": ("px", "px right of the centre column where the ego lane's centre line "
+                                 "crosses the bottom image row (positive = car left of the lane centre)"),
+        "probe_heading_error": ("px", "px right of the centre column of the vanishing point of the road's "
+                                "direction at the ego (positive = car turned left)"),
+        "probe_gap_ahead": ("m", f"m bumper to bumper to the vehicle in the ego's path, <= {GAP_CAP:g} (a "
+                            "perspective camera shows distance only as 1/distance: no pixel unit is even)"),
+        "probe_road_offset": ("px", "px right of the centre column where the road's centre line crosses the "
+                              "bottom image row (positive = car left of the road centre)"),
+    },
+}
 
 
 # -- writing ---------------------------------------------------------------------------------------------
@@ -445,7 +650,7 @@ def _save_labels(path: Path, records: list[FrameRecord]) -> None:
         boxes[i, : len(r.boxes)] = r.boxes
     truth = {
         key: np.array([r.truth[key] for r in records], dtype=np.float32)
-        for key in ("lateral_offset", "heading_error", "gap_ahead", "speed", "steering", "s")
+        for key in ("lateral_offset", "heading_error", "gap_ahead", "speed", "steering", "s", *PROBE_LABELS)
     }
     drivable = np.stack([r.drivable for r in records])
     np.savez_compressed(
@@ -585,7 +790,7 @@ def make_videos(
             writer.close()
             index += 1
             if len(records) < min_frames:  # a crash right after the start: not worth keeping
-                (out / "videos" / f"{name}.mp4").unlink()
+                (out / "videos" / f"{name}.mp4").unlink(missing_ok=True)  # none when nothing was written
                 bar.advance(task, -len(records))
                 discarded += 1
                 if discarded >= MAX_DISCARDS:
@@ -637,7 +842,10 @@ def make_videos(
             "steering": "float32 (N,) command in [-1, 1]",
             "s": "float32 (N,) m along the route",
             "lane": "int8 (N,) 0 = rightmost",
+            **{key: f"float32 (N,) {text}" for key, (_, text) in PROBE_LABEL_DOCS[env].items()},
         },
+        # The unit of each probe target (offenc_bench.probe reads it into its results).
+        "probe_units": {key.removeprefix("probe_"): unit for key, (unit, _) in PROBE_LABEL_DOCS[env].items()},
         "appearance_note": "every video draws its own look and camera range, none the RL env's "
         "(rl_appearance, view 28 m ahead / 12 m behind)",
         "rl_appearance": Appearance().as_dict(),

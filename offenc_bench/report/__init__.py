@@ -24,6 +24,7 @@ from offenc_bench.report.aggregate import (
 )
 from offenc_bench.report.figures import Figure, write_figures
 from offenc_bench.report.html import to_html
+from offenc_bench.report.probe_table import probe_rows, probe_units
 from offenc_bench.report.load import (
     SUPPORTED_SCHEMA_VERSIONS,
     Issue,
@@ -78,6 +79,7 @@ def build_report(
     columns = display_columns(rows, settings)
     meta = metadata(loaded.runs, settings, loaded.issues)
     meta["warnings"] = identical_curve_warnings(entries)
+    meta["probe_table"], meta["probe_units"] = probe_rows(entries), probe_units(entries)
     pairs = pairwise_improvements(entries, settings)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

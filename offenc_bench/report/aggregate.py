@@ -351,9 +351,14 @@ def rules(settings: Settings) -> dict[str, str]:
         ),
         "probe": (
             "Linear-probe R^2 (see offenc_bench.probe): per run and feature tap, the mean held-out R^2 "
-            "over the targets (lateral offset, heading error, gap ahead); each row: median over the "
+            "over the targets (lateral offset, heading error, gap ahead, road offset); each row: median "
+            "over the "
             "runs that have a probe. The scatter sets the paper-view reward against the R^2 of the tap "
-            "the head reads (the result's head_tap: proj for pro1d heads, fmap for the others)."
+            "the head reads (the result's head_tap: proj for pro1d heads, fmap for the others). The "
+            "Linear probe table gives each encoder's R^2 per tap and target with a 95% bootstrap interval "
+            "over the held-out videos, between two reference rows on the same clips (the same backbone "
+            "trained on the targets; raw pixels), and marks targets whose ridge penalty is an end of the "
+            "grid."
         ),
         "sorting": "Rows sorted by suite, then paper-view reward, best first.",
     }

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from offenc_bench.report.figures import Figure
+from offenc_bench.report.probe_table import probe_html
 from offenc_bench.report.tables import Column, improvement_matrices, pair_cell
 
 _CSS = """
@@ -172,6 +173,7 @@ machines: {html.escape(", ".join(meta["machines"]))}; {html.escape(meta["generat
 Click a column title to sort.</p>
 {issues}
 {table_html(rows, columns)}
+{probe_html(meta.get("probe_table") or [], meta.get("probe_units"))}
 <h2>Figures</h2>
 {"".join(_figure_html(f) for f in figures)}
 {"<h2>Probability of improvement</h2>" + matrices if matrices else ""}

@@ -18,6 +18,7 @@ from typing import Any
 
 from offenc_bench.report.aggregate import Entry, Interval, Settings, rules
 from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
+from offenc_bench.report.probe_table import probe_markdown
 
 #: The CARLA names of the evaluation scores, as column titles.
 SCORE_TITLES = {
@@ -306,7 +307,9 @@ def to_markdown(
     if meta["accepted_issues"]:
         lines += ["**Mixed input, accepted with --allow-mixed:**", ""]
         lines += [f"- {_md_escape(i['message'])}" for i in meta["accepted_issues"]] + [""]
-    lines += markdown_table(rows, columns) + ["", "## Rules", ""]
+    lines += markdown_table(rows, columns) + [""]
+    lines += probe_markdown(meta.get("probe_table") or [], meta.get("probe_units"))
+    lines += ["## Rules", ""]
     lines += [f"- **{name.replace('_', ' ')}**: {text}" for name, text in meta["rules"].items()]
     lines += ["", f"Settings: `{json.dumps(meta['settings'])}`", ""]
     matrices = improvement_matrices(pairs)

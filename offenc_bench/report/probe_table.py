@@ -1,0 +1,152 @@
+"""The linear-probe table: each encoder's held-out R^2 per feature tap and target with its bootstrap
+interval, between the two reference rows of the same clips (the backbone trained on the targets above,
+raw pixels below; :mod:`offenc_bench.probe_references`).
+
+A probe belongs to an encoder, not to a head: every run of a frozen encoder carries the same one (the
+harness caches it), so a row is one suite x encoder x tap. Where an encoder's runs carry different probes
+(``e2e``, whose encoder each run trains), the row gives the median over its distinct probes of the R^2
+and of each interval bound. A target whose chosen ridge strength is an end of the grid is marked
+(``ridge max``: the probe predicts about the training mean; ``ridge min``: the grid may stop short).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from offenc_bench.report.aggregate import Entry
+
+#: Reference rows: the key under ``probe.references`` -> the row's name and its place (0 top, 2 bottom).
+REFERENCES = {"supervised": ("supervised (reference)", 0), "pixels": ("pixels (reference)", 2)}
+EDGE_MARKS = {"largest": "ridge max", "smallest": "ridge min"}
+
+
+def _median(values: Sequence[float]) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.median(values)) if values else None
+
+
+def _row(suite: str, name: str, tap: str, kind: str, probes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One table row from the probes (result ``probe`` entries, or reference entries) it summarises."""
+    row: dict[str, Any] = {"suite": suite, "row": name, "tap": tap, "kind": kind, "probes": len(probes)}
+    targets = [t for t in probes[0]["r2"][tap] if t != "ridge"]
+    for target in targets:
+        cis = [(p.get("ci") or {}).get(tap, {}).get(target) for p in probes]
+        row[target] = _median([p["r2"][tap].get(target) for p in probes])
+        row[f"{target}_low"] = _median([c[0] if c else None for c in cis])
+        row[f"{target}_high"] = _median([c[1] if c else None for c in cis])
+        edges = {(p.get("ridge_at_edge") or {}).get(tap, {}).get(target) for p in probes} - {None}
+        row[f"{target}_edge"] = " ".join(sorted(edges)) or None
+    return row
+
+
+def _distinct(probes: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    unique = {json.dumps(p, sort_keys=True): p for p in probes}
+    return list(unique.values())
+
+
+def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
+    """The table's rows (plain values): per suite, the supervised reference, the encoders by mean R^2
+    (best first) and the pixel reference, each per tap, with R^2, ``_low``/``_high`` bounds and ``_edge``
+    per target. Empty when no result has a probe."""
+    rows: list[dict[str, Any]] = []
+    for suite in sorted({e.suite for e in entries}):
+        by_encoder: dict[str, list[dict[str, Any]]] = {}
+        for entry in (e for e in entries if e.suite == suite):
+            by_encoder.setdefault(entry.encoder, []).extend(r.probe for r in entry.runs if r.probe)
+        references: dict[str, list[dict[str, Any]]] = {}
+        encoder_rows = []
+        for encoder, probes in sorted(by_encoder.items()):
+            probes = _distinct([{k: v for k, v in p.items() if k != "references"} for p in probes])
+            if not probes:
+                continue
+            for p in by_encoder[encoder]:
+                for key, reference in (p.get("references") or {}).items():
+                    references.setdefault(key, []).append(reference)
+            encoder_rows += [_row(suite, encoder, tap, "encoder", probes) for tap in probes[0]["r2"]]
+        encoder_rows.sort(key=lambda r: -np.mean([v for k, v in r.items() if k in _targets(r) and v is not None]
+                                                 or [-np.inf]))
+        top, bottom = [], []
+        for key, found in references.items():
+            name, place = REFERENCES.get(key, (f"{key} (reference)", 2))
+            for reference in _distinct(found):
+                width = f" w{reference['width']}" if len(_distinct(found)) > 1 and "width" in reference else ""
+                made = [_row(suite, name + width, tap, "reference", [reference]) for tap in reference["r2"]]
+                (top if place == 0 else bottom).extend(made)
+        rows += top + encoder_rows + bottom
+    return rows
+
+
+def _targets(row: dict[str, Any]) -> list[str]:
+    return [k for k in row if f"{k}_low" in row]
+
+
+def _cell(row: dict[str, Any], target: str) -> str:
+    value, low, high = row.get(target), row.get(f"{target}_low"), row.get(f"{target}_high")
+    if value is None:
+        return "n/a"
+    text = f"{value:.3f}" if low is None or high is None else f"{value:.3f} [{low:.3f}, {high:.3f}]"
+    edges = (row.get(f"{target}_edge") or "").split()
+    return text + "".join(f" ({EDGE_MARKS.get(e, e)})" for e in edges)
+
+
+def _header(rows: Sequence[dict[str, Any]], units: dict[str, str]) -> tuple[list[str], list[str]]:
+    targets = _targets(rows[0])
+    titles = [f"{t.replace('_', ' ')} ({units[t]})" if t in units else t.replace("_", " ") for t in targets]
+    return targets, titles
+
+
+NOTE = ("Held-out R^2 [95% bootstrap interval over the held-out videos] per feature tap and target (unit in "
+        "brackets), between two reference rows on the same clips: the backbone trained on the targets "
+        "(above) and raw pixels (below); an encoder reads as well as its row sits between them. "
+        "(ridge max): the penalty chosen for that target is the grid's largest, so the probe predicts about "
+        "the training mean and the R^2 says nothing about the features; (ridge min): the grid's smallest.")
+
+
+def probe_markdown(rows: Sequence[dict[str, Any]], units: dict[str, str] | None = None) -> list[str]:
+    """``## Linear probe`` and the table, as Markdown lines (none without rows)."""
+    if not rows:
+        return []
+    targets, titles = _header(rows, units or {})
+    suites = len({r["suite"] for r in rows}) > 1
+    head = ["suite"] * suites + ["row", "tap", *titles]
+    lines = ["## Linear probe", "", NOTE, "", "| " + " | ".join(head) + " |",
+             "|" + "|".join(["---"] * (len(head) - len(titles)) + ["---:"] * len(titles)) + "|"]
+    for r in rows:
+        name = f"*{r['row']}*" if r["kind"] == "reference" else r["row"]
+        cells = [r["suite"]] * suites + [name, r["tap"], *(_cell(r, t) for t in targets)]
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return lines + [""]
+
+
+def probe_html(rows: Sequence[dict[str, Any]], units: dict[str, str] | None = None) -> str:
+    """The probe table as an HTML section (empty without rows); reference rows in italics."""
+    if not rows:
+        return ""
+    targets, titles = _header(rows, units or {})
+    head = "".join(f'<th class="text">{html.escape(t)}</th>' for t in ("suite", "row", "tap")) + "".join(
+        f'<th class="num">{html.escape(t)}</th>' for t in titles)
+    body = []
+    for r in rows:
+        style = ' style="font-style: italic"' if r["kind"] == "reference" else ""
+        cells = "".join(f'<td class="text">{html.escape(str(r[k]))}</td>' for k in ("suite", "row", "tap"))
+        for target in targets:
+            value, _, interval = _cell(r, target).partition(" [")
+            rest = f' <span class="ci">[{html.escape(interval)}</span>' if interval else ""
+            cells += f'<td class="num">{html.escape(value)}{rest}</td>'
+        body.append(f"<tr{style}>{cells}</tr>")
+    return (f'<h2>Linear probe</h2><p class="meta">{html.escape(NOTE)}</p><div class="wrap"><table id="probe">'
+            f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>")
+
+
+def probe_units(entries: Sequence[Entry]) -> dict[str, str]:
+    """The targets' units as the results' probes record them (the first one that does)."""
+    for entry in entries:
+        for run in entry.runs:
+            if run.probe and run.probe.get("units"):
+                return dict(run.probe["units"])
+    return {}
