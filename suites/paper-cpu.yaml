@@ -31,7 +31,7 @@ env:
 episode:
   max_steps: 400
   reward: {lane_invasion: -2.0, collision: -30.0}
-corpus: {dir: data/corpus-paper-cpu, hours: 0.25, image_size: 48, video_seconds: 20}
+corpus: {dir: data/corpus-paper-cpu, hours: 0.25, image_size: 48, video_seconds: 10}
 encoders:
   - {name: random, options: {width: 8}}
   - {name: e2e, options: {width: 8}}

@@ -30,7 +30,7 @@ env:
 episode:
   max_steps: 400
   reward: {lane_invasion: -2.0, collision: -30.0}
-corpus: {dir: data/corpus-quick, hours: 0.1, image_size: 64, video_seconds: 12}
+corpus: {dir: data/corpus-quick, hours: 0.12, image_size: 64, video_seconds: 5}
 encoders:
   - {name: random, options: {width: 16}}
   - {name: vae, options: {width: 16}, pretrain: {data: data/corpus-quick, steps: 60, batch_size: 16}}
