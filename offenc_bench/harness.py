@@ -463,7 +463,8 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
 
     fingerprint = open_source(spec.probe_data).fingerprint()
     references = cached_references(spec.probe_data, spec.probe.clips, image_size,
-                                   encoder_width(spec.encoder.options, encoder), cache, fingerprint)
+                                   encoder_width(spec.encoder.options, encoder), cache, fingerprint,
+                                   steps=spec.probe.supervised_steps)
     label = f"encoder {spec.encoder.name}"
     if trainable:
         return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label),

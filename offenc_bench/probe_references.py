@@ -8,12 +8,13 @@ on the same clips:
   :data:`PIXEL_SIZE` px square per frame and flattened (``3 x 4 x 12 x 12 = 1728`` numbers);
 * ``supervised`` (the ceiling for this backbone at this size): the 3D-ResNet18 of the suite's width
   (:func:`~offenc_bench_plugins.encoders.resnet3d.build_resnet3d`, GroupNorm, seed
-  :data:`SUPERVISED_SEED`) trained to regress the standardised targets from the probe's own training
-  clips (a linear layer on the time-averaged, flattened ``fmap`` the probe reads; AdamW, warm-up and
-  cosine decay, :data:`SUPERVISED_STEPS` steps of :data:`SUPERVISED_BATCH` clips, no augmentation), then
-  frozen and probed like any encoder on ``fmap``.
+  :data:`SUPERVISED_SEED`) trained to regress the standardised targets on the probe's training split (a
+  linear layer on the time-averaged, flattened ``fmap`` the probe reads; AdamW, warm-up and
+  cosine decay, :data:`SUPERVISED_STEPS` steps of :data:`SUPERVISED_BATCH` fresh clips of the train split,
+  colour-jittered and flipped but never cropped), then frozen and probed like any encoder on ``fmap``.
 
-Both depend on the corpus, the probe's clip count, the image size and the width, not on the encoder, so
+Both depend on the corpus, the probe's clips, the image size, the width and the supervised steps, not on
+the encoder, so
 :func:`cached_references` computes them once per combination and caches them beside the encoders'
 probes; every result's ``probe.references`` carries them.
 """
@@ -35,8 +36,9 @@ from offenc_bench.probe import PROBE_TARGETS, RULE, ProbeData, encode, load_prob
 
 #: Pixels per side of each frame of the ``pixels`` reference (area average of the whole frame).
 PIXEL_SIZE = 12
-#: The supervised reference's training (short and seeded: a CPU minute at the CPU suites' sizes).
-SUPERVISED_STEPS = 150
+#: The supervised reference's training (short and seeded: about 3 CPU minutes at width 8 and 48 px; a
+#: suite's ``probe.supervised_steps`` sets the steps). 150 steps left it below raw pixels on the heading.
+SUPERVISED_STEPS = 600
 SUPERVISED_BATCH = 32
 SUPERVISED_LR = 2e-3
 SUPERVISED_SEED = 0
@@ -147,20 +149,23 @@ def reference_probes(
 
 def cached_references(
     data: str | Path, clips: int, image_size: int, width: int, cache: Path, fingerprint: str | None = None,
+    steps: int | None = None,
 ) -> dict[str, Any]:
-    """:func:`reference_probes` for a corpus, clip count, image size and width, computed once and cached
-    in ``cache`` (``references-<hash>.json``) under the corpus' fingerprint and those settings."""
+    """:func:`reference_probes` for a corpus, clip count, image size, width and supervised training steps
+    (default :data:`SUPERVISED_STEPS`), computed once and cached in ``cache`` (``references-<hash>.json``)
+    under the corpus' fingerprint and those settings."""
+    steps = steps or SUPERVISED_STEPS
     from offenc_bench.data import open_source
     from offenc_bench.runs import write_json_atomic
 
     fingerprint = fingerprint or open_source(data).fingerprint()
     key = json.dumps({"data": fingerprint, "clips": clips, "image_size": image_size, "width": width,
-                      "rule": RULE, "version": VERSION, "pixel_size": PIXEL_SIZE, "steps": SUPERVISED_STEPS,
+                      "rule": RULE, "version": VERSION, "pixel_size": PIXEL_SIZE, "steps": steps,
                       "batch": SUPERVISED_BATCH, "lr": SUPERVISED_LR, "seed": SUPERVISED_SEED}, sort_keys=True)
     file = Path(cache) / f"references-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():
         return json.loads(file.read_text())
-    references = reference_probes(data, load_probe_data(data, clips, image_size), width, image_size)
+    references = reference_probes(data, load_probe_data(data, clips, image_size), width, image_size, steps)
     file.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(file, references)
     return references

@@ -165,6 +165,8 @@ class ProbeConfig(_Strict):
 
     data: str = Field(description="make-videos corpus folder (relative to the suite file)")
     clips: int = Field(256, ge=16, le=100_000, description="training clips; a quarter as many held out")
+    supervised_steps: int = Field(600, ge=1, le=100_000, description="training steps (32 clips each) of the "
+                                  "supervised reference row (offenc_bench.probe_references)")
 
 
 class EvaluationConfig(_Strict):

@@ -35,7 +35,7 @@ encoders:
   - {name: random, options: {width: 16}}
   - {name: vae, options: {width: 16}, pretrain: {data: data/corpus-quick, steps: 60, batch_size: 16}}
 heads: [avg2d_s]
-probe: {data: data/corpus-quick, clips: 256}
+probe: {data: data/corpus-quick, clips: 256, supervised_steps: 150}
 algorithm:
   name: ppo
   options:

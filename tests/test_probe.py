@@ -144,15 +144,13 @@ def test_the_bootstrap_interval_holds_the_estimate_and_resamples_videos_not_clip
         bootstrap_r2(y, prediction, np.zeros(100))
 
 
-def test_suite_probe_block_writes_r2_into_the_result(tmp_path, monkeypatch):
+def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     import json
     import textwrap
 
-    import offenc_bench.probe_references
     from offenc_bench.cli import main
     from offenc_bench.data.corpus import make_videos
 
-    monkeypatch.setattr(offenc_bench.probe_references, "SUPERVISED_STEPS", 3)  # the plumbing, not the training
     make_videos(tmp_path / "corpus", hours=0.012, image_size=32, video_seconds=5, progress=False)
     suite = tmp_path / "probe.yaml"
     suite.write_text(textwrap.dedent("""\
@@ -167,7 +165,7 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path, monkeypatch):
         num_envs: 2
         budget: {episodes: 1}
         evaluation: {max_steps: 20}
-        probe: {data: corpus, clips: 64}
+        probe: {data: corpus, clips: 64, supervised_steps: 3}
         """))
     assert main(["run", str(suite), "--out", str(tmp_path / "out")]) == 0
     first, second = sorted((tmp_path / "out" / "probe-tiny").glob("*/result.json"))
@@ -185,7 +183,7 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path, monkeypatch):
         assert all(ci is None or ci[0] <= ci[1] for ci in probe["ci"][tap].values())
     references = probe["references"]
     assert set(references["pixels"]["r2"]) == {"pixels"} and set(references["supervised"]["r2"]) == {"fmap"}
-    assert references["supervised"]["width"] == 8
+    assert references["supervised"]["width"] == 8 and references["supervised"]["steps"] == 3
     # the report's probe table: the encoder between its two reference rows, edges of the grid marked
     report = (tmp_path / "out" / "report" / "leaderboard.md").read_text()
     table = report[report.index("## Linear probe"):report.index("## Rules")]

@@ -277,6 +277,11 @@ def probe_vs_score(entries: Sequence[Entry], out: Path, settings: Settings) -> l
         ax.annotate(entry.name, (x, y), textcoords="offset points", xytext=(5, 4), fontsize=7.5)
     for head, marker in markers.items():
         ax.scatter([], [], color="grey", marker=marker, label=head)
+    # The probe's reference rows (same clips): a probe R^2 reads only between them.
+    for name, value in _probe_references(points).items():
+        ax.axvline(value, color="grey", linestyle=":" if name == "pixels" else "--", linewidth=1)
+        ax.annotate(f"{name} (reference)", (value, 1), xycoords=("data", "axes fraction"), rotation=90,
+                    fontsize=7, color="grey", va="top", ha="right")
     ax.legend(title="head", fontsize=8, frameon=False, loc="best")
     ax.set_xlabel("probe $R^2$ of the head's input tap (mean over targets)")
     ax.set_ylabel("reward (paper view)")
@@ -296,9 +301,23 @@ def probe_vs_score(entries: Sequence[Entry], out: Path, settings: Settings) -> l
             "RL score vs probe R^2",
             "Each entry's paper-view reward against the held-out linear-probe R^2 (median over runs) of "
             "the feature tap its head reads (the result's head_tap); the title gives "
-            "Spearman's rank correlation over the entries.",
+            "Spearman's rank correlation over the entries. Grey lines: the probe's reference rows on the "
+            "same clips (raw pixels dotted, the backbone trained on the targets dashed), mean over targets.",
         )
     ]
+
+
+def _probe_references(entries: Sequence[Entry]) -> dict[str, float]:
+    """Mean R^2 over targets of each reference row the entries' probes carry (the first found; its
+    first tap)."""
+    for entry in entries:
+        for run in entry.runs:
+            references = (run.probe or {}).get("references") or {}
+            if references:
+                first_taps = {name: next(iter(ref["r2"].values())) for name, ref in references.items()}
+                return {name: float(np.mean([v for k, v in scores.items() if k != "ridge"]))
+                        for name, scores in first_taps.items()}
+    return {}
 
 
 def write_figures(entries: Sequence[Entry], out: Path, settings: Settings) -> list[Figure]:
