@@ -67,8 +67,9 @@ PROBE_TARGETS = ("lateral_offset", "heading_error", "gap_ahead", "road_offset")
 PROBE_TAPS = ("proj", "fmap")
 RULE = ("ridge regression on standardised features, one ridge strength per target by 5-fold CV on the "
         f"training split (folds of whole videos; the largest unless the best beats it by {SIGNIFICANCE:g} "
-        f"standard errors), R^2 on the held-out val videos with a {CONFIDENCE:.0%} percentile interval from {RESAMPLES} bootstrap resamples of those videos "
-        f"(seed {BOOTSTRAP_SEED}); targets in the corpus' probe_units")
+        f"standard errors), R^2 on the held-out val videos with a {CONFIDENCE:.0%} percentile interval "
+        f"from {RESAMPLES} bootstrap resamples of those videos (seed {BOOTSTRAP_SEED}); targets in the "
+        "corpus' probe_units")
 
 
 class ProbeWarning(UserWarning):
@@ -83,7 +84,8 @@ def probe_features(taps: Mapping[str, torch.Tensor]) -> dict[str, np.ndarray]:
             value = taps[name].mean(dim=2) if name == "fmap" else taps[name]
             features[name] = value.reshape(value.shape[0], -1).double().numpy()
     if not features:
-        raise ValueError(f"the encoder returned taps {sorted(taps)}; the probe needs fmap (and reads proj if present)")
+        raise ValueError(f"the encoder returned taps {sorted(taps)}; the probe needs fmap (and reads proj "
+                         "if present)")
     return features
 
 
@@ -250,9 +252,9 @@ def score_taps(
 ) -> dict[str, Any]:
     """The probe of each feature tap: ``r2`` (per tap, ``ridge`` = the largest per-target strength and
     R^2 per target), ``ci`` (``[low, high]`` per tap and target, null with fewer than two held-out
-    videos), ``ridges`` (per tap and target) and
-    ``ridge_at_edge`` (per tap, the targets whose strength is an end of the grid and which end); warns
-    with :class:`ProbeWarning` for every such target. ``label`` names what was probed, for the warning."""
+    videos), ``ridges`` (per tap and target) and ``ridge_at_edge`` (per tap, the targets whose strength
+    is an end of the grid and which end); warns with :class:`ProbeWarning` for every such target.
+    ``label`` names what was probed, for the warnings."""
     out: dict[str, dict[str, Any]] = {"r2": {}, "ci": {}, "ridges": {}, "ridge_at_edge": {}}
     intervals = len(np.unique(test_videos)) >= 2
     if not intervals:
@@ -264,8 +266,10 @@ def score_taps(
                           **{t: round(float(v), 4) for t, v in zip(PROBE_TARGETS, fit.r2, strict=True)}}
         if intervals:
             low, high = bootstrap_r2(fit.test_y, fit.prediction, test_videos)
-            out["ci"][tap] = {t: [round(float(lo), 4), round(float(hi), 4)] if np.isfinite([lo, hi]).all() else None
-                              for t, lo, hi in zip(PROBE_TARGETS, low, high, strict=True)}
+            out["ci"][tap] = {
+                t: [round(float(lo), 4), round(float(hi), 4)] if np.isfinite([lo, hi]).all() else None
+                for t, lo, hi in zip(PROBE_TARGETS, low, high, strict=True)
+            }
         else:
             out["ci"][tap] = {t: None for t in PROBE_TARGETS}
         out["ridges"][tap] = {t: float(v) for t, v in zip(PROBE_TARGETS, fit.ridges, strict=True)}

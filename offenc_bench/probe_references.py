@@ -108,7 +108,8 @@ def train_supervised(
     for _ in range(steps):
         sample = next(batches)
         y = np.column_stack([sample[f"probe_{t}"].numpy() for t in PROBE_TARGETS])
-        loss = nn.functional.mse_loss(model(sample["clips"]), torch.as_tensor((y - mean) / std, dtype=torch.float32))
+        target = torch.as_tensor((y - mean) / std, dtype=torch.float32)
+        loss = nn.functional.mse_loss(model(sample["clips"]), target)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
@@ -136,12 +137,12 @@ def reference_probes(
     supervised = score_taps("the supervised reference", {"fmap": train_x["fmap"]}, train_y,
                             {"fmap": test_x["fmap"]}, test_y, train_videos, test_videos)
     return {
-        "pixels": {"features": f"each frame of the clip area-averaged to {PIXEL_SIZE}x{PIXEL_SIZE} px, flattened",
-                   **pixels},
+        "pixels": {"features": f"each frame of the clip area-averaged to {PIXEL_SIZE}x{PIXEL_SIZE} px, "
+                               "flattened", **pixels},
         "supervised": {
             "features": f"fmap (time mean) of a width-{width} 3D-ResNet18 trained on the train split to "
-                        f"regress the targets ({steps} AdamW steps of {SUPERVISED_BATCH} colour-jittered clips, "
-                        f"seed {SUPERVISED_SEED})",
+                        f"regress the targets ({steps} AdamW steps of {SUPERVISED_BATCH} colour-jittered "
+                        f"clips, seed {SUPERVISED_SEED})",
             "width": width, "steps": steps, **supervised,
         },
     }

@@ -37,7 +37,9 @@ def _clips(look: dict, rng: np.random.Generator, count: int) -> tuple[torch.Tens
     return clips.contiguous(), np.column_stack([lateral, bar, shade, noise])
 
 
-def synthetic_probe(train_videos: int = 40, val_videos: int = 20, per_video: int = 8, seed: int = 0) -> ProbeData:
+def synthetic_probe(
+    train_videos: int = 40, val_videos: int = 20, per_video: int = 8, seed: int = 0
+) -> ProbeData:
     """A :class:`ProbeData` of ``per_video`` clips from each of the train and val videos."""
     rng = np.random.default_rng(seed)
     parts = {}

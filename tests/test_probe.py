@@ -46,7 +46,8 @@ def test_dual_form_equals_primal_form():
     primal = np.linalg.solve(x.T @ x + 0.1 * 20 * np.eye(50), x.T @ y)
     assert np.allclose(_ridge(x, y, 0.1), primal)
     test = rng.normal(size=(5, 50))  # the SVD path the cross-validation uses gives the same fits
-    assert np.allclose(ridge_path(x, y, test, [0.1, 10.0]), [test @ _ridge(x, y, 0.1), test @ _ridge(x, y, 10.0)])
+    fits = [test @ _ridge(x, y, 0.1), test @ _ridge(x, y, 10.0)]
+    assert np.allclose(ridge_path(x, y, test, [0.1, 10.0]), fits)
 
 
 def test_r2_reference_values():
@@ -120,7 +121,8 @@ def test_a_pure_noise_target_is_flagged_at_the_edge_of_the_grid():
     y = np.column_stack([signal + 0.5 * rng.normal(size=(400, 3)), rng.normal(size=400)])  # road_offset: noise
     train, test = videos < 30, videos >= 30
     with pytest.warns(ProbeWarning, match="target road_offset.*largest of the grid"):
-        out = score_taps("a test", {"x": x[train]}, y[train], {"x": x[test]}, y[test], videos[train], videos[test])
+        out = score_taps("a test", {"x": x[train]}, y[train], {"x": x[test]}, y[test], videos[train],
+                         videos[test])
     assert out["ridge_at_edge"]["x"] == {"road_offset": "largest"}
     assert out["ridges"]["x"]["road_offset"] == max(RIDGES) and out["r2"]["x"]["ridge"] == max(RIDGES)
     assert all(out["ridges"]["x"][t] < max(RIDGES) for t in ("lateral_offset", "heading_error", "gap_ahead"))
@@ -176,7 +178,7 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     assert json.loads(second.read_text())["probe"] == probe
     assert probe["clips"] == {"train": 64, "val": 16} and probe["videos"]["val"] >= 2
     assert set(probe["r2"]) == {"proj", "fmap"}
-    assert probe["units"] == {"lateral_offset": "px", "heading_error": "px", "gap_ahead": "px", "road_offset": "px"}
+    assert probe["units"] == dict.fromkeys(PROBE_TARGETS, "px")  # the top-down view: all in pixels
     for tap, scores in probe["r2"].items():
         assert set(PROBE_TARGETS) | {"ridge"} == set(scores) and scores["ridge"] in RIDGES
         assert all(np.isfinite(scores[t]) and scores[t] <= 1.0 for t in PROBE_TARGETS)
