@@ -206,3 +206,28 @@ def test_a_missing_probe_corpus_fails_validation(tmp_path, capsys):
     assert main(["validate", str(suite)]) == 2
     err = capsys.readouterr().err
     assert "probe.data" in err and "make-videos" in err
+
+
+def test_the_probe_table_puts_encoders_between_the_references_and_marks_grid_edges():
+    from types import SimpleNamespace
+
+    from offenc_bench.report.probe_table import probe_markdown, probe_rows
+
+    def scores(value, ridge=1.0):
+        return {"ridge": ridge, "lateral_offset": value, "heading_error": value}
+
+    reference = {"r2": {"fmap": scores(0.9)}, "ridge_at_edge": {"fmap": {}},
+                 "ci": {"fmap": {"lateral_offset": [0.8, 0.95], "heading_error": None}}}
+    new = {"r2": {"fmap": scores(0.4, 1e4)}, "ridge_at_edge": {"fmap": {"heading_error": "largest"}},
+           "ci": {"fmap": {"lateral_offset": [0.2, 0.5], "heading_error": [0, 1]}},
+           "references": {"supervised": reference, "pixels": {**reference, "r2": {"pixels": scores(0.1)},
+                                                               "ci": {}, "ridge_at_edge": {}}}}
+    legacy = {"r2": {"fmap": scores(-0.2, 1e4)}}  # written before ridge_at_edge: one penalty, the old grid's top
+    entries = [SimpleNamespace(suite="s", encoder=name, runs=[SimpleNamespace(probe=p)])
+               for name, p in (("new", new), ("old", legacy))]
+    rows = probe_rows(entries)
+    assert [r["row"] for r in rows] == ["supervised (reference)", "new", "old", "pixels (reference)"]
+    lines = probe_markdown(rows, {"lateral_offset": "px", "heading_error": "px"})
+    assert "| *supervised (reference)* | fmap | 0.900 [0.800, 0.950] | 0.900 |" in lines
+    assert "| new | fmap | 0.400 [0.200, 0.500] | 0.400 [0.000, 1.000] (ridge max) |" in lines
+    assert "| old | fmap | -0.200 (ridge max) | -0.200 (ridge max) |" in lines

@@ -23,6 +23,8 @@ from offenc_bench.report.aggregate import Entry
 #: Reference rows: the key under ``probe.references`` -> the row's name and its place (0 top, 2 bottom).
 REFERENCES = {"supervised": ("supervised (reference)", 0), "pixels": ("pixels (reference)", 2)}
 EDGE_MARKS = {"largest": "ridge max", "smallest": "ridge min"}
+#: The largest ridge strength of the grid probes without ``ridge_at_edge`` were chosen from.
+LEGACY_LARGEST_RIDGE = 1e4
 
 
 def _median(values: Sequence[float]) -> float | None:
@@ -39,9 +41,17 @@ def _row(suite: str, name: str, tap: str, kind: str, probes: Sequence[dict[str, 
         row[target] = _median([p["r2"][tap].get(target) for p in probes])
         row[f"{target}_low"] = _median([c[0] if c else None for c in cis])
         row[f"{target}_high"] = _median([c[1] if c else None for c in cis])
-        edges = {(p.get("ridge_at_edge") or {}).get(tap, {}).get(target) for p in probes} - {None}
+        edges = {_edge(p, tap, target) for p in probes} - {None}
         row[f"{target}_edge"] = " ".join(sorted(edges)) or None
     return row
+
+
+def _edge(probe: dict[str, Any], tap: str, target: str) -> str | None:
+    """Which end of the ridge grid the target's penalty sits at, if any. Probes written before
+    ``ridge_at_edge`` chose one penalty for all targets: at the old grid's largest (1e4), all of them."""
+    if "ridge_at_edge" in probe:
+        return (probe["ridge_at_edge"] or {}).get(tap, {}).get(target)
+    return "largest" if probe["r2"][tap].get("ridge", 0) >= LEGACY_LARGEST_RIDGE else None
 
 
 def _distinct(probes: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
