@@ -25,7 +25,7 @@ from rich.console import Console
 from offenc_bench.carla_scores import RULES, global_record, route_record
 from offenc_bench.checkpoints import CheckpointError, file_digest
 from offenc_bench.contracts import CLIP_FRAMES, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
-from offenc_bench.data.frame_rate import env_frame_interval, frame_stride
+from offenc_bench.data.frame_rate import clip_stride, env_frame_interval, frame_stride
 from offenc_bench.evaluation import UNLIMITED_STEPS, run_evaluation
 from offenc_bench.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
 from offenc_bench.plugins import PluginRegistry
@@ -257,6 +257,10 @@ def check_suite(
         if not probe_source.has_labels or "val" not in probe_source.splits:
             raise suite.error(("probe", "data"), f"{spec.probe_data} is not a labelled corpus with a val split; "
                                                  "render one with `offenc-bench make-videos` (2 videos or more)")
+        try:  # probe clips on the RL frame stack's time scale
+            clip_stride(probe_source, suite_frame_interval(suite, registry))
+        except ValueError as err:
+            raise suite.error(("probe", "data"), str(err)) from None
     found: dict[str, Any] = {"frame_shape": list(frame_shape), "encoders": {}, "features": {}, "pretrain": {}}
     plans = plan_suite_pretraining(suite, registry) if plans is None else plans
     for i, ref in enumerate(suite.config.encoders):
@@ -423,7 +427,7 @@ def execute_run(
     probe = None
     if spec.probe is not None:  # after training: for e2e this probes the encoder the RL loss trained
         probe = probe_encoder(spec, encoder, encoder_spec.trainable, int(probe_env.observation_space.shape[0]),
-                              Path(out) / PROBE_DIR)
+                              Path(out) / PROBE_DIR, env_frame_interval(probe_env.metadata))
     result = build_result(
         run_id=run_id(spec),
         config=spec.resolved_config(),
@@ -448,14 +452,15 @@ def execute_run(
 
 
 def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, image_size: int,
-                  cache: Path) -> dict[str, Any]:
+                  cache: Path, frame_interval: float | None = None) -> dict[str, Any]:
     """The run's linear probe (:func:`offenc_bench.probe.run_probe`).
 
     A frozen encoder is the same for every head and seed of its entry, so its probe is computed once and
     cached in ``cache`` under a hash of the encoder entry, its checkpoint, the probe settings and rule, the
     corpus' fingerprint and the image size; an encoder the RL loss trained (``e2e``) is probed every run.
     The entry's ``references`` are the probe's two reference rows for this corpus, image size and width
-    (:func:`offenc_bench.probe_references.cached_references`, cached in ``cache`` too).
+    (:func:`offenc_bench.probe_references.cached_references`, cached in ``cache`` too). Clips take frames
+    ``frame_interval`` seconds apart: the env's step, the RL frame stack's time scale.
     """
     from offenc_bench.data import open_source
     from offenc_bench.probe import RULE, run_probe
@@ -464,18 +469,19 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     fingerprint = open_source(spec.probe_data).fingerprint()
     references = cached_references(spec.probe_data, spec.probe.clips, image_size,
                                    encoder_width(spec.encoder.options, encoder), cache, fingerprint,
-                                   steps=spec.probe.supervised_steps)
+                                   steps=spec.probe.supervised_steps, frame_interval=frame_interval)
     label = f"encoder {spec.encoder.name}"
     if trainable:
-        return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label),
-                "references": references}
+        return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
+                            frame_interval=frame_interval), "references": references}
     key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
                       "probe": spec.probe.model_dump(), "rule": RULE, "data": fingerprint,
-                      "image_size": image_size}, sort_keys=True)
+                      "image_size": image_size, "frame_interval": frame_interval}, sort_keys=True)
     file = cache / f"{spec.encoder.name}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():
         return {**json.loads(file.read_text()), "references": references}
-    probe = run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label)
+    probe = run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
+                      frame_interval=frame_interval)
     write_json_atomic(file, probe)
     return {**probe, "references": references}
 

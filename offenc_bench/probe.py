@@ -299,6 +299,7 @@ class ProbeData:
     test_y: np.ndarray
     test_videos: np.ndarray
     units: dict[str, str]
+    stride: int = 1  # video frames between a clip's frames: the run's frame interval x the corpus' fps
 
 
 def probe_units(data: str | Path) -> dict[str, str]:
@@ -314,16 +315,14 @@ def probe_units(data: str | Path) -> dict[str, str]:
 
 
 def _labelled(
-    data: Path, split: str, clips: int, image_size: int, seed: int
+    source: Any, split: str, clips: int, image_size: int, seed: int, stride: int
 ) -> tuple[list, np.ndarray, np.ndarray]:
     """``clips`` labelled clips of ``split`` in batches, their targets and their video ids."""
-    from offenc_bench.data import AugmentConfig, make_loader, open_source
+    from offenc_bench.data import AugmentConfig, make_loader
 
-    source = open_source(data)
-    if not source.has_labels:
-        raise ValueError(f"{data}: the probe needs a labelled corpus; render one with `offenc-bench make-videos`")
     loader = make_loader(source, "labelled", image_size=image_size, batch_size=min(32, clips), num_workers=0,
-                         seed=seed, augment=AugmentConfig.none(), hflip=False, split=split, targets=True)
+                         seed=seed, augment=AugmentConfig.none(), hflip=False, split=split, targets=True,
+                         stride=stride)
     batches, targets, videos, count = [], [], [], 0
     for batch in loader:
         batches.append(batch["clips"])
@@ -335,20 +334,30 @@ def _labelled(
     return batches, np.concatenate(targets)[:clips], np.concatenate(videos)[:clips]
 
 
-def load_probe_data(data: str | Path, clips: int, image_size: int) -> ProbeData:
+def load_probe_data(data: str | Path, clips: int, image_size: int,
+                    frame_interval: float | None = None) -> ProbeData:
     """``clips`` training clips and a quarter as many (at least 8) from the val split, seeded (the same
-    clips for every encoder and for the reference rows)."""
+    clips for every encoder and for the reference rows), their frames ``frame_interval`` seconds apart (the
+    env's step, so the probe sees the time scale the RL frame stack has; None: 0.1 s, the envs' default;
+    see :mod:`offenc_bench.data.frame_rate`)."""
+    from offenc_bench.data import open_source
+    from offenc_bench.data.frame_rate import DEFAULT_FRAME_INTERVAL, clip_stride
+
     units = probe_units(data)
-    train = _labelled(Path(data), "train", clips, image_size, seed=0)
-    test = _labelled(Path(data), "val", max(8, clips // 4), image_size, seed=1)
-    return ProbeData(*train, *test, units=units)
+    source = open_source(data)
+    if not source.has_labels:
+        raise ValueError(f"{data}: the probe needs a labelled corpus; render one with `offenc-bench make-videos`")
+    stride = clip_stride(source, frame_interval or DEFAULT_FRAME_INTERVAL)
+    train = _labelled(source, "train", clips, image_size, seed=0, stride=stride)
+    test = _labelled(source, "val", max(8, clips // 4), image_size, seed=1, stride=stride)
+    return ProbeData(*train, *test, units=units, stride=stride)
 
 
 def probe_entry(data: str | Path, probe: ProbeData, scores: Mapping[str, Any]) -> dict[str, Any]:
     """The result's ``probe`` entry around :func:`score_taps`' output: rule, data, units, counts, bootstrap."""
     return {
         "rule": RULE, "data": str(data), "units": dict(probe.units),
-        "clips": {"train": len(probe.train_y), "val": len(probe.test_y)},
+        "clips": {"train": len(probe.train_y), "val": len(probe.test_y)}, "stride": probe.stride,
         "videos": {"train": len(np.unique(probe.train_videos)), "val": len(np.unique(probe.test_videos))},
         "bootstrap": {"unit": "val video", "resamples": RESAMPLES, "confidence": CONFIDENCE,
                       "seed": BOOTSTRAP_SEED},
@@ -358,18 +367,18 @@ def probe_entry(data: str | Path, probe: ProbeData, scores: Mapping[str, Any]) -
 
 def run_probe(
     encoder: torch.nn.Module, data: str | Path, clips: int, image_size: int, probe: ProbeData | None = None,
-    label: str | None = None,
+    label: str | None = None, frame_interval: float | None = None,
 ) -> dict[str, Any]:
     """Probe ``encoder`` on a corpus: ``clips`` training clips, a quarter as many from its val split
     (``probe``: those clips, already loaded by :func:`load_probe_data`; ``label``: what the warnings call
-    the encoder).
+    the encoder; ``frame_interval``: seconds between a clip's frames, the env's step).
 
     Returns the result's ``probe`` entry: the rule, the corpus, the targets' units, the clip and video
     counts, the bootstrap settings and per tap and target the held-out R^2 (``r2``, with the largest
     chosen ``ridge`` per tap), its interval (``ci``), the chosen strengths (``ridges``) and those at an end
     of the grid (``ridge_at_edge``).
     """
-    probe = probe or load_probe_data(data, clips, image_size)
+    probe = probe or load_probe_data(data, clips, image_size, frame_interval)
     train_x, test_x = encode(encoder, probe.train_clips), encode(encoder, probe.test_clips)
     n, m = len(probe.train_y), len(probe.test_y)
     scores = score_taps(label or f"encoder {type(encoder).__name__}", {k: v[:n] for k, v in train_x.items()},

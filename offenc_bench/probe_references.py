@@ -72,14 +72,15 @@ class _Regressor(nn.Module):
         return self.readout(self.backbone(clips)["fmap"].mean(dim=2).flatten(1))
 
 
-def _training_batches(data: str | Path, image_size: int, batch: int, seed: int) -> Iterator[dict[str, Any]]:
+def _training_batches(data: str | Path, image_size: int, batch: int, seed: int,
+                      stride: int) -> Iterator[dict[str, Any]]:
     """Endless labelled batches of the corpus' train split, colour-jittered and flipped (targets mirrored),
     never cropped (a crop would move the pixel-unit targets)."""
     from offenc_bench.data import AugmentConfig, make_loader, open_source
 
     return iter(make_loader(open_source(data), "labelled", image_size=image_size, batch_size=batch,
                             num_workers=0, seed=seed, augment=AugmentConfig(crop_scale=None), hflip=True,
-                            split="train", targets=True))
+                            split="train", targets=True, stride=stride))
 
 
 def train_supervised(
@@ -103,7 +104,7 @@ def train_supervised(
     warmup = max(1, steps // 10)
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimiser, lambda k: min(1.0, (k + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(k, steps) / steps)))
-    batches = batches or _training_batches(data, image_size, batch, seed)
+    batches = batches or _training_batches(data, image_size, batch, seed, probe.stride)
     model.train()
     for _ in range(steps):
         sample = next(batches)
@@ -150,11 +151,11 @@ def reference_probes(
 
 def cached_references(
     data: str | Path, clips: int, image_size: int, width: int, cache: Path, fingerprint: str | None = None,
-    steps: int | None = None,
+    steps: int | None = None, frame_interval: float | None = None,
 ) -> dict[str, Any]:
     """:func:`reference_probes` for a corpus, clip count, image size, width and supervised training steps
     (default :data:`SUPERVISED_STEPS`), computed once and cached in ``cache`` (``references-<hash>.json``)
-    under the corpus' fingerprint and those settings."""
+    under the corpus' fingerprint and those settings (``frame_interval``: see :func:`load_probe_data`)."""
     steps = steps or SUPERVISED_STEPS
     from offenc_bench.data import open_source
     from offenc_bench.runs import write_json_atomic
@@ -162,11 +163,13 @@ def cached_references(
     fingerprint = fingerprint or open_source(data).fingerprint()
     key = json.dumps({"data": fingerprint, "clips": clips, "image_size": image_size, "width": width,
                       "rule": RULE, "version": VERSION, "pixel_size": PIXEL_SIZE, "steps": steps,
-                      "batch": SUPERVISED_BATCH, "lr": SUPERVISED_LR, "seed": SUPERVISED_SEED}, sort_keys=True)
+                      "batch": SUPERVISED_BATCH, "lr": SUPERVISED_LR, "seed": SUPERVISED_SEED,
+                      "frame_interval": frame_interval}, sort_keys=True)
     file = Path(cache) / f"references-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():
         return json.loads(file.read_text())
-    references = reference_probes(data, load_probe_data(data, clips, image_size), width, image_size, steps)
+    probe = load_probe_data(data, clips, image_size, frame_interval)
+    references = reference_probes(data, probe, width, image_size, steps)
     file.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(file, references)
     return references

@@ -158,7 +158,7 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     suite.write_text(textwrap.dedent("""\
         suite: probe-tiny
         routes: {file: routes_training.xml, ids: ["31"]}
-        env: {name: highway, options: {image_size: 32}}
+        env: {name: highway, options: {image_size: 32, dt: 0.2}}
         episode: {max_steps: 20}
         encoders: [{name: random, options: {width: 8}}]
         heads: [avg1d_s, pro1d_s]
@@ -177,6 +177,7 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     assert len(list((tmp_path / "out" / "probes").glob("references-*.json"))) == 1  # per corpus, size, width
     assert json.loads(second.read_text())["probe"] == probe
     assert probe["clips"] == {"train": 64, "val": 16} and probe["videos"]["val"] >= 2
+    assert probe["stride"] == 2  # the env steps every 0.2 s, the corpus has 10 fps: one time scale
     assert set(probe["r2"]) == {"proj", "fmap"}
     assert probe["units"] == dict.fromkeys(PROBE_TARGETS, "px")  # the top-down view: all in pixels
     for tap, scores in probe["r2"].items():
