@@ -8,10 +8,13 @@
 # - a narrow 3D-ResNet18 (width 8, fmap (64, 1, 3, 3)) for every encoder, e2e included.
 # - PPO learning rate 1e-3 instead of 2e-5, and 9,600 env steps (15 PPO iterations of 10 envs x 64 steps)
 #   per run instead of 1800 episodes: e2e trains at ~70 env steps/s here, frozen encoders at 200-500.
-# - pretraining on a 15-minute corpus of our top-down videos (48 px, 45 videos of 20 s, each in its own
+# - pretraining on a 15-minute corpus of our top-down videos (48 px, 90 videos of 10 s, each in its own
 #   look, none the RL env's) that `run` renders first, 200 steps of 16 samples per scheme, instead of days
 #   on BDD100K dashcam video.
-# - the linear probe on 512 training clips (of 40 videos) and 128 held-out clips (of 5 other videos).
+# - the linear probe on 512 training clips (of 68 videos) and 128 held-out clips (of 22 other videos), in
+#   pixels of the 48 px view; its reference rows are raw pixels and a width-8 backbone trained 600 steps
+#   on the targets. At 48 px a lane is 3-4 px wide, so the lateral offset within it varies by under 1 px
+#   (sd 0.7 px): the probe's lateral-offset column is near its resolution limit here.
 # - evaluation as in the paper suite: the final policy drives each whole route once from its start.
 # - as in suites/paper.yaml (see its header): PPO with RLlib's semantics (squared value error clamped at
 #   10, an actor with mean and log-std outputs, critic output gain 1, our L1 1e-5 / L2 1e-4 on the head

@@ -9,10 +9,12 @@
 #   per run instead of 1800 episodes.
 # - one seed and one small head (avg2d_s, which keeps the 4x4 spatial map); encoders `random` and `vae`
 #   only (e2e trains the encoder by backprop: ~27 env steps/s on this CPU, too slow for a smoke run).
-# - pretraining: the VAE trains for 60 steps of 16 clips (960 clips, ~40 s) on a 6-minute
-#   corpus that `run` renders first into suites/data/corpus-quick (30 videos of 12 s, 64 px, each with
+# - pretraining: the VAE trains for 60 steps of 16 clips (960 clips, ~40 s) on a 7-minute
+#   corpus that `run` renders first into suites/data/corpus-quick (87 videos of 5 s, 64 px, each with
 #   its own look, none the RL env's); the paper trained for days on BDD100K. The linear probe (R^2 of
-#   lateral offset, heading error and gap ahead on the corpus' 3 held-out videos) runs on both encoders.
+#   lateral offset, heading error, gap ahead and road offset in pixels, on the corpus' 21 held-out
+#   videos) runs on both encoders, between its reference rows (raw pixels; the backbone trained 150
+#   steps on the targets, 600 in the other suites: a smoke-run size).
 # - evaluation (the CARLA-style route records): one 400-step drive from the start of each route instead
 #   of the whole 2.4-2.9 km route.
 # - as in suites/paper.yaml: PPO with RLlib's semantics (the ppo plugin's defaults) and clips one env step
