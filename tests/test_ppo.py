@@ -56,12 +56,7 @@ def make_job(
 
 
 def rollout_and_update(alg: ppo.KLPenaltyPPO, env: EncodedVecEnv, steps: int) -> dict[str, float]:
-    obs = env.get_observations()
-    with torch.inference_mode():
-        for _ in range(steps):
-            obs, rewards, dones, extras = env.step(alg.act(obs))
-            alg.process_env_step(obs, rewards, dones, extras)
-        alg.compute_returns(obs)
+    rollout(alg, env, steps)
     return alg.update()
 
 
