@@ -22,6 +22,7 @@ import os
 os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # rsl_rl's logger imports GitPython; no git needed here
 
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -31,6 +32,10 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from offenc_bench.contracts import CLIP_FRAMES, EpisodeRecord, HeadSpec
+from offenc_bench.rl.env_worker import EnvWorker, fork_available
+
+#: ``pipeline`` values: everything in this process, or two groups of envs side by side (rl/env_worker.py).
+PIPELINES = ("sequential", "overlapped")
 
 #: The observation group the adapter returns; rsl-rl maps the "actor" and "critic" sets onto it.
 OBS_GROUP = "policy"
@@ -57,6 +62,14 @@ class EncodedVecEnv(VecEnv):
             (0 when unknown; rsl-rl only reads it to randomise initial episode lengths).
         reset_options: per env, the ``options`` of its every ``reset`` (an evaluation pins each env to a
             route and start this way); default none.
+        pipeline: ``"sequential"`` (default): every env is stepped and encoded in this process, one batched
+            encoder call per step. ``"overlapped"``: the last ``worker_envs`` envs are stepped, stacked and
+            encoded in a forked worker process (:mod:`offenc_bench.rl.env_worker`) while this process does
+            the same for the others; same episodes for a fixed seed. Needs a frozen encoder on the CPU, at
+            least 4 envs (2 per group) and ``fork``; the main process's copies of the worker's envs are
+            stale afterwards.
+        worker_envs: how many envs the worker takes (overlapped only); default half, rounded up.
+        threads: torch threads of each process while overlapped (set here, restored by :meth:`close`).
 
     Tensors returned by :meth:`step` and :meth:`get_observations` are fresh each step and never modified
     afterwards (rsl-rl keeps a reference to the observation until after the next step). Called outside
@@ -75,6 +88,9 @@ class EncodedVecEnv(VecEnv):
         on_episode: Callable[[EpisodeRecord], None] | None = None,
         max_episode_length: int | None = None,
         reset_options: Sequence[dict[str, Any] | None] | None = None,
+        pipeline: str = "sequential",
+        worker_envs: int | None = None,
+        threads: int = 1,
     ) -> None:
         if len(envs) == 0:
             raise ValueError("EncodedVecEnv needs at least one env")
@@ -98,6 +114,13 @@ class EncodedVecEnv(VecEnv):
         if not trainable_encoder:
             self.encoder.eval()  # a frozen encoder is the harness's to put in eval mode, not the plugin's
         self.on_episode = on_episode or (lambda record: None)
+        self.pipeline = pipeline
+        self._worker: EnvWorker | None = None
+        self._threads_before: int | None = None
+        self._split = self._check_pipeline(pipeline, worker_envs, threads)
+        if pipeline == "overlapped":
+            self._threads_before = torch.get_num_threads()
+            torch.set_num_threads(threads)
         self.max_episode_length = int(max_episode_length or _spec_max_steps(self.envs[0]))
 
         #: Every finished episode so far, in order; ``episodes[k].episode == k``.
@@ -126,7 +149,12 @@ class EncodedVecEnv(VecEnv):
             "frame_shape": tuple(first.shape[1:]),
             "obs_shape": self.obs_shape,
             "trainable_encoder": trainable_encoder,
+            "pipeline": pipeline,
         }
+        if pipeline == "overlapped":
+            k = self._split
+            self._worker = EnvWorker(self.envs[k:], self._stack[k:], partial(self._step_group, k), threads)
+            self._stack = self._stack[:k]  # this process's group; the worker holds the rest
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
@@ -150,6 +178,8 @@ class EncodedVecEnv(VecEnv):
             with the critic's value); ``extras["log"]`` has the values of the episodes that ended.
         """
         clipped = actions.detach().clamp(-1.0, 1.0).to("cpu", torch.float32).numpy()
+        if self._worker is not None:
+            return self._step_overlapped(clipped)
         rewards = np.zeros(self.num_envs, dtype=np.float32)
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.zeros(self.num_envs, dtype=bool)
@@ -188,9 +218,88 @@ class EncodedVecEnv(VecEnv):
         )
 
     def close(self) -> None:
-        """Close every env."""
+        """Close every env (and end the worker process of the overlapped pipeline)."""
+        if self._worker is not None:
+            worker, self._worker = self._worker, None
+            try:
+                worker.close()  # closes the worker's envs there
+            finally:
+                for env in self.envs[: self._split]:
+                    env.close()
+                if self._threads_before is not None:
+                    torch.set_num_threads(self._threads_before)
+            return
         for env in self.envs:
             env.close()
+
+    # -- the overlapped pipeline -------------------------------------------------------------------------
+
+    def _check_pipeline(self, pipeline: str, worker_envs: int | None, threads: int) -> int:
+        """This process's group size (all envs when sequential); clear errors for what cannot overlap."""
+        if pipeline not in PIPELINES:
+            raise ValueError(f"pipeline must be one of {', '.join(PIPELINES)}, got {pipeline!r}")
+        if pipeline == "sequential":
+            return self.num_envs
+        reasons = overlap_obstacles(self.num_envs, self.trainable_encoder, self.device)
+        if reasons:
+            raise ValueError(f"pipeline 'overlapped' is not possible here: {'; '.join(reasons)}")
+        n = self.num_envs - self.num_envs // 2 if worker_envs is None else worker_envs
+        if not isinstance(n, int) or isinstance(n, bool) or not 2 <= n <= self.num_envs - 2:
+            raise ValueError(f"worker_envs must be an integer in [2, {self.num_envs - 2}] (each group "
+                             f"needs at least 2 envs), got {worker_envs!r}")
+        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+            raise ValueError(f"threads must be a positive integer, got {threads!r}")
+        return self.num_envs - n
+
+    def _step_group(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
+        """Step one group of envs (``first`` is its first env's index): what the sequential step does for
+        them, less the episode accounting, which the main process does from the returned infos."""
+        n = len(envs)
+        rewards = np.zeros(n, dtype=np.float32)
+        terminated = np.zeros(n, dtype=bool)
+        truncated = np.zeros(n, dtype=bool)
+        infos, raw, frames = [], [], []
+        for j, env in enumerate(envs):
+            frame, reward, term, trunc, info = env.step(actions[j])
+            rewards[j], terminated[j], truncated[j] = reward, term, trunc
+            infos.append(info)
+            raw.append(float(reward))  # episode returns sum the env's own floats, as sequential does
+            if term or trunc:
+                frame, _ = env.reset(options=self.reset_options[first + j])
+            frames.append(frame)
+        new = self._to_tensor(frames)
+        done = torch.from_numpy(terminated | truncated).to(self.device)
+        shifted = torch.cat((stack[:, :, 1:], new.unsqueeze(2)), dim=2)
+        restarted = new.unsqueeze(2).expand_as(shifted)
+        stack = torch.where(done.view(-1, 1, 1, 1, 1), restarted, shifted)
+        return stack, self._features(stack, n), rewards, terminated, truncated, infos, raw
+
+    def _step_overlapped(self, clipped: np.ndarray) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        k = self._split
+        self._worker.send_step(clipped[k:])  # the worker's group steps while this process does its own
+        self._stack, mine, r_a, te_a, tr_a, infos_a, raw_a = self._step_group(
+            0, self.envs[:k], self._stack, clipped[:k]
+        )
+        theirs, r_b, te_b, tr_b, infos_b, raw_b = self._worker.receive()
+        raw = raw_a + raw_b
+        rewards = np.concatenate((r_a, r_b))
+        terminated, truncated = np.concatenate((te_a, te_b)), np.concatenate((tr_a, tr_b))
+        finished: list[EpisodeRecord] = []
+        for i, info in enumerate(infos_a + infos_b):  # episode accounting in env order, as sequential
+            self.last_infos[i] = info
+            self._count(i, raw[i], info)
+            if terminated[i] or truncated[i]:
+                finished.append(self._finish_episode(i, info))
+        self.total_steps += self.num_envs
+        policy = torch.cat((mine, torch.from_numpy(theirs).to(self.device)))
+        self._obs = TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
+        self.episode_length_buf = torch.from_numpy(self._lengths.copy()).to(self.device)
+        done = torch.from_numpy(terminated | truncated).to(self.device)
+        extras: dict[str, Any] = {
+            "time_outs": torch.from_numpy(truncated & ~terminated).to(self.device),
+            "log": _episode_log(finished, self.device),
+        }
+        return self._obs, torch.from_numpy(rewards).to(self.device), done.long(), extras
 
     # -- internals ---------------------------------------------------------------------------------------
 
@@ -204,18 +313,7 @@ class EncodedVecEnv(VecEnv):
         return torch.from_numpy(batch).to(self.device).permute(0, 3, 1, 2)
 
     def _observe(self, stack: torch.Tensor) -> TensorDict:
-        if self.trainable_encoder:
-            policy = stack
-        else:
-            with torch.inference_mode():
-                taps = self.encoder(stack.float().div_(255.0))
-                features = self.head.reduce(taps)
-            if features.shape[0] != self.num_envs:
-                raise ValueError(
-                    f"head {self.head.name!r}: reduce() returned shape {tuple(features.shape)}, "
-                    f"expected a leading batch of {self.num_envs}"
-                )
-            policy = features.float().clone()  # clone outside inference mode: an ordinary tensor
+        policy = stack if self.trainable_encoder else self._features(stack, self.num_envs)
         return TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
 
     def _count(self, i: int, reward: float, info: dict[str, Any]) -> None:
@@ -242,6 +340,33 @@ class EncodedVecEnv(VecEnv):
         self.episode_envs.append(i)
         self.on_episode(record)
         return record
+
+
+    def _features(self, stack: torch.Tensor, batch: int) -> torch.Tensor:
+        """The frozen encoder and ``head.reduce`` on ``stack``: ``(batch, *feature_shape)`` float32."""
+        with torch.inference_mode():
+            taps = self.encoder(stack.float().div_(255.0))
+            features = self.head.reduce(taps)
+        if features.shape[0] != batch:
+            raise ValueError(
+                f"head {self.head.name!r}: reduce() returned shape {tuple(features.shape)}, "
+                f"expected a leading batch of {batch}"
+            )
+        return features.float().clone()  # clone outside inference mode: an ordinary tensor
+
+
+def overlap_obstacles(num_envs: int, trainable_encoder: bool, device: str | torch.device) -> list[str]:
+    """Why ``pipeline="overlapped"`` cannot run with these settings (empty: it can)."""
+    reasons = []
+    if trainable_encoder:
+        reasons.append("the encoder is trainable (e2e runs it inside the actor-critic)")
+    if torch.device(device).type != "cpu":
+        reasons.append(f"the device is {torch.device(device)} (the worker runs on the CPU)")
+    if num_envs < 4:
+        reasons.append(f"{num_envs} envs (each group needs at least 2)")
+    if not fork_available():
+        reasons.append("this platform cannot fork")
+    return reasons
 
 
 def _info(info: dict[str, Any], key: str) -> Any:
