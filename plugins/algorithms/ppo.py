@@ -83,6 +83,12 @@ option                  default      meaning
 ``algorithm_class``     (this)       rsl-rl algorithm ``"module:Class"`` (a KLPenaltyPPO subclass)
 ``model_class``         HeadModel    rsl-rl model ``"module:Class"`` for actor and critic
 ======================= ============ ====================================================================
+
+``pipeline`` (``auto``, ``sequential``, ``overlapped``; default ``auto`` or ``$OFFENC_BENCH_PIPELINE``) says how
+the rollout steps its envs: ``overlapped`` steps and encodes half of them in a forked worker process beside
+the other half (frozen encoders on the CPU with >= 4 envs; same episodes for a seed, ~1.5-2x the env steps/s
+on 2 cores), ``auto`` picks it where possible. It changes speed, not results, so it is not in ``DEFAULTS``
+and never in a run's id; a suite cannot set it (use the environment variable).
 """
 
 from __future__ import annotations
@@ -110,7 +116,7 @@ from torch import nn
 
 from offenc_bench import AlgorithmSpec, Budget, EpisodeRecord, HeadSpec, TrainJob, TrainResult, hookimpl
 from offenc_bench.rl.seeding import env_seed, seed_everything
-from offenc_bench.rl.vecenv import OBS_GROUP, EncodedVecEnv
+from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
 
 #: The paper's PPO hyperparameters plus harness settings; documented in the module docstring.
 DEFAULTS: dict[str, Any] = {
@@ -139,6 +145,13 @@ DEFAULTS: dict[str, Any] = {
     "algorithm_class": "offenc_bench_plugins.algorithms.ppo:KLPenaltyPPO",
     "model_class": "offenc_bench.rl.networks:HeadModel",
 }
+
+#: Options that change how fast a run goes, never what it computes: not in ``DEFAULTS``, so they stay out
+#: of suites' resolved configs and run ids. ``pipeline``: ``"auto"`` (overlapped where possible, else
+#: sequential), ``"sequential"`` or ``"overlapped"`` (an error where impossible); see
+#: :class:`~offenc_bench.rl.vecenv.EncodedVecEnv`. Its default can be set with ``OFFENC_BENCH_PIPELINE``.
+RUNTIME_DEFAULTS: dict[str, Any] = {"pipeline": "auto"}
+PIPELINE_ENV_VAR = "OFFENC_BENCH_PIPELINE"
 
 #: ``value_clip_mode`` values: RLlib's clamp of the squared error, or PPO2's clip of the value change.
 VALUE_CLIP_MODES = ("rllib", "ppo2")
@@ -378,9 +391,9 @@ def _unique(params: Iterable[nn.Parameter]) -> list[nn.Parameter]:
 
 def resolve_options(options: Mapping[str, Any]) -> dict[str, Any]:
     """``DEFAULTS`` overlaid with ``options`` and validated; a bad key or value raises ``ValueError``."""
-    unknown = sorted(set(options) - set(DEFAULTS))
+    unknown = sorted(set(options) - set(DEFAULTS) - set(RUNTIME_DEFAULTS))
     if unknown:
-        raise ValueError(f"unknown ppo option {unknown[0]!r} (allowed: {', '.join(DEFAULTS)})")
+        raise ValueError(f"unknown ppo option {unknown[0]!r} (allowed: {', '.join([*DEFAULTS, *RUNTIME_DEFAULTS])})")
     opts = {**DEFAULTS, **options}
 
     def check(name: str, ok: bool, allowed: str) -> None:
@@ -412,6 +425,8 @@ def resolve_options(options: Mapping[str, Any]) -> dict[str, Any]:
     check(
         "device", opts["device"] is None or isinstance(opts["device"], str), "a torch device string or null"
     )
+    if "pipeline" in opts:
+        check("pipeline", opts["pipeline"] in ("auto", *PIPELINES), "'auto', 'sequential' or 'overlapped'")
     for name in ("algorithm_class", "model_class"):
         check(name, isinstance(opts[name], str) and ":" in opts[name], "a 'module:Class' string")
     return opts
@@ -514,6 +529,9 @@ def train(job: TrainJob) -> TrainResult:
             writer.add_scalar("Episode/steps", record.steps, record.episode)
 
     cfg = rsl_rl_config(opts, job.num_envs)
+    pipeline = choose_pipeline(opts.get("pipeline"))
+    if pipeline == "auto":
+        pipeline = "sequential" if overlap_obstacles(job.num_envs, trainable, device) else "overlapped"
     start = time.perf_counter()
     env: EncodedVecEnv | None = None
     try:
@@ -525,6 +543,7 @@ def train(job: TrainJob) -> TrainResult:
             seeds=[env_seed(job.seed, i) for i in range(job.num_envs)],
             device=device,
             on_episode=on_episode,
+            pipeline=pipeline,
         )
         alg = build_algorithm(
             cfg, env, job.head, job.encoder if trainable else None, opts["share_encoder"], device
@@ -559,9 +578,19 @@ def train(job: TrainJob) -> TrainResult:
             "num_mini_batches": cfg["algorithm"]["num_mini_batches"],
             "shared_encoder": alg.shared_encoder,
             "steps_per_s": env.total_steps / wall if wall > 0 else None,
+            "pipeline": pipeline,
             "rsl_rl_config": cfg,
         },
     )
+
+
+def choose_pipeline(option: str | None) -> str:
+    """The ``pipeline`` option, else ``$OFFENC_BENCH_PIPELINE``, else ``"auto"`` (validated)."""
+    value = option or os.environ.get(PIPELINE_ENV_VAR) or RUNTIME_DEFAULTS["pipeline"]
+    if value not in ("auto", *PIPELINES):
+        source = "ppo option 'pipeline'" if option else f"${PIPELINE_ENV_VAR}"
+        raise ValueError(f"{source} must be 'auto', 'sequential' or 'overlapped', got {value!r}")
+    return value
 
 
 def learn(alg: KLPenaltyPPO, env: EncodedVecEnv, budget: Budget, writer: Any = None) -> int:
