@@ -130,3 +130,70 @@ def test_rl_loop_vs_env_and_encoder(benchmark, parts, tmp_path: Path):
     # Loose enough not to flake on a shared machine; a per-env encoder call or a copy of every frame in the
     # storage would fall far below it.
     assert loop_rate >= 0.7 * sequential, f"the loop reaches only {loop_rate / sequential:.2f}x its bound"
+
+
+# -- old vs new pipeline at paper-cpu size ---------------------------------------------------------------------
+
+#: suites/paper-cpu.yaml's RL loop: highway 48 px, steering lock 0.35, random width 8, avg2d_s, 10 envs.
+PAPER_CPU = {"image_size": 48, "max_steer": 0.35, "width": 8, "head": "avg2d_s", "lr": 1e-3, "std": 0.3}
+
+
+def paper_cpu_loop(pipeline: str, threads: int | None):
+    """A fresh seeded PPO loop at paper-cpu size; ``threads=None`` keeps torch's default (today's code)."""
+    registry = build_registry()
+    routes = load_routes(packaged_route_file())
+    env_spec = registry.get("env", "highway")
+    envs = [env_spec.make(routes=[routes[r] for r in ROUTE_IDS], max_steps=400, reward=RewardCoefficients(),
+                          image_size=PAPER_CPU["image_size"], max_steer=PAPER_CPU["max_steer"])
+            for _ in range(NUM_ENVS)]
+    torch.manual_seed(0)
+    encoder = registry.get("encoder", "random").build(width=PAPER_CPU["width"])
+    head = registry.get("head", PAPER_CPU["head"])
+    opts = ppo.resolve_options({"tensorboard": False, "learning_rate": PAPER_CPU["lr"],
+                                "init_noise_std": PAPER_CPU["std"]})
+    kw = {"pipeline": "overlapped", "threads": threads} if pipeline == "overlapped" else {}
+    vec = EncodedVecEnv(envs, encoder, head, seeds=range(NUM_ENVS), **kw)
+    alg = ppo.build_algorithm(ppo.rsl_rl_config(opts, NUM_ENVS), vec, head, None, True, "cpu")
+    return vec, alg
+
+
+#: (label, pipeline, torch threads): today's code (torch's default threads), today's code on one thread
+#: (separates the thread effect from the overlap), and the overlapped pipeline (one thread per process).
+IMPLS = [("old", "sequential", None), ("old-1thread", "sequential", 1), ("new", "overlapped", 1)]
+
+
+def test_rl_loop_old_vs_new_pipeline_paper_cpu(benchmark):
+    """Whole PPO iterations (640 env steps + update) per implementation, interleaved round by round."""
+    default_threads = torch.get_num_threads()
+    rates: dict[str, list[float]] = {label: [] for label, *_ in IMPLS}
+    episodes: dict[str, list] = {}
+    loops = {}
+    try:
+        for label, pipeline, threads in IMPLS:
+            if pipeline == "sequential":
+                torch.set_num_threads(threads or default_threads)
+            loops[label] = paper_cpu_loop(pipeline, threads)
+            torch.set_num_threads(default_threads)
+
+        def round_() -> None:
+            for label, pipeline, threads in IMPLS:
+                vec, alg = loops[label]
+                if pipeline == "sequential":
+                    torch.set_num_threads(threads or default_threads)
+                rates[label].append(loop_iteration(alg, vec))
+                if pipeline == "sequential":
+                    torch.set_num_threads(default_threads)
+
+        benchmark.pedantic(round_, rounds=2)
+        episodes = {label: [(e.reward, e.steps, e.lane_invasions, e.collisions) for e in loops[label][0].episodes]
+                    for label in loops}
+    finally:
+        for vec, _ in loops.values():
+            vec.close()
+        torch.set_num_threads(default_threads)
+    med = {label: statistics.median(r) for label, r in rates.items()}
+    benchmark.extra_info.update({f"{label}_steps_per_s": round(v) for label, v in med.items()})
+    benchmark.extra_info["speedup_new_vs_old"] = round(med["new"] / med["old"], 2)
+    print("\n" + ", ".join(f"{label} {v:.0f}" for label, v in med.items()) + " env steps/s; "
+          f"new/old {med['new'] / med['old']:.2f}x, new/old-1thread {med['new'] / med['old-1thread']:.2f}x")
+    assert episodes["new"] == episodes["old"] == episodes["old-1thread"]  # same seed, same episodes
