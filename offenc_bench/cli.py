@@ -13,6 +13,7 @@ import difflib
 import json
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -149,6 +150,22 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The console script. Our own warnings (a probe at the edge of its grid, an unreadable video, ...)
+    print as one readable line each; other libraries' warnings go to the hook in place before."""
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        if issubclass(category, UserWarning) and "offenc_bench" in str(filename):
+            console.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False)
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    with warnings.catch_warnings():  # restores the previous hook on return
+        warnings.showwarning = show
+        return _main(argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     try:
         registry = get_registry()

@@ -147,3 +147,23 @@ def test_results_name_the_commit_the_process_started_with(monkeypatch):
         assert results.provenance()["git_commit"] == "aaa"  # a commit made mid-suite does not leak in
     finally:
         results.process_commit.cache_clear()
+
+
+def test_our_warnings_print_as_one_line_and_the_hook_is_restored(monkeypatch, capsys):
+    import warnings
+
+    import offenc_bench.cli as cli
+    import offenc_bench.probe as probe
+
+    def fake_main(argv):
+        warnings.warn_explicit("probe of encoder x: ridge at the edge", probe.ProbeWarning, probe.__file__, 1)
+        return 0
+
+    monkeypatch.setattr(cli, "_main", fake_main)
+    before = warnings.showwarning
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        assert cli.main([]) == 0
+    assert warnings.showwarning is before
+    err = capsys.readouterr().err
+    assert "warning: probe of encoder x: ridge at the edge" in err and "warn_explicit" not in err
