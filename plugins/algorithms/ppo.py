@@ -86,8 +86,8 @@ option                  default      meaning
 
 ``pipeline`` (``auto``, ``sequential``, ``overlapped``; default ``auto`` or ``$OFFENC_BENCH_PIPELINE``) says how
 the rollout steps its envs: ``overlapped`` steps and encodes half of them in a forked worker process beside
-the other half (frozen encoders on the CPU with >= 4 envs; same episodes for a seed, ~1.5-2x the env steps/s
-on 2 cores), ``auto`` picks it where possible. It changes speed, not results, so it is not in ``DEFAULTS``
+the other half (frozen encoders on the CPU with >= 4 envs; same episodes for a seed; speed-up on an idle
+2-core machine not yet measured), ``auto`` picks it where possible. It changes speed, not results, so it is not in ``DEFAULTS``
 and never in a run's id; a suite cannot set it (use the environment variable).
 """
 
