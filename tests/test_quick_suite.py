@@ -23,12 +23,15 @@ def test_quick_suite_learns_within_its_budget(tmp_path):
     assert len(list((tmp_path / "checkpoints").glob("vae-*.pt"))) == 1
     assert (REPO / "suites" / "data" / "corpus-quick" / "corpus.json").is_file()
     for result in results:
-        assert result["probe"]["videos"] == {"train": 27, "val": 3}
+        # 256 training clips drawn from the corpus' 66 training videos; every one of its 21 held-out videos
+        assert result["probe"]["videos"] == {"train": 64, "val": 21}
         assert set(result["probe"]["r2"]) == {"proj", "fmap"}
+        assert set(result["probe"]["references"]) == {"pixels", "supervised"}
     rows = {row.encoder: row for row in build_rows(results)}
     # The spatial head on the random encoder learns to keep its lane: its last third of episodes is
-    # clearly better than its first (measured: -33 -> -21 reward, 44 -> 259 steps per episode).
+    # clearly better than its first (measured with the RLlib PPO defaults: -34.8 -> -29.7 reward,
+    # ~15 -> 202 steps per episode).
     best = rows["random"]
-    assert best.values["reward"] > best.first_reward + 5.0
+    assert best.values["reward"] > best.first_reward + 3.0
     assert best.values["steps"] > 100
     assert (tmp_path / "leaderboard.md").read_text().count("| quick |") == 2
