@@ -139,22 +139,27 @@ class EncodedVecEnv(VecEnv):
         self._collisions = np.zeros(self.num_envs, dtype=np.int64)
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
 
-        first = self._to_tensor([env.reset(seed=seed, options=options)[0]
-                                 for env, seed, options in zip(self.envs, seeds, self.reset_options, strict=True)])
-        self._stack = first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
-        self._obs = self._observe(self._stack)
-        self.cfg: dict[str, Any] = {
-            "num_envs": self.num_envs,
-            "clip_frames": CLIP_FRAMES,
-            "frame_shape": tuple(first.shape[1:]),
-            "obs_shape": self.obs_shape,
-            "trainable_encoder": trainable_encoder,
-            "pipeline": pipeline,
-        }
-        if pipeline == "overlapped":
-            k = self._split
-            self._worker = EnvWorker(self.envs[k:], self._stack[k:], partial(self._step_group, k), threads)
-            self._stack = self._stack[:k]  # this process's group; the worker holds the rest
+        try:
+            first = self._to_tensor([env.reset(seed=seed, options=options)[0] for env, seed, options
+                                     in zip(self.envs, seeds, self.reset_options, strict=True)])
+            self._stack = first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
+            self._obs = self._observe(self._stack)
+            self.cfg: dict[str, Any] = {
+                "num_envs": self.num_envs,
+                "clip_frames": CLIP_FRAMES,
+                "frame_shape": tuple(first.shape[1:]),
+                "obs_shape": self.obs_shape,
+                "trainable_encoder": trainable_encoder,
+                "pipeline": pipeline,
+            }
+            if pipeline == "overlapped":
+                k = self._split
+                self._worker = EnvWorker(self.envs[k:], self._stack[k:], partial(self._step_group, k), threads)
+                self._stack = self._stack[:k]  # this process's group; the worker holds the rest
+        except BaseException:
+            if self._threads_before is not None:  # close() will never run: give torch its threads back now
+                torch.set_num_threads(self._threads_before)
+            raise
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
