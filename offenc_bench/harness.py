@@ -127,17 +127,21 @@ _FRAME_INTERVALS: dict[str, float] = {}
 def suite_frame_interval(suite: Suite, registry: PluginRegistry) -> float:
     """Seconds between two steps of the suite's env (``1 / metadata["render_fps"]``): the frame interval
     of the RL frame stack, which pretraining and probe clips must share (:mod:`offenc_bench.data.frame_rate`)."""
-    key = json.dumps([suite.config.env.model_dump(), str(suite.route_file), suite.config.routes.ids], sort_keys=True)
+    key = _env_key(suite)
     if key not in _FRAME_INTERVALS:
         try:
             env = make_env_factory(registry, suite.runs()[0])(0)
+            try:
+                _FRAME_INTERVALS[key] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
+            finally:
+                env.close()
         except (ValueError, TypeError) as err:
             raise suite.error(("env", "options"), str(err)) from None
-        try:
-            _FRAME_INTERVALS[key] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
-        finally:
-            env.close()
     return _FRAME_INTERVALS[key]
+
+
+def _env_key(suite: Suite) -> str:
+    return json.dumps([suite.config.env.model_dump(), str(suite.route_file), suite.config.routes.ids], sort_keys=True)
 
 
 def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple[Path, dict[str, Any]]:
@@ -149,7 +153,9 @@ def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple
     env_size = suite.config.env.options.get("image_size")
     if "image_size" not in settings and isinstance(env_size, int) and not isinstance(env_size, bool):
         settings["image_size"] = env_size
-    given = settings.setdefault("frame_interval", frame_interval)
+    if settings.get("frame_interval") is None:  # absent or null: the env's step
+        settings["frame_interval"] = frame_interval
+    given = settings["frame_interval"]
     if isinstance(given, int | float) and not isinstance(given, bool) and abs(given - frame_interval) > 1e-9:
         raise suite.error(
             ("encoders", index, "pretrain", "frame_interval"),
@@ -228,8 +234,11 @@ def check_suite(
     spec = suite.runs()[0]
     try:
         env = make_env_factory(registry, spec)(0)
-        frame_shape = tuple(env.observation_space.shape)
-        env.close()
+        try:
+            frame_shape = tuple(env.observation_space.shape)
+            _FRAME_INTERVALS[_env_key(suite)] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
+        finally:
+            env.close()
     except (ValueError, TypeError) as err:
         raise suite.error(("env", "options"), str(err)) from None
     interval = suite_frame_interval(suite, registry)
@@ -446,6 +455,7 @@ def execute_run(
         encoder_checkpoint=spec.checkpoint_id,
         encoder_checkpoint_sha256=file_digest(spec.checkpoint, 64) if spec.checkpoint else None,
         head_tap=head.tap,
+        exclude=[rule.model_dump() for rule in spec.exclude],
     )
     write_result(directory, result, episodes)
     return result
@@ -463,7 +473,7 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     ``frame_interval`` seconds apart: the env's step, the RL frame stack's time scale.
     """
     from offenc_bench.data import open_source
-    from offenc_bench.probe import RULE, run_probe
+    from offenc_bench.probe import PROBE_TARGETS, RESAMPLES, RIDGES, RULE, run_probe
     from offenc_bench.probe_references import cached_references, encoder_width
 
     fingerprint = open_source(spec.probe_data).fingerprint()
@@ -474,8 +484,12 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     if trainable:
         return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
                             frame_interval=frame_interval), "references": references}
+    # what the encoder's probe depends on: not supervised_steps (that is the reference rows'), but the
+    # probe's grid, targets and bootstrap, so a change to them is not served from an old cache file
     key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
-                      "probe": spec.probe.model_dump(), "rule": RULE, "data": fingerprint,
+                      "probe": spec.probe.model_dump(exclude={"supervised_steps"}), "rule": RULE,
+                      "ridges": list(RIDGES), "targets": list(PROBE_TARGETS), "resamples": RESAMPLES,
+                      "data": fingerprint,
                       "image_size": image_size, "frame_interval": frame_interval}, sort_keys=True)
     file = cache / f"{spec.encoder.name}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():

@@ -109,6 +109,9 @@ class ResultDocument(_Closed):
     # The feature tap the head reads (HeadSpec.tap: fmap or proj); absent in files written before it was
     # recorded, where readers fall back to the head's name (pro1d heads read proj).
     head_tap: Literal["fmap", "proj"] | None = None
+    # The suite's `exclude` rules ({encoder, head} name patterns) when it had any: the report leaves those
+    # cells out of its completeness check. Kept out of `config`, so a rule does not change run ids.
+    exclude: list[dict[str, str]] | None = None
     algorithm: str
     seed: int
     env: str

@@ -149,6 +149,7 @@ def build_result(
     encoder_checkpoint: str | None = None,
     encoder_checkpoint_sha256: str | None = None,
     head_tap: str | None = None,
+    exclude: Sequence[dict[str, str]] = (),
 ) -> dict[str, Any]:
     """Assemble the ``result.json`` document (see the module docstring for the fields), digest included."""
     document = {
@@ -158,6 +159,7 @@ def build_result(
         "encoder": config["encoder"]["name"],
         "head": config["head"]["name"],
         "head_tap": head_tap,
+        "exclude": [dict(rule) for rule in exclude] or None,
         "algorithm": config["algorithm"]["name"],
         "seed": config["seed"],
         "env": config["env"]["name"],

@@ -295,9 +295,7 @@ class RunSpec:
             config["encoder_checkpoint"] = self.checkpoint_id
         if self.probe is not None:  # only when asked for, so runs without a probe keep their ids
             config["probe"] = self.probe.model_dump()
-        if self.exclude:  # the report needs it to tell a left-out cell from a missing one
-            config["exclude"] = [rule.model_dump() for rule in self.exclude]
-        return config
+        return config  # not `exclude`: a new rule must not change the ids of the cells it leaves alone
 
 
 @dataclass(frozen=True)

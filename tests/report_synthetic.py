@@ -146,8 +146,6 @@ def write_run(
     run_id = f"{encoder}-{head}-s{seed}"
     directory = root / suite / run_id
     cfg = config(suite, encoder, head, seed, image_size, encoder_options)
-    if exclude:
-        cfg["exclude"] = exclude
     source = curves_of or (encoder, head)
     history = make_episodes(SKILL.get(source[0], 0.5) * HEAD_SKILL.get(source[1], 0.8), episodes,
                             seed=zlib.crc32(f"{source[0]}-{source[1]}-s{seed}".encode()))
@@ -162,6 +160,7 @@ def write_run(
         wall_time_s=1.0,
         probe=probe(skill) if with_probe else None,
         records=records(skill, seed) if schema == 2 else (),
+        exclude=exclude or (),
     )
     if schema == 2:
         write_result(directory, result, history)

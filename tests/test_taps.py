@@ -16,6 +16,7 @@ from offenc_bench.plugins import get_registry
 from offenc_bench.report import build_report
 from offenc_bench.report.aggregate import probe_tap
 from offenc_bench.report import Settings
+from offenc_bench.runs import run_id
 from offenc_bench.suite import SuiteError, load_suite
 from offenc_bench.taps import check_taps, pooling_of_fmap
 from report_synthetic import write_run
@@ -104,6 +105,11 @@ def test_exclude_removes_cells_from_the_matrix(tmp_path):
     assert sorted(found["features"]) == ["dpc/avg1d_s", "random/avg1d_s", "random/pro1d_s"]
     cells = [(r.encoder.name, r.head.name) for r in suite.runs()]
     assert cells == [("random", "pro1d_s"), ("random", "avg1d_s"), ("dpc", "avg1d_s")]
+    # a rule leaves the ids of the cells it does not touch alone (finished runs are still found)
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(SUITE)
+    ids = {(r.encoder.name, r.head.name): run_id(r) for r in load_suite(plain, registry=registry).runs()}
+    assert all(run_id(r) == ids[(r.encoder.name, r.head.name)] for r in suite.runs())
 
 
 def test_an_exclude_rule_that_matches_nothing_is_an_error(tmp_path):

@@ -560,10 +560,10 @@ def find_inconsistencies(runs: Sequence[RunResult]) -> list[Issue]:
 
 def _excluded_cells(runs: Sequence[RunResult]) -> set[tuple[str, str]]:
     """The (encoder label, head label) cells the suite's ``exclude`` rules leave out (recorded in each
-    result's config), so the completeness check does not count them as missing."""
+    result's ``exclude``), so the completeness check does not count them as missing."""
     from offenc_bench.suite import ExcludeRule
 
-    rules = {json.dumps(rule, sort_keys=True) for r in runs for rule in r.data["config"].get("exclude", [])}
+    rules = {json.dumps(rule, sort_keys=True) for r in runs for rule in r.data.get("exclude") or []}
     if not rules:
         return set()
     parsed = [ExcludeRule.model_validate(json.loads(rule)) for rule in rules]
