@@ -45,7 +45,8 @@
 #   DPC and YOLOPv2 train no projection layer, so they have no `proj` and no pro1d rows (`exclude`).
 # - representation quality: a linear probe (held-out R^2 of lateral offset, heading error and gap ahead,
 #   on 2048 training clips and 512 clips of the corpus' held-out videos) on every run's encoder, between
-#   two reference rows (raw pixels, and the backbone trained on the targets themselves).
+#   two reference rows (raw pixels, and a plain 3D-ResNet18 of the encoders' width, without the preset's
+#   max-pool and 2048-channel projection, trained on the targets themselves).
 # - aggregation: each run's reward is smoothed (mean over the last 100 episodes), then the median is
 #   taken over seeds. The paper plots medians over seeds of smoothed curves without saying which comes
 #   first; taking the median per episode and then smoothing gives slightly different numbers.

@@ -356,8 +356,8 @@ def rules(settings: Settings) -> dict[str, str]:
             "runs that have a probe. The scatter sets the paper-view reward against the R^2 of the tap "
             "the head reads (the result's head_tap: proj for pro1d heads, fmap for the others). The "
             "Linear probe table gives each encoder's R^2 per tap and target with a 95% bootstrap interval "
-            "over the held-out videos, between two reference rows on the same clips (the same backbone "
-            "trained on the targets; raw pixels), and marks targets whose ridge penalty is an end of the "
+            "over the held-out videos, between two reference rows on the same clips (a 3D-ResNet18 of the "
+            "same width trained on the targets; raw pixels), and marks targets whose ridge penalty is an end of the "
             "grid."
         ),
         "sorting": "Rows sorted by suite, then paper-view reward, best first.",
