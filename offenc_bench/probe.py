@@ -35,8 +35,8 @@ Rules (written into the result):
   R^2 ~ 0 says nothing about the features), at the smallest the grid may stop short of the best one.
 
 A probe table means something only between two reference rows computed on the same clips
-(:mod:`offenc_bench.probe_references`): raw pixels (below) and a 3D-ResNet18 of the encoder's width (plain: no preset) trained on the targets
-themselves (above).
+(:mod:`offenc_bench.probe_references`): raw pixels (below) and a 3D-ResNet18 of the encoder's width
+(plain: no preset) trained on the targets themselves (above).
 """
 
 from __future__ import annotations

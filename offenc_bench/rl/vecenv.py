@@ -185,42 +185,9 @@ class EncodedVecEnv(VecEnv):
         clipped = actions.detach().clamp(-1.0, 1.0).to("cpu", torch.float32).numpy()
         if self._worker is not None:
             return self._step_overlapped(clipped)
-        rewards = np.zeros(self.num_envs, dtype=np.float32)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = np.zeros(self.num_envs, dtype=bool)
-        finished: list[EpisodeRecord] = []
-        frames = []
-        for i, env in enumerate(self.envs):
-            frame, reward, term, trunc, info = env.step(clipped[i])
-            rewards[i], terminated[i], truncated[i] = reward, term, trunc
-            self.last_infos[i] = info
-            self._count(i, float(reward), info)
-            if term or trunc:
-                finished.append(self._finish_episode(i, info))
-                frame, _ = env.reset(options=self.reset_options[i])
-            frames.append(frame)
-        self.total_steps += self.num_envs
-
-        new = self._to_tensor(frames)
-        done = torch.from_numpy(terminated | truncated).to(self.device)
-        # Out-of-place ops only: the previous observation (rsl-rl still holds it) stays intact, and no
-        # in-place write touches a tensor that was created under inference mode.
-        shifted = torch.cat((self._stack[:, :, 1:], new.unsqueeze(2)), dim=2)
-        restarted = new.unsqueeze(2).expand_as(shifted)  # a new episode starts from its first frame, 4 times
-        self._stack = torch.where(done.view(-1, 1, 1, 1, 1), restarted, shifted)
+        self._stack, *outcome = self._step_envs(0, self.envs, self._stack, clipped)
         self._obs = self._observe(self._stack)
-        self.episode_length_buf = torch.from_numpy(self._lengths.copy()).to(self.device)
-
-        extras: dict[str, Any] = {
-            "time_outs": torch.from_numpy(truncated & ~terminated).to(self.device),
-            "log": _episode_log(finished, self.device),
-        }
-        return (
-            self._obs,
-            torch.from_numpy(rewards).to(self.device),
-            done.long(),
-            extras,
-        )
+        return self._account(*outcome)
 
     def close(self) -> None:
         """Close every env (and end the worker process of the overlapped pipeline)."""
@@ -256,9 +223,10 @@ class EncodedVecEnv(VecEnv):
             raise ValueError(f"threads must be a positive integer, got {threads!r}")
         return self.num_envs - n
 
-    def _step_group(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
-        """Step one group of envs (``first`` is its first env's index): what the sequential step does for
-        them, less the episode accounting, which the main process does from the returned infos."""
+    def _step_envs(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
+        """Step one group of envs (``first`` is its first env's index), auto-resetting finished ones, and
+        shift their frames into ``stack``: ``(stack, rewards, terminated, truncated, infos, raw rewards)``.
+        Episode accounting is left to :meth:`_account`, which runs in this process for every env."""
         n = len(envs)
         rewards = np.zeros(n, dtype=np.float32)
         terminated = np.zeros(n, dtype=bool)
@@ -267,17 +235,24 @@ class EncodedVecEnv(VecEnv):
         for j, env in enumerate(envs):
             frame, reward, term, trunc, info = env.step(actions[j])
             rewards[j], terminated[j], truncated[j] = reward, term, trunc
-            infos.append(info)
-            raw.append(float(reward))  # episode returns sum the env's own floats, as sequential does
+            infos.append(dict(info))  # a copy taken before reset, in case the env reuses its info dict
+            raw.append(float(reward))  # episode returns sum the env's own floats
             if term or trunc:
                 frame, _ = env.reset(options=self.reset_options[first + j])
             frames.append(frame)
         new = self._to_tensor(frames)
         done = torch.from_numpy(terminated | truncated).to(self.device)
+        # Out-of-place ops only: the previous observation (rsl-rl still holds it) stays intact, and no
+        # in-place write touches a tensor that was created under inference mode.
         shifted = torch.cat((stack[:, :, 1:], new.unsqueeze(2)), dim=2)
-        restarted = new.unsqueeze(2).expand_as(shifted)
+        restarted = new.unsqueeze(2).expand_as(shifted)  # a new episode starts from its first frame, 4 times
         stack = torch.where(done.view(-1, 1, 1, 1, 1), restarted, shifted)
-        return stack, self._features(stack, n), rewards, terminated, truncated, infos, raw
+        return stack, rewards, terminated, truncated, infos, raw
+
+    def _step_group(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
+        """What the worker does for its group: :meth:`_step_envs`, then the frozen encoder on the new stack."""
+        stack, rewards, terminated, truncated, infos, raw = self._step_envs(first, envs, stack, actions)
+        return stack, self._features(stack, len(envs)), rewards, terminated, truncated, infos, raw
 
     def _step_overlapped(self, clipped: np.ndarray) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         k = self._split
@@ -286,18 +261,24 @@ class EncodedVecEnv(VecEnv):
             0, self.envs[:k], self._stack, clipped[:k]
         )
         theirs, r_b, te_b, tr_b, infos_b, raw_b = self._worker.receive()
-        raw = raw_a + raw_b
-        rewards = np.concatenate((r_a, r_b))
-        terminated, truncated = np.concatenate((te_a, te_b)), np.concatenate((tr_a, tr_b))
+        policy = torch.cat((mine, torch.from_numpy(theirs).to(self.device)))
+        self._obs = TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
+        return self._account(np.concatenate((r_a, r_b)), np.concatenate((te_a, te_b)),
+                             np.concatenate((tr_a, tr_b)), infos_a + infos_b, raw_a + raw_b)
+
+    def _account(
+        self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, infos: list[dict[str, Any]],
+        raw: list[float],
+    ) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        """Episode accounting for one step of every env, in env order, and :meth:`step`'s return value
+        around the observation already in ``self._obs``."""
         finished: list[EpisodeRecord] = []
-        for i, info in enumerate(infos_a + infos_b):  # episode accounting in env order, as sequential
+        for i, info in enumerate(infos):
             self.last_infos[i] = info
             self._count(i, raw[i], info)
             if terminated[i] or truncated[i]:
                 finished.append(self._finish_episode(i, info))
         self.total_steps += self.num_envs
-        policy = torch.cat((mine, torch.from_numpy(theirs).to(self.device)))
-        self._obs = TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
         self.episode_length_buf = torch.from_numpy(self._lengths.copy()).to(self.device)
         done = torch.from_numpy(terminated | truncated).to(self.device)
         extras: dict[str, Any] = {
