@@ -106,17 +106,9 @@ def _standardise(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.nd
     return (train - mean) / std, (test - mean) / std
 
 
-def _ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
-    """Closed-form ridge weights; the dual form when there are more features than samples."""
-    n, d = x.shape
-    if d <= n:
-        return np.linalg.solve(x.T @ x + ridge * n * np.eye(d), x.T @ y)
-    return x.T @ np.linalg.solve(x @ x.T + ridge * n * np.eye(n), y)
-
-
 def ridge_path(x: np.ndarray, y: np.ndarray, test_x: np.ndarray, ridges: Sequence[float]) -> np.ndarray:
     """Predictions ``(len(ridges), len(test_x), targets)`` of ridge fits for every strength at once (one
-    SVD of ``x``: ``w = V diag(s / (s^2 + ridge n)) U^T y``, equal to :func:`_ridge`)."""
+    SVD of ``x``: ``w = V diag(s / (s^2 + ridge n)) U^T y``, the closed form ``(x^T x + ridge n I)^-1 x^T y``)."""
     u, s, vt = np.linalg.svd(x, full_matrices=False)
     projected_y = u.T @ y  # (r, targets)
     projected_x = test_x @ vt.T  # (m, r)

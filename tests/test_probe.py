@@ -10,7 +10,6 @@ from offenc_bench.probe import (
     PROBE_TARGETS,
     RIDGES,
     ProbeWarning,
-    _ridge,
     bootstrap_r2,
     encode,
     linear_probe,
@@ -40,14 +39,14 @@ def test_unrelated_features_score_near_zero():
     assert fit.r2[0] < 0.05
 
 
-def test_dual_form_equals_primal_form():
+def test_the_svd_ridge_path_equals_the_closed_form():
     rng = np.random.default_rng(2)
-    x, y = rng.normal(size=(20, 50)), rng.normal(size=(20, 2))  # more features than samples: dual path
-    primal = np.linalg.solve(x.T @ x + 0.1 * 20 * np.eye(50), x.T @ y)
-    assert np.allclose(_ridge(x, y, 0.1), primal)
-    test = rng.normal(size=(5, 50))  # the SVD path the cross-validation uses gives the same fits
-    fits = [test @ _ridge(x, y, 0.1), test @ _ridge(x, y, 10.0)]
-    assert np.allclose(ridge_path(x, y, test, [0.1, 10.0]), fits)
+    for samples, features in ((20, 50), (50, 20)):  # more features than samples, and fewer
+        x, y = rng.normal(size=(samples, features)), rng.normal(size=(samples, 2))
+        test = rng.normal(size=(5, features))
+        fits = [test @ np.linalg.solve(x.T @ x + ridge * samples * np.eye(features), x.T @ y)
+                for ridge in (0.1, 10.0)]
+        assert np.allclose(ridge_path(x, y, test, [0.1, 10.0]), fits)
 
 
 def test_r2_reference_values():
