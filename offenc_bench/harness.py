@@ -132,7 +132,7 @@ def suite_frame_interval(suite: Suite, registry: PluginRegistry) -> float:
         try:
             env = make_env_factory(registry, suite.runs()[0])(0)
             try:
-                _FRAME_INTERVALS[key] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
+                _remember_frame_interval(suite, env)
             finally:
                 env.close()
         except (ValueError, TypeError) as err:
@@ -142,6 +142,11 @@ def suite_frame_interval(suite: Suite, registry: PluginRegistry) -> float:
 
 def _env_key(suite: Suite) -> str:
     return json.dumps([suite.config.env.model_dump(), str(suite.route_file), suite.config.routes.ids], sort_keys=True)
+
+
+def _remember_frame_interval(suite: Suite, env: Any) -> None:
+    """Cache the step of ``env``, an env built from the suite's env config (see :func:`suite_frame_interval`)."""
+    _FRAME_INTERVALS[_env_key(suite)] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
 
 
 def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple[Path, dict[str, Any]]:
@@ -236,7 +241,7 @@ def check_suite(
         env = make_env_factory(registry, spec)(0)
         try:
             frame_shape = tuple(env.observation_space.shape)
-            _FRAME_INTERVALS[_env_key(suite)] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
+            _remember_frame_interval(suite, env)  # built anyway: no second env just to ask its step
         finally:
             env.close()
     except (ValueError, TypeError) as err:
