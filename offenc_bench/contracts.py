@@ -14,7 +14,13 @@ Everything a plugin author needs to know about the shapes of data is written her
   suite that pairs a head with an encoder lacking its tap is refused before any work starts.
 * An **environment** is a Gymnasium env whose observation is one RGB frame uint8 ``(H, W, 3)``, whose
   action is ``Box(-1, 1, (1,))`` steering, and whose per-step ``info`` carries ``lane_invasion``,
-  ``collision``, ``route_id`` and ``route_completion``.
+  ``collision``, ``route_id`` and ``route_completion``. The ``info`` of ``reset`` and of every step also
+  carries ``driving_state``: the simulator's ground truth as a tuple of ``len(STATE_KEYS)`` finite floats,
+  in the order and units of :data:`STATE_KEYS`, for the ``state`` control (a policy that sees the truth instead of
+  pixels, which says what the training budget allows). It is never shown to an encoder.
+* A **state encoder** (:attr:`EncoderSpec.observation` ``"state"``) reads that vector instead of clips:
+  its forward takes ``state`` float32 ``(B, len(STATE_KEYS))`` and returns the single tap ``state``
+  ``(B, D)``, which only heads with ``tap="state"`` (``fc_s``, ``fc_xl``) read.
 * An **algorithm** trains a head (and, for trainable encoders, the encoder) from a :class:`TrainJob`.
 """
 
@@ -31,11 +37,28 @@ if TYPE_CHECKING:  # keep `import offenc_bench` light: torch and gymnasium load 
 
 
 #: The feature taps an encoder returns: ``{"fmap": (B,C,T',H',W')}`` plus ``"proj": (B,D)`` when it has a
-#: learned projection (see the module docstring).
+#: learned projection (see the module docstring); a state encoder returns ``{"state": (B,D)}``.
 FeatureTaps = Mapping[str, "torch.Tensor"]
 
-#: The taps the contract knows, and the rank (batch axis included) of each. ``fmap`` is required.
-TAP_RANKS: dict[str, int] = {"fmap": 5, "proj": 2}
+#: The taps the contract knows, and the rank (batch axis included) of each. ``fmap`` is required of every
+#: frame encoder; ``state`` is the one tap of a state encoder.
+TAP_RANKS: dict[str, int] = {"fmap": 5, "proj": 2, "state": 2}
+
+#: What an encoder reads: stacked RGB clips (every video encoder), or the env's ``driving_state`` vector
+#: (the ``state`` control).
+OBSERVATIONS: tuple[str, ...] = ("frames", "state")
+
+#: The entries of ``info["driving_state"]``, in order, and their units: lateral offset from the centre of the
+#: lane the ego is in (m, positive left), heading error (rad, body minus road, positive left), curvature of
+#: the road over the next :data:`CURVATURE_LOOKAHEAD` m (1/m, positive left), bumper-to-bumper gap to the
+#: nearest vehicle in the ego's path (m, :data:`STATE_GAP_CAP` when none is nearer), speed (m/s).
+STATE_KEYS: tuple[str, ...] = ("lateral_offset", "heading_error", "curvature_ahead", "gap_ahead", "speed")
+
+#: ``gap_ahead`` in ``driving_state`` is capped here (m), so "nobody ahead" is a finite number.
+STATE_GAP_CAP = 60.0
+
+#: ``curvature_ahead`` is the heading change of the road over this many metres ahead of the ego, divided by it.
+CURVATURE_LOOKAHEAD = 20.0
 
 #: Number of RGB frames stacked into one clip, oldest first (the paper's 4-frame input).
 CLIP_FRAMES = 4
@@ -108,6 +131,9 @@ class EncoderSpec:
             encoder is frozen (eval mode, ``torch.inference_mode()``) and the rollout stores reduced features.
         pretrain: the offline scheme that trains this encoder (MoCo, BYOL, ...), or ``None``. A pretrained
             encoder's ``build`` accepts ``checkpoint=PATH`` and loads the weights the scheme produced.
+        observation: what the encoder reads (one of :data:`OBSERVATIONS`): ``"frames"``, the 4-frame clips
+            of the encoder contract; or ``"state"``, the env's ``driving_state`` vector ``(B, len(STATE_KEYS))``
+            (the privileged ``state`` control). A state encoder has no probe and no ONNX export.
     """
 
     name: str
@@ -115,6 +141,12 @@ class EncoderSpec:
     description: str = ""
     trainable: bool = False
     pretrain: PretrainScheme | None = None
+    observation: str = "frames"
+
+    def __post_init__(self) -> None:
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"encoder {self.name!r}: observation must be one of {OBSERVATIONS}, "
+                             f"got {self.observation!r}")
 
 
 @dataclass(frozen=True)

@@ -82,13 +82,15 @@ def run_evaluation(
     seed: int = 0,
     trainable_encoder: bool = False,
     device: str = "cpu",
+    observation: str = "frames",
 ) -> list[EvaluationEpisode]:
     """Drive ``episodes_per_route`` episodes per route with ``policy``, all envs batched in one adapter.
 
     Args:
         policy: ``policy(obs) -> actions`` (:attr:`offenc_bench.contracts.TrainResult.policy`).
         make_env: builds one env with the evaluation's ``max_steps``.
-        encoder, head, trainable_encoder: as for training (:class:`~offenc_bench.rl.vecenv.EncodedVecEnv`).
+        encoder, head, trainable_encoder, observation: as for training
+            (:class:`~offenc_bench.rl.vecenv.EncodedVecEnv`).
         route_ids: the routes to drive, in order; the result keeps that order, repetitions innermost.
         from_route_start: spawn at the route's beginning (``reset(options={"spawn_s": 0})``), else at the
             env's random training spawn.
@@ -104,7 +106,7 @@ def run_evaluation(
     seeds = [EVAL_SEED_BASE + seed * ENV_SEED_STRIDE + i for i in range(len(jobs))]
     envs = [make_env() for _ in jobs]
     venv = EncodedVecEnv(envs, encoder, head, trainable_encoder=trainable_encoder, seeds=seeds, device=device,
-                         reset_options=options)
+                         reset_options=options, observation=observation)
     episodes: list[EvaluationEpisode | None] = [None] * len(jobs)
     events: list[list[dict[str, Any]]] = [[] for _ in jobs]
     steps = [0] * len(jobs)

@@ -24,7 +24,7 @@ from rich.console import Console
 
 from offenc_bench.carla_scores import RULES, global_record, route_record
 from offenc_bench.checkpoints import CheckpointError, file_digest
-from offenc_bench.contracts import CLIP_FRAMES, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
+from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
 from offenc_bench.data.frame_rate import clip_stride, env_frame_interval, frame_stride
 from offenc_bench.evaluation import UNLIMITED_STEPS, run_evaluation
 from offenc_bench.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
@@ -79,22 +79,29 @@ def build_encoder(
     return spec, module
 
 
-def probe_shapes(encoder: torch.nn.Module, frame_shape: tuple[int, ...]) -> dict[str, list[int]]:
-    """One forward pass on two random clips, checked against the tap contract
-    (:func:`offenc_bench.taps.check_taps`): the shapes of every feature tap, batch axis dropped.
+def probe_shapes(
+    encoder: torch.nn.Module, frame_shape: tuple[int, ...], observation: str = "frames"
+) -> dict[str, list[int]]:
+    """One forward pass on two random clips (for a state encoder: two random ``driving_state`` vectors),
+    checked against the tap contract (:func:`offenc_bench.taps.check_taps`): the shapes of every feature
+    tap, batch axis dropped.
 
     Random clips, not zeros: on a constant input a pooled ``proj`` could not be told from a learned one.
     """
-    height, width, channels = frame_shape
-    clips = torch.rand(2, channels, CLIP_FRAMES, height, width, generator=torch.Generator().manual_seed(0))
+    generator = torch.Generator().manual_seed(0)
+    if observation == "state":
+        inputs = torch.rand(2, len(STATE_KEYS), generator=generator)
+    else:
+        height, width, channels = frame_shape
+        inputs = torch.rand(2, channels, CLIP_FRAMES, height, width, generator=generator)
     was_training = encoder.training
     encoder.eval()
     try:
         with torch.inference_mode():
-            taps = encoder(clips)
+            taps = encoder(inputs)
     finally:
         encoder.train(was_training)
-    check_taps(taps, batch=2)
+    check_taps(taps, batch=2, observation=observation)
     return {name: list(t.shape[1:]) for name, t in taps.items()}
 
 
@@ -108,9 +115,12 @@ def reduced_shape(head: HeadSpec, shapes: dict[str, list[int]]) -> tuple[int, ..
     Raises :class:`MissingTapError` when the encoder lacks the tap the head reads.
     """
     if head.tap not in shapes:
+        why = {"proj": " (it has no learned projection layer)",
+               "state": " (the 'state' tap is the state control's; its heads are fc_s and fc_xl)"}.get(head.tap, "")
+        if "state" in shapes:
+            why = " (it is a state encoder: it pairs with the heads that read 'state', fc_s and fc_xl)"
         raise MissingTapError(
-            f"head {head.name!r} reads the {head.tap!r} tap, and this encoder returns only {sorted(shapes)} "
-            "(it has no learned projection layer)"
+            f"head {head.name!r} reads the {head.tap!r} tap, and this encoder returns only {sorted(shapes)}{why}"
         )
     taps = {name: torch.zeros(1, *shape) for name, shape in shapes.items()}
     return tuple(head.reduce(taps).shape[1:])
@@ -224,6 +234,12 @@ def _checkpoint_file(suite: Suite, registry: PluginRegistry, index: int) -> Path
     return path
 
 
+def _reads_state(suite: Suite, registry: PluginRegistry) -> bool:
+    """Whether some encoder or control of the suite reads the env's ``driving_state``."""
+    refs = [*suite.config.encoders, *(c.encoder for c in suite.config.controls)]
+    return any(registry.get("encoder", ref.name).observation == "state" for ref in refs)
+
+
 def check_suite(
     suite: Suite, registry: PluginRegistry, plans: dict[int, PretrainPlan] | None = None
 ) -> dict[str, Any]:
@@ -242,6 +258,9 @@ def check_suite(
         try:
             frame_shape = tuple(env.observation_space.shape)
             _remember_frame_interval(suite, env)  # built anyway: no second env just to ask its step
+            if _reads_state(suite, registry) and "driving_state" not in env.reset(seed=0)[1]:
+                raise ValueError(f"env {suite.config.env.name!r} gives no info['driving_state'], which the state "
+                                 "control reads (see offenc_bench.contracts.STATE_KEYS); drop the control")
         finally:
             env.close()
     except (ValueError, TypeError) as err:
@@ -281,6 +300,9 @@ def check_suite(
         if ref.backend == "onnxruntime" and registry.get("encoder", ref.name).trainable:
             raise suite.error(("encoders", i, "backend"), f"encoder {ref.name!r} is trained by the RL loss; "
                                                           "only frozen encoders can run on onnxruntime")
+        if ref.backend == "onnxruntime" and registry.get("encoder", ref.name).observation == "state":
+            raise suite.error(("encoders", i, "backend"), f"encoder {ref.name!r} reads the env's state vector, "
+                                                          "not clips; it has no ONNX export (remove backend)")
         checkpoint = _checkpoint_file(suite, registry, i) if ref.checkpoint is not None else None
         if i in plans:
             plan = plans[i]
@@ -297,8 +319,8 @@ def check_suite(
                 "checkpoint": f"{ref.name}-<key once the corpus exists>.pt",
             }
         try:
-            _, encoder = build_encoder(registry, ref, checkpoint)
-            shapes = probe_shapes(encoder, frame_shape)
+            encoder_spec, encoder = build_encoder(registry, ref, checkpoint)
+            shapes = probe_shapes(encoder, frame_shape, encoder_spec.observation)
         except CheckpointError as err:
             raise suite.error(("encoders", i, "checkpoint"), str(err)) from None
         except (ValueError, TypeError, RuntimeError) as err:
@@ -322,6 +344,17 @@ def check_suite(
                     ("heads", j), f"head {head_ref.name!r} on encoder {ref.name!r} features {shapes}: {err}"
                 ) from None
             found["features"][f"{ref.name}/{head_ref.name}"] = list(shape)
+    for i, control in enumerate(suite.config.controls):
+        loc = ("controls", i)
+        try:
+            encoder_spec, encoder = build_encoder(registry, control.encoder)
+            shapes = probe_shapes(encoder, frame_shape, encoder_spec.observation)
+            head = registry.get("head", control.head.name)
+            shape = reduced_shape(head, shapes)
+            head.build(shape, 1)
+        except (ValueError, TypeError, RuntimeError) as err:
+            raise suite.error(loc, f"control {control.encoder.name} x {control.head.name}: {err}") from None
+        found["features"][f"{control.encoder.name}/{control.head.name}"] = list(shape)
     return found
 
 
@@ -405,7 +438,7 @@ def execute_run(
         onnx_file = export_encoder(encoder, directory / "encoder.onnx", probe_env.observation_space.shape[0],
                                    metadata={"encoder": spec.encoder.name})
         encoder = load_onnx_encoder(onnx_file)
-    shapes = probe_shapes(encoder, tuple(probe_env.observation_space.shape))
+    shapes = probe_shapes(encoder, tuple(probe_env.observation_space.shape), encoder_spec.observation)
     feature_shape = reduced_shape(head, shapes)
     handed_out = {"probe": probe_env}
 
@@ -437,9 +470,9 @@ def execute_run(
     records, evaluation = [], None
     if outcome.policy is not None:
         records, evaluation = evaluate_policy(spec, registry, outcome.policy, encoder, head,
-                                              encoder_spec.trainable, device)
+                                              encoder_spec.trainable, device, encoder_spec.observation)
     probe = None
-    if spec.probe is not None:  # after training: for e2e this probes the encoder the RL loss trained
+    if spec.probe is not None and encoder_spec.observation == "frames":  # after training: for e2e this probes the encoder the RL loss trained
         probe = probe_encoder(spec, encoder, encoder_spec.trainable, int(probe_env.observation_space.shape[0]),
                               Path(out) / PROBE_DIR, env_frame_interval(probe_env.metadata))
     result = build_result(
@@ -461,6 +494,7 @@ def execute_run(
         encoder_checkpoint_sha256=file_digest(spec.checkpoint, 64) if spec.checkpoint else None,
         head_tap=head.tap,
         exclude=[rule.model_dump() for rule in spec.exclude],
+        control=spec.control,
     )
     write_result(directory, result, episodes)
     return result
@@ -513,6 +547,7 @@ def evaluate_policy(
     head: HeadSpec,
     trainable: bool,
     device: str = "cpu",
+    observation: str = "frames",
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Drive the suite's evaluation episodes with the final policy; CARLA route records and the
     ``evaluation`` block of the result (settings, rule, per-episode events, global record)."""
@@ -528,7 +563,7 @@ def evaluate_policy(
     episodes = run_evaluation(
         policy, make_env, encoder, head, [r.route_id for r in spec.routes],
         episodes_per_route=settings.episodes_per_route, from_route_start=settings.start == "route_start",
-        seed=spec.seed, trainable_encoder=trainable, device=device,
+        seed=spec.seed, trainable_encoder=trainable, device=device, observation=observation,
     )
     by_id = {r.route_id: r for r in spec.routes}
     records = [route_record(e, i, by_id[e.route_id].leaderboard_length, by_id[e.route_id].length)

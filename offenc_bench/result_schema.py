@@ -108,7 +108,10 @@ class ResultDocument(_Closed):
     head: str
     # The feature tap the head reads (HeadSpec.tap: fmap or proj); absent in files written before it was
     # recorded, where readers fall back to the head's name (pro1d heads read proj).
-    head_tap: Literal["fmap", "proj"] | None = None
+    head_tap: Literal["fmap", "proj", "state"] | None = None
+    # True for a control row (a suite's `controls:`, such as the `state` control): tables mark it and never
+    # rank it. Absent (null) for entries; kept out of `config`, so it does not change run ids.
+    control: bool | None = None
     # The suite's `exclude` rules ({encoder, head} name patterns) when it had any: the report leaves those
     # cells out of its completeness check. Kept out of `config`, so a rule does not change run ids.
     exclude: list[dict[str, str]] | None = None

@@ -150,6 +150,7 @@ def build_result(
     encoder_checkpoint_sha256: str | None = None,
     head_tap: str | None = None,
     exclude: Sequence[dict[str, str]] = (),
+    control: bool = False,
 ) -> dict[str, Any]:
     """Assemble the ``result.json`` document (see the module docstring for the fields), digest included."""
     document = {
@@ -160,6 +161,7 @@ def build_result(
         "head": config["head"]["name"],
         "head_tap": head_tap,
         "exclude": [dict(rule) for rule in exclude] or None,
+        "control": True if control else None,
         "algorithm": config["algorithm"]["name"],
         "seed": config["seed"],
         "env": config["env"]["name"],

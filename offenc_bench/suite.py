@@ -15,6 +15,7 @@ encoders x heads x seeds trained by one algorithm under one budget::
       - {name: byol, options: {width: 16}, pretrain: {data: videos/, steps: 2000, lr: 1.0e-3}}
     heads: [avg1d_s, pro1d_s]
     exclude: [{encoder: dpc, head: "pro1d_*"}]   # cells not to run (dpc has no proj tap)
+    controls: [{encoder: state, head: fc_s}]    # control rows: run for every seed, marked, never ranked
     algorithm: {name: ppo, options: {learning_rate: 3.0e-4}}
     seeds: [0, 1, 2]
     num_envs: 10
@@ -205,6 +206,27 @@ class ExcludeRule(_Strict):
         return fnmatch.fnmatchcase(encoder, self.encoder) and fnmatch.fnmatchcase(head, self.head)
 
 
+class ControlRef(_Strict):
+    """A control row, run for every seed beside the matrix and marked as a control in every table (never
+    ranked): ``{encoder: state, head: fc_s}``, the privileged ``state`` control that says what the budget
+    allows when perception is solved."""
+
+    encoder: EncoderRef
+    head: PluginRef
+
+    @field_validator("encoder", "head", mode="before")
+    @classmethod
+    def _name_to_ref(cls, value: Any) -> Any:
+        return {"name": value} if isinstance(value, str) else value
+
+    @model_validator(mode="after")
+    def _no_weights(self) -> ControlRef:
+        if self.encoder.checkpoint is not None or self.encoder.pretrain is not None:
+            raise ValueError("a control's encoder loads no weights (no checkpoint or pretrain); a pretrained "
+                             "encoder is an entry: list it under encoders")
+        return self
+
+
 class SuiteConfig(_Strict):
     suite: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="suite name (used in directory names)")
     description: str = ""
@@ -214,6 +236,7 @@ class SuiteConfig(_Strict):
     encoders: list[EncoderRef] = Field(min_length=1)
     heads: list[PluginRef] = Field(min_length=1)
     exclude: list[ExcludeRule] = Field(default_factory=list, description="encoder x head pairs not to run")
+    controls: list[ControlRef] = Field(default_factory=list, description="control rows (never ranked)")
     algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
     seeds: list[int] = Field(min_length=1)
     num_envs: int = Field(10, gt=0, le=256)
@@ -271,6 +294,7 @@ class RunSpec:
     evaluation: EvaluationConfig = EvaluationConfig()
     suite_file: str | None = None
     exclude: tuple[ExcludeRule, ...] = ()
+    control: bool = False
 
     @property
     def reward(self) -> RewardCoefficients:
@@ -319,8 +343,12 @@ class Suite:
         return path if path.is_absolute() else self.path.parent / path
 
     def runs(self) -> list[RunSpec]:
-        """The matrix encoders x heads x seeds, in that nesting order, less the ``exclude`` cells."""
+        """The matrix encoders x heads x seeds, in that nesting order, less the ``exclude`` cells, then
+        each of the ``controls`` x seeds."""
         c = self.config
+        cells = [(encoder, head, False) for encoder in c.encoders for head in c.heads
+                 if c.runs_pair(encoder.name, head.name)]
+        cells += [(control.encoder, control.head, True) for control in c.controls]
         return [
             RunSpec(
                 suite=c.suite,
@@ -340,10 +368,9 @@ class Suite:
                 evaluation=c.evaluation,
                 suite_file=str(self.path),
                 exclude=tuple(c.exclude),
+                control=control,
             )
-            for encoder in c.encoders
-            for head in c.heads
-            if c.runs_pair(encoder.name, head.name)
+            for encoder, head, control in cells
             for seed in c.seeds
         ]
 
@@ -521,12 +548,19 @@ def load_suite(
                                        "pair of this suite; remove the rule or fix its names")
     if config.exclude and not any(config.runs_pair(*pair) for pair in pairs):
         raise fail(("exclude",), "these rules remove every encoder x head pair; nothing would run")
+    for i, control in enumerate(config.controls):
+        pair = (control.encoder.name, control.head.name)
+        if (pair in pairs and config.runs_pair(*pair)) or pair in [
+                (c.encoder.name, c.head.name) for c in config.controls[:i]]:
+            raise fail(("controls", i), f"{pair[0]} x {pair[1]} is already a row of this suite; a cell runs once")
 
     algorithm_options = dict(config.algorithm.options)
     if registry is not None:
         checks = [("env", config.env.name, ("env", "name"))]
         checks += [("encoder", e.name, ("encoders", i)) for i, e in enumerate(config.encoders)]
         checks += [("head", h.name, ("heads", i)) for i, h in enumerate(config.heads)]
+        checks += [(kind, getattr(c, kind).name, ("controls", i, kind))
+                   for i, c in enumerate(config.controls) for kind in ("encoder", "head")]
         checks += [("algorithm", config.algorithm.name, ("algorithm", "name"))]
         for kind, name, loc in checks:
             if name not in registry.entries[kind]:

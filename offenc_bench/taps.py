@@ -5,6 +5,8 @@ held to the same rule as ours), and the encoder tests call it on every built-in.
 
 * ``fmap`` is required, float, rank 5 ``(B, C, T', H', W')``; ``proj`` is optional, float, rank 2 ``(B, D)``;
   both have the clips' batch size; no other tap names.
+* A state encoder (``observation="state"``, the ``state`` control) returns exactly one tap, ``state``, float,
+  rank 2 ``(B, D)``.
 * ``proj`` is a *learned* projection, never a pooling of ``fmap``: when ``D == C`` and ``proj`` equals the
   mean or the max of ``fmap`` over ``(T', H', W')`` (to float tolerance), the check fails. Such a tap
   would make the ``pro1d`` heads read exactly what ``avg1d`` reads: two rows of a board measuring one thing.
@@ -42,16 +44,25 @@ def pooling_of_fmap(taps: Mapping[str, torch.Tensor]) -> str | None:
     return None
 
 
-def check_taps(taps: Mapping[str, torch.Tensor], batch: int | None = None, *, who: str = "the encoder") -> None:
-    """Raise ``ValueError`` (naming ``who`` and the rule) unless ``taps`` follows the tap contract above."""
+def check_taps(
+    taps: Mapping[str, torch.Tensor], batch: int | None = None, *, who: str = "the encoder",
+    observation: str = "frames",
+) -> None:
+    """Raise ``ValueError`` (naming ``who`` and the rule) unless ``taps`` follows the tap contract above for
+    an encoder of ``observation`` (``"frames"`` or ``"state"``)."""
     if not isinstance(taps, Mapping):
         raise ValueError(f"{who} must return a mapping of feature taps {{'fmap': ..., 'proj': ...}}, "
                          f"got {type(taps).__name__}")
-    unknown = sorted(set(taps) - set(TAP_RANKS))
+    allowed = {"state"} if observation == "state" else set(TAP_RANKS) - {"state"}
+    unknown = sorted(set(taps) - allowed)
     if unknown:
-        raise ValueError(f"{who} returned unknown taps {unknown}; the contract's taps are {sorted(TAP_RANKS)}")
-    if "fmap" not in taps:
-        raise ValueError(f"{who}'s output lacks 'fmap' (B, C, T', H', W'), the tap every encoder returns")
+        raise ValueError(f"{who} returned taps {unknown} that an encoder of {observation} does not return; "
+                         f"its taps are {sorted(allowed)}")
+    required = "state" if observation == "state" else "fmap"
+    if required not in taps:
+        what = "(B, D), the one tap of a state encoder" if observation == "state" else \
+            "(B, C, T', H', W'), the tap every encoder returns"
+        raise ValueError(f"{who}'s output lacks {required!r} {what}")
     for name, tensor in taps.items():
         rank = TAP_RANKS[name]
         if not isinstance(tensor, torch.Tensor) or not tensor.is_floating_point() or tensor.dim() != rank:

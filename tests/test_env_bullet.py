@@ -38,7 +38,7 @@ INFO_KEYS = {
     "collision_with",
     "outside_lanes_m",
 }
-STATE_KEYS = {"lateral_offset", "heading_error", "gap_ahead", "lane", "s", "d", "speed", "steering"}
+STATE_KEYS = {"lateral_offset", "heading_error", "curvature_ahead", "gap_ahead", "lane", "s", "d", "speed", "steering"}
 
 
 def straight_route(length: float = 1000.0) -> Route:

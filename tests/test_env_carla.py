@@ -12,7 +12,7 @@ import types
 import numpy as np
 import pytest
 
-from offenc_bench.contracts import RewardCoefficients
+from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS, RewardCoefficients
 from offenc_bench.routes import load_routes, packaged_route_file
 from offenc_bench_plugins.envs import carla as carla_env
 from offenc_bench_plugins.envs.carla import (
@@ -481,8 +481,12 @@ def test_an_episode_on_a_fake_server(server):
     assert world.settings.synchronous_mode and world.settings.fixed_delta_seconds == 0.05
     assert server.tms[8000].sync
     assert obs.shape == (32, 32, 3) and obs.dtype == np.uint8 and obs[0, 0].tolist() == [10, 0, 200]
+    state = info.pop("driving_state")
     assert info == {"lane_invasion": 0, "collision": 0, "route_id": "31", "route_completion": 0.0,
                     "distance_m": 0.0, "speed": pytest.approx(8.0)}
+    # spawned on the route's centre line, along it, nobody ahead (the gap's cap), at the target speed
+    assert isinstance(state, tuple) and len(state) == len(STATE_KEYS)
+    assert abs(state[0]) < 0.5 and abs(state[1]) < 0.2 and state[3] == STATE_GAP_CAP and state[4] == pytest.approx(8.0)
     ego = env.ego
     assert ego.attributes["role_name"] == "hero" and ego.type_id == "vehicle.tesla.model3"
     camera = next(a for a in world.actors if a.type_id == "sensor.camera.rgb")
@@ -501,6 +505,7 @@ def test_an_episode_on_a_fake_server(server):
     # steering +1 (left, our convention) is CARLA steer -max_steer (left); lane markings count per step
     world.pending[world.frame + 1] = [("sensor.other.lane_invasion", {"crossed_lane_markings": ["a", "b"]})]
     obs, reward, terminated, truncated, info = env.step(np.array([1.0], np.float32))
+    assert info["driving_state"][1] > state[1]  # steering left turns the heading error positive (left)
     assert ego.control.steer == pytest.approx(-1.0)
     assert info["lane_invasion"] == 2 and reward == -4.0 and not terminated and not truncated
     assert info["distance_m"] > 0.3 and info["route_completion"] > 0

@@ -51,7 +51,7 @@ def test_a_pooled_fmap_is_not_a_projection():
     [
         ({"proj": torch.rand(2, 4)}, "lacks 'fmap'"),
         ({"fmap": torch.rand(2, 4, 1, 2)}, "'fmap' must be a float tensor of rank 5"),
-        ({"fmap": torch.rand(2, 4, 1, 2, 2), "extra": torch.rand(2, 3)}, r"unknown taps \['extra'\]"),
+        ({"fmap": torch.rand(2, 4, 1, 2, 2), "extra": torch.rand(2, 3)}, r"taps \['extra'\] that an encoder of frames does not return"),
         ({"fmap": torch.rand(3, 4, 1, 2, 2)}, "has batch 3, the clips had 2"),
     ],
 )
@@ -63,8 +63,8 @@ def test_tap_contract_errors_name_the_rule(taps, message):
 def test_heads_declare_the_tap_they_read():
     registry = get_registry()
     taps = {name: registry.get("head", name).tap for name in registry.names("head")}
-    assert taps == {f"{kind}_{size}": ("proj" if kind == "pro1d" else "fmap")
-                    for kind in ("pro1d", "avg1d", "avg2d") for size in ("s", "xl")}
+    assert taps == {f"{kind}_{size}": {"pro1d": "proj", "fc": "state"}.get(kind, "fmap")
+                    for kind in ("pro1d", "avg1d", "avg2d", "fc") for size in ("s", "xl")}
 
 
 SUITE = textwrap.dedent(

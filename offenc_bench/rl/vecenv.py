@@ -8,7 +8,9 @@ A frame travels like this::
     trainable encoder: obs {"policy": stack}  (the encoder runs inside the actor/critic, see rl/networks.py)
 
 So rsl-rl's rollout storage holds reduced features for a frozen encoder and uint8 clips for the ``e2e``
-baseline, never float frames. The envs are stepped in this process: on 2 cores a subprocess vector env
+baseline, never float frames. For a state encoder (the ``state`` control, ``observation="state"``) the
+frame is not used: each env's ``info["driving_state"]`` (float32 ``(D,)``, from ``reset`` and every step)
+goes through the encoder and ``head.reduce`` instead, one vector per env and no stack. The envs are stepped in this process: on 2 cores a subprocess vector env
 gains only ~1.2-1.6x (DESIGN facts), while one batched encoder call for all envs gains ~3-4x.
 
 Episode accounting (rewards, lane invasions, collisions) happens here too, because only the adapter sees
@@ -31,7 +33,7 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from offenc_bench.contracts import CLIP_FRAMES, EpisodeRecord, HeadSpec
+from offenc_bench.contracts import CLIP_FRAMES, OBSERVATIONS, EpisodeRecord, HeadSpec
 from offenc_bench.rl.env_worker import EnvWorker, fork_available
 
 #: ``pipeline`` values: everything in this process, or two groups of envs side by side (rl/env_worker.py).
@@ -70,6 +72,8 @@ class EncodedVecEnv(VecEnv):
             stale afterwards.
         worker_envs: how many envs the worker takes (overlapped only); default half, rounded up.
         threads: torch threads of each process while overlapped (set here, restored by :meth:`close`).
+        observation: what the encoder reads: ``"frames"`` (4-frame clips) or ``"state"`` (each env's
+            ``info["driving_state"]``; a frozen encoder only).
 
     Tensors returned by :meth:`step` and :meth:`get_observations` are fresh each step and never modified
     afterwards (rsl-rl keeps a reference to the observation until after the next step). Called outside
@@ -91,7 +95,13 @@ class EncodedVecEnv(VecEnv):
         pipeline: str = "sequential",
         worker_envs: int | None = None,
         threads: int = 1,
+        observation: str = "frames",
     ) -> None:
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {observation!r}")
+        if observation == "state" and trainable_encoder:
+            raise ValueError("a state encoder is never trained by the RL loss (trainable_encoder must be False)")
+        self.observation = observation
         if len(envs) == 0:
             raise ValueError("EncodedVecEnv needs at least one env")
         seeds = list(seeds) if seeds is not None else [None] * len(envs)
@@ -140,14 +150,15 @@ class EncodedVecEnv(VecEnv):
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
 
         try:
-            first = self._to_tensor([env.reset(seed=seed, options=options)[0] for env, seed, options
+            first = self._to_tensor([self._seen(*env.reset(seed=seed, options=options)) for env, seed, options
                                      in zip(self.envs, seeds, self.reset_options, strict=True)])
-            self._stack = first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
+            self._stack = first if observation == "state" else first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
             self._obs = self._observe(self._stack)
             self.cfg: dict[str, Any] = {
                 "num_envs": self.num_envs,
                 "clip_frames": CLIP_FRAMES,
                 "frame_shape": tuple(first.shape[1:]),
+                "observation": observation,
                 "obs_shape": self.obs_shape,
                 "trainable_encoder": trainable_encoder,
                 "pipeline": pipeline,
@@ -237,10 +248,13 @@ class EncodedVecEnv(VecEnv):
             rewards[j], terminated[j], truncated[j] = reward, term, trunc
             infos.append(dict(info))  # a copy taken before reset, in case the env reuses its info dict
             raw.append(float(reward))  # episode returns sum the env's own floats
+            seen = self._seen(frame, info)
             if term or trunc:
-                frame, _ = env.reset(options=self.reset_options[first + j])
-            frames.append(frame)
+                seen = self._seen(*env.reset(options=self.reset_options[first + j]))
+            frames.append(seen)
         new = self._to_tensor(frames)
+        if self.observation == "state":  # one vector per env, no stack
+            return new, rewards, terminated, truncated, infos, raw
         done = torch.from_numpy(terminated | truncated).to(self.device)
         # Out-of-place ops only: the previous observation (rsl-rl still holds it) stays intact, and no
         # in-place write touches a tensor that was created under inference mode.
@@ -289,9 +303,23 @@ class EncodedVecEnv(VecEnv):
 
     # -- internals ---------------------------------------------------------------------------------------
 
+    def _seen(self, frame: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        """What the encoder reads of one env's step or reset: the frame, or ``info["driving_state"]``."""
+        if self.observation == "frames":
+            return frame
+        state = info.get("driving_state") if isinstance(info, dict) else None
+        if state is None:
+            raise ValueError("the env's info has no 'driving_state', which the state control reads; an env "
+                             "gives it at reset and every step (see offenc_bench.contracts.STATE_KEYS)")
+        return np.asarray(state, dtype=np.float32)
+
     def _to_tensor(self, frames: Sequence[np.ndarray]) -> torch.Tensor:
-        """``N`` frames ``(H, W, 3)`` uint8 -> ``(N, 3, H, W)`` uint8 on the device."""
+        """``N`` frames ``(H, W, 3)`` uint8 -> ``(N, 3, H, W)`` uint8 on the device (state vectors: ``(N, D)``)."""
         batch = np.stack(frames)
+        if self.observation == "state":
+            if batch.ndim != 2 or not np.isfinite(batch).all():
+                raise ValueError(f"driving_state must be a finite float vector per env; got shape {batch.shape[1:]}")
+            return torch.from_numpy(batch).to(self.device)
         if batch.dtype != np.uint8 or batch.ndim != 4 or batch.shape[-1] != 3:
             raise ValueError(
                 f"env observations must be RGB uint8 frames (H, W, 3); got {batch.dtype} {batch.shape[1:]}"
@@ -331,7 +359,7 @@ class EncodedVecEnv(VecEnv):
     def _features(self, stack: torch.Tensor, batch: int) -> torch.Tensor:
         """The frozen encoder and ``head.reduce`` on ``stack``: ``(batch, *feature_shape)`` float32."""
         with torch.inference_mode():
-            taps = self.encoder(stack.float().div_(255.0))
+            taps = self.encoder(stack if self.observation == "state" else stack.float().div_(255.0))
             features = self.head.reduce(taps)
         if features.shape[0] != batch:
             raise ValueError(

@@ -544,6 +544,7 @@ def train(job: TrainJob) -> TrainResult:
             device=device,
             on_episode=on_episode,
             pipeline=pipeline,
+            observation=job.encoder_spec.observation,
         )
         alg = build_algorithm(
             cfg, env, job.head, job.encoder if trainable else None, opts["share_encoder"], device

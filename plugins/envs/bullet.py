@@ -86,12 +86,19 @@ import gymnasium
 import numpy as np
 
 from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
+from offenc_bench.contracts import CURVATURE_LOOKAHEAD
 from offenc_bench.routes import Route
 from offenc_bench_plugins.envs.bullet_look import Appearance, sample_appearance
 from offenc_bench_plugins.envs.bullet_render import BulletRenderer, CarPose
 from offenc_bench_plugins.envs.bullet_scene import RouteScene, SceneBuilder
 from offenc_bench_plugins.envs.bullet_traffic import Car, EgoCar, collides, path_gaps, step_all
-from offenc_bench_plugins.envs.common import Option, check_episode_args, resolve_routes, validate_table
+from offenc_bench_plugins.envs.common import (
+    Option,
+    check_episode_args,
+    resolve_routes,
+    state_vector,
+    validate_table,
+)
 from offenc_bench_plugins.envs.highway import SPAWN_GAP, TRAFFIC_SPEED_RANGE
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry
 from offenc_bench_plugins.envs.topdown_render import SceneLabels
@@ -311,7 +318,8 @@ class BulletDrivingEnv(gymnasium.Env):
         """The ego's situation now, from the simulator (not the pixels).
 
         Keys: ``lateral_offset`` (m from the centre of the lane it is in, positive to the left),
-        ``heading_error`` (rad, body heading minus road heading, positive = turned left), ``gap_ahead`` (m,
+        ``heading_error`` (rad, body heading minus road heading, positive = turned left),
+        ``curvature_ahead`` (1/m over the next ``CURVATURE_LOOKAHEAD`` m, positive left), ``gap_ahead`` (m,
         bumper to bumper to the nearest vehicle in its path; inf when none), ``lane`` (0 = rightmost),
         ``s`` and ``d`` (Frenet position, m), ``speed`` (m/s), ``steering`` (the command in [-1, 1]).
         """
@@ -324,6 +332,7 @@ class BulletDrivingEnv(gymnasium.Env):
         return {
             "lateral_offset": float(ego.d - layout.lane_offsets[lane]),
             "heading_error": float(heading_error),
+            "curvature_ahead": float(geometry.curvature_ahead(ego.s, CURVATURE_LOOKAHEAD)),
             "gap_ahead": max(gap, 0.0),
             "lane": lane,
             "s": float(ego.s),
@@ -418,6 +427,7 @@ class BulletDrivingEnv(gymnasium.Env):
             "speed": float(self.ego.speed),
             "collision_with": self._collision_with,
             "outside_lanes_m": self._outside_lanes,
+            "driving_state": state_vector(self.driving_state()),
         }
 
 

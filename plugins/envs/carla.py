@@ -91,12 +91,14 @@ import gymnasium
 import numpy as np
 
 from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
+from offenc_bench.contracts import CURVATURE_LOOKAHEAD
 from offenc_bench.routes import Route, from_carla_frame
 from offenc_bench_plugins.envs.common import (
     Option,
     check_episode_args,
     check_option_names,
     resolve_routes,
+    state_vector,
 )
 
 ENV_ID = "offenc_bench/Carla-v0"
@@ -661,6 +663,25 @@ class CarlaDrivingEnv(gymnasium.Env):
         pose = (transform.location.x, transform.location.y, transform.rotation.yaw, extent.x, extent.y)
         return gap_ahead(pose, np.array(rows, dtype=np.float64).reshape(-1, 4))
 
+    def driving_state(self) -> dict[str, float]:
+        """The ego's situation now, from the server (not the pixels), measured against the route's centre
+        line (a leaderboard route is a lane-level path, so its centre line is the centre of the route's
+        lane). Keys as ``highway``'s: ``lateral_offset`` (m, positive left), ``heading_error`` (rad, positive
+        = turned left), ``curvature_ahead`` (1/m over the next ``CURVATURE_LOOKAHEAD`` m, positive left),
+        ``gap_ahead`` (m; inf when nobody is in the path), ``speed`` (m/s)."""
+        transform = self.ego.get_transform()
+        x, y, heading = from_carla_frame(transform.location.x, transform.location.y, transform.rotation.yaw)
+        s = float(self.route.arc_length[self._progress.index])
+        cx, cy, road = self.route.pose_at(s)
+        ahead = self.route.pose_at(s + CURVATURE_LOOKAHEAD)[2]
+        return {
+            "lateral_offset": -math.sin(road) * (x - cx) + math.cos(road) * (y - cy),
+            "heading_error": math.remainder(heading - road, 2 * math.pi),
+            "curvature_ahead": math.remainder(ahead - road, 2 * math.pi) / CURVATURE_LOOKAHEAD,
+            "gap_ahead": self._gap_ahead(),
+            "speed": self._ego_speed(),
+        }
+
     def _info(self, invasions: int, collision: int) -> dict[str, Any]:
         return {
             "lane_invasion": int(invasions),
@@ -669,6 +690,7 @@ class CarlaDrivingEnv(gymnasium.Env):
             "route_completion": float(np.clip((self._s_best - self._s_spawn) / self.route.length, 0.0, 1.0)),
             "distance_m": float(self._odometer),
             "speed": self._ego_speed(),
+            "driving_state": state_vector(self.driving_state()),
         }
 
 

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench import RewardCoefficients
+from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS
 from offenc_bench.routes import Route, RouteFileError, select_routes
 
 #: The routes an env drives when given neither ``routes`` nor ``route_ids``: the paper's training routes.
@@ -97,3 +98,10 @@ def check_episode_args(
         allowed = " or ".join(["None", *(repr(m) for m in render_modes)])
         raise ValueError(f"render_mode must be {allowed}, got {render_mode!r}")
     return int(max_steps), reward or RewardCoefficients()
+
+
+def state_vector(values: Mapping[str, float]) -> tuple[float, ...]:
+    """``info["driving_state"]``: ``values[k]`` for each ``k`` of :data:`~offenc_bench.contracts.STATE_KEYS`,
+    with ``gap_ahead`` capped at :data:`~offenc_bench.contracts.STATE_GAP_CAP` (inf: nobody ahead)."""
+    return tuple(min(float(values[k]), STATE_GAP_CAP) if k == "gap_ahead" else float(values[k])
+                 for k in STATE_KEYS)

@@ -75,11 +75,13 @@ from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
 from offenc_bench import EnvSpec, RewardCoefficients, hookimpl  # noqa: E402
+from offenc_bench.contracts import CURVATURE_LOOKAHEAD  # noqa: E402
 from offenc_bench.routes import Route  # noqa: E402
 from offenc_bench_plugins.envs.common import (  # noqa: E402
     Option,
     check_episode_args,
     resolve_routes,
+    state_vector,
     validate_table,
 )
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry, RouteNetwork  # noqa: E402
@@ -469,7 +471,8 @@ class HighwayDrivingEnv(gymnasium.Env):
         """The ego's situation now, from the simulator (not the pixels).
 
         Keys: ``lateral_offset`` (m from the centre of the lane it is in, positive to the left),
-        ``heading_error`` (rad, body heading minus road heading, positive = turned left), ``gap_ahead`` (m,
+        ``heading_error`` (rad, body heading minus road heading, positive = turned left),
+        ``curvature_ahead`` (1/m over the next ``CURVATURE_LOOKAHEAD`` m, positive left), ``gap_ahead`` (m,
         bumper to bumper to the nearest vehicle in its path; inf when none), ``lane`` (0 = rightmost),
         ``s`` and ``d`` (Frenet position, m), ``speed`` (m/s), ``steering`` (the command in [-1, 1]).
         """
@@ -483,6 +486,7 @@ class HighwayDrivingEnv(gymnasium.Env):
         return {
             "lateral_offset": float(ego.d - layout.lane_offsets[lane]),
             "heading_error": float(heading_error),
+            "curvature_ahead": float(geometry.curvature_ahead(ego.s, CURVATURE_LOOKAHEAD)),
             "gap_ahead": max(gap, 0.0),
             "lane": lane,
             "s": float(ego.s),
@@ -569,6 +573,7 @@ class HighwayDrivingEnv(gymnasium.Env):
             "speed": float(self.ego.speed),
             "collision_with": self._collision_with,
             "outside_lanes_m": self._outside_lanes,
+            "driving_state": state_vector(self.driving_state()),
         }
 
 

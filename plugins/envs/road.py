@@ -228,6 +228,12 @@ class RouteGeometry:
         """Heading (rad) of the reference line at ``s``."""
         return self.frame(s)[2]
 
+    def curvature_ahead(self, s: float, distance: float) -> float:
+        """Mean curvature (1/m, positive left) of the reference line over ``[s, s + distance]``: the
+        heading change over that stretch divided by ``distance``."""
+        turn = (self.heading_at(s + distance) - self.heading_at(s) + math.pi) % (2 * math.pi) - math.pi
+        return turn / distance
+
 
 class RouteLane(AbstractLane):
     """A highway-env lane: the route's reference line offset sideways by ``offset`` metres.

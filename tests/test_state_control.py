@@ -1,0 +1,176 @@
+"""The ``state`` control: the env contract's ``driving_state``, the scaler and fc heads, the adapter's state
+observation, and the suite's ``controls:`` key."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from offenc_bench_plugins.encoders.state import SCALES, build
+from offenc_bench_plugins.envs.road import RouteGeometry
+from test_vecenv import LaneToyEnv
+
+from offenc_bench import RewardCoefficients
+from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS
+from offenc_bench.harness import check_suite, probe_shapes, reduced_shape
+from offenc_bench.plugins import get_registry
+from offenc_bench.rl.vecenv import EncodedVecEnv
+from offenc_bench.routes import select_routes
+from offenc_bench.suite import SuiteError, load_suite
+from offenc_bench.taps import check_taps
+
+REGISTRY = get_registry()
+
+
+class StateToyEnv(LaneToyEnv):
+    """The lane toy whose info carries ``driving_state`` (its lateral offset x first), as our envs do."""
+
+    def _info(self, invasion: bool, collision: bool) -> dict:
+        return {**super()._info(invasion, collision), "driving_state": (self.x, 0.0, 0.0, STATE_GAP_CAP, 8.0)}
+
+
+@pytest.mark.parametrize("name", ["highway", "bullet"])
+def test_every_env_hands_out_its_driving_state_at_reset_and_every_step(name):
+    routes = select_routes("routes_training.xml", ["31"])
+    env = REGISTRY.get("env", name).make(routes=routes, max_steps=50, reward=RewardCoefficients(), image_size=32)
+    try:
+        _, info = env.reset(seed=0)
+        states = [info["driving_state"]]
+        for _ in range(5):
+            *_, info = env.step(np.array([0.3], np.float32))
+            states.append(info["driving_state"])
+        truth = env.driving_state()
+    finally:
+        env.close()
+    for state in states:
+        assert isinstance(state, tuple) and len(state) == len(STATE_KEYS) and all(map(math.isfinite, state))
+    expected = [min(truth[k], STATE_GAP_CAP) if k == "gap_ahead" else truth[k] for k in STATE_KEYS]
+    assert states[-1] == pytest.approx(expected)
+    assert 0 <= states[-1][STATE_KEYS.index("gap_ahead")] <= STATE_GAP_CAP
+    assert states[-1][STATE_KEYS.index("heading_error")] > states[0][STATE_KEYS.index("heading_error")]  # steered left
+
+
+def test_curvature_ahead_is_positive_on_a_left_bend_and_zero_on_a_straight():
+    radius = 100.0
+    angles = np.linspace(0.0, math.pi / 2, 200)
+    line = np.stack([radius * np.sin(angles), radius * (1 - np.cos(angles)), angles], axis=1)
+    arc = radius * angles
+    bend = RouteGeometry(line, arc)
+    assert bend.curvature_ahead(30.0, 20.0) == pytest.approx(1 / radius, rel=0.02)
+    mirrored = RouteGeometry(line * [1, -1, -1], arc)
+    assert mirrored.curvature_ahead(30.0, 20.0) == pytest.approx(-1 / radius, rel=0.02)
+    straight = RouteGeometry(np.array([[0.0, 0, 0], [100.0, 0, 0]]), np.array([0.0, 100.0]))
+    assert straight.curvature_ahead(10.0, 20.0) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_state_encoder_scales_the_vector_into_its_one_tap():
+    encoder = build()
+    state = torch.tensor([[1.75, 0.1, 0.01, STATE_GAP_CAP, 10.0], [0.0, 0.0, 0.0, 0.0, 0.0]])
+    taps = encoder(state)
+    assert set(taps) == {"state"} and torch.allclose(taps["state"][0], torch.ones(5))
+    check_taps(taps, batch=2, observation="state")
+    assert list(SCALES) == list(STATE_KEYS)
+    with pytest.raises(ValueError, match=r"driving_state vectors \(B, 5\)"):
+        encoder(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="takes no options"):
+        build(width=8)
+    with pytest.raises(ValueError, match=r"taps \['state'\] that an encoder of frames does not return"):
+        check_taps({"fmap": torch.rand(2, 4, 1, 2, 2), "state": torch.rand(2, 5)})
+    with pytest.raises(ValueError, match="lacks 'state'"):
+        check_taps({}, observation="state")
+
+
+def test_state_shapes_pair_with_fc_heads_only():
+    shapes = probe_shapes(build(), (32, 32, 3), "state")
+    assert shapes == {"state": [len(STATE_KEYS)]}
+    for size, hidden in (("s", 200), ("xl", 400)):
+        head = REGISTRY.get("head", f"fc_{size}")
+        assert reduced_shape(head, shapes) == (len(STATE_KEYS),)
+        net = head.build((len(STATE_KEYS),), 2)
+        assert net.fc[0].out_features == hidden and net(torch.zeros(3, len(STATE_KEYS))).shape == (3, 2)
+    with pytest.raises(ValueError, match="it is a state encoder: it pairs with the heads that read 'state'"):
+        reduced_shape(REGISTRY.get("head", "avg2d_s"), shapes)
+    with pytest.raises(ValueError, match="the 'state' tap is the state control's"):
+        reduced_shape(REGISTRY.get("head", "fc_s"), {"fmap": [8, 1, 2, 2]})
+
+
+@pytest.mark.parametrize("pipeline", ["sequential", "overlapped"])
+def test_the_adapter_feeds_each_envs_state_and_the_same_episodes_as_frames(pipeline):
+    head = REGISTRY.get("head", "fc_s")
+    seeds = [0, 1, 2, 3]
+    vec = EncodedVecEnv([StateToyEnv() for _ in seeds], build(), head, seeds=seeds, observation="state",
+                        pipeline=pipeline)
+    frames = EncodedVecEnv([StateToyEnv() for _ in seeds], build(), head, seeds=seeds, observation="state")
+    try:
+        assert vec.obs_shape == (len(STATE_KEYS),)
+        xs = [StateToyEnv() for _ in seeds]
+        expected = [env.reset(seed=s)[1]["driving_state"][0] / SCALES["lateral_offset"] for env, s in zip(xs, seeds)]
+        assert vec.get_observations()["policy"][:, 0].tolist() == pytest.approx(expected)
+        actions = torch.linspace(-1, 1, 4).view(4, 1)
+        for _ in range(60):  # through episode ends: a reset's state comes from reset's info
+            obs, *_ = vec.step(actions)
+            other, *_ = frames.step(actions)
+            assert torch.equal(obs["policy"], other["policy"])
+        assert vec.episodes and vec.episodes == frames.episodes
+    finally:
+        vec.close()
+        frames.close()
+
+
+def test_an_env_without_driving_state_is_named():
+    with pytest.raises(ValueError, match="has no 'driving_state', which the state control reads"):
+        EncodedVecEnv([LaneToyEnv()], build(), REGISTRY.get("head", "fc_s"), observation="state")
+    with pytest.raises(ValueError, match="never trained by the RL loss"):
+        EncodedVecEnv([StateToyEnv()], build(), REGISTRY.get("head", "fc_s"), observation="state",
+                      trainable_encoder=True)
+
+
+SUITE = """\
+suite: controls
+routes: {{file: routes_training.xml, ids: ["31"]}}
+env: {{name: highway, options: {{image_size: 32}}}}
+encoders: [{{name: random, options: {{width: 8}}}}]
+heads: [avg1d_s]
+controls: {controls}
+seeds: [0, 1]
+num_envs: 2
+budget: {{env_steps: 64}}
+"""
+
+
+def write_suite(tmp_path: Path, controls: str) -> Path:
+    path = tmp_path / "suite.yaml"
+    path.write_text(SUITE.format(controls=controls))
+    return path
+
+
+def test_controls_run_every_seed_beside_the_matrix_and_are_checked(tmp_path):
+    suite = load_suite(write_suite(tmp_path, "[{encoder: state, head: fc_s}]"), registry=REGISTRY)
+    cells = [(r.encoder.name, r.head.name, r.seed, r.control) for r in suite.runs()]
+    assert cells == [("random", "avg1d_s", 0, False), ("random", "avg1d_s", 1, False),
+                     ("state", "fc_s", 0, True), ("state", "fc_s", 1, True)]
+    found = check_suite(suite, REGISTRY)
+    assert found["features"]["state/fc_s"] == [len(STATE_KEYS)]
+
+    bad = load_suite(write_suite(tmp_path, "[{encoder: state, head: avg2d_s}]"), registry=REGISTRY)
+    with pytest.raises(SuiteError, match=r"suite.yaml:6: controls\[0\].*control state x avg2d_s.*fc_s and fc_xl"):
+        check_suite(bad, REGISTRY)
+
+
+@pytest.mark.parametrize(
+    ("controls", "message"),
+    [
+        ("[{encoder: state, head: fc_s}, {encoder: state, head: fc_s}]", "state x fc_s is already a row"),
+        ("[{encoder: random, head: avg1d_s}]", "random x avg1d_s is already a row"),
+        ("[{encoder: stat, head: fc_s}]", "unknown encoder 'stat'"),
+        ("[{encoder: {name: moco, checkpoint: m.pt}, head: fc_s}]", "a control's encoder loads no weights"),
+        ("[{encoder: state}]", "head"),
+    ],
+)
+def test_bad_controls_are_refused_with_the_line(tmp_path, controls, message):
+    with pytest.raises(SuiteError, match=message) as err:
+        load_suite(write_suite(tmp_path, controls), registry=REGISTRY)
+    assert "suite.yaml:6" in str(err.value)
