@@ -377,6 +377,9 @@ def _report(args) -> int:
                       highlight=False)
     for warning in report.warnings:
         console.print(f"[red]warning:[/] {escape(warning)}", highlight=False)
+    for verdict in report.verdicts:
+        colour = {True: "green", False: "red", None: "yellow"}[verdict.valid]
+        console.print(f"[{colour}]board:[/] {escape(verdict.text)}", highlight=False)
     runs = sum(len(e.runs) for e in report.entries)
     print(f"{args.out}: {len(report.entries)} entries from {runs} runs; leaderboard.md, leaderboard.csv, "
           f"leaderboard.json, index.html, {len(report.figures)} figures (PNG + SVG) in {args.out / 'figures'}")

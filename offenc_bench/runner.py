@@ -109,4 +109,7 @@ def _write_report(out: Path, directories: list[Path], console: Console) -> None:
         return
     for warning in report.warnings:
         console.print(f"[red]warning:[/] {escape(warning)}", highlight=False)
+    for verdict in report.verdicts:
+        colour = {True: "green", False: "red", None: "yellow"}[verdict.valid]
+        console.print(f"[{colour}]board:[/] {escape(verdict.text)}", highlight=False)
     console.print(f"report: {report.out / 'index.html'} ({len(report.figures)} figures)", highlight=False)

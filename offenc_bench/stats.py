@@ -219,6 +219,30 @@ def median_curve(curves: Sequence[Sequence[float]], window: int) -> dict[str, np
     }
 
 
+def median_curve_over_steps(
+    runs: Sequence[Sequence[tuple[float, float]]], window: int, points: int = 200
+) -> dict[str, np.ndarray]:
+    """Reward against env steps: per run, each episode's moving-average reward placed at the run's env steps
+    when it ended (``runs``: per run, ``(steps, reward)`` per episode in finishing order; an episode's end is
+    approximated by the running sum of episode lengths), interpolated onto a common grid up to the shortest
+    run's last point; the median over runs and the min-max band. Returns ``env_steps``, ``median``,
+    ``low``, ``high``."""
+    series = []
+    for episodes in runs:
+        if not episodes:
+            continue
+        ends = np.cumsum([float(s) for s, _ in episodes])
+        series.append((ends, np.array(moving_average([float(r) for _, r in episodes], window))))
+    if not series:
+        empty = np.zeros(0)
+        return {"env_steps": empty, "median": empty, "low": empty, "high": empty}
+    start, stop = max(s[0][0] for s in series), min(s[0][-1] for s in series)
+    grid = np.linspace(start, stop, points) if stop > start else np.array([stop])
+    values = np.array([np.interp(grid, ends, smoothed) for ends, smoothed in series])
+    return {"env_steps": grid, "median": np.median(values, axis=0), "low": values.min(axis=0),
+            "high": values.max(axis=0)}
+
+
 def median_of(values: Sequence[float | None]) -> float:
     """Median where ``None`` means "never" (infinitely late); NaN if empty, ``inf`` if the median never."""
     if not values:

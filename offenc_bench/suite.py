@@ -343,12 +343,12 @@ class Suite:
         return path if path.is_absolute() else self.path.parent / path
 
     def runs(self) -> list[RunSpec]:
-        """The matrix encoders x heads x seeds, in that nesting order, less the ``exclude`` cells, then
-        each of the ``controls`` x seeds."""
+        """The ``controls`` x seeds first (cheap, and they say whether the budget suffices), then the matrix
+        encoders x heads x seeds, in that nesting order, less the ``exclude`` cells."""
         c = self.config
-        cells = [(encoder, head, False) for encoder in c.encoders for head in c.heads
-                 if c.runs_pair(encoder.name, head.name)]
-        cells += [(control.encoder, control.head, True) for control in c.controls]
+        cells = [(control.encoder, control.head, True) for control in c.controls]
+        cells += [(encoder, head, False) for encoder in c.encoders for head in c.heads
+                  if c.runs_pair(encoder.name, head.name)]
         return [
             RunSpec(
                 suite=c.suite,

@@ -22,8 +22,8 @@ from offenc_bench.results import build_result, write_curves, write_result
 from offenc_bench.runs import RESULT_FILE, write_json_atomic
 
 ROUTES = ("31", "35", "46")
-SKILL = {"e2e": 0.55, "random": 0.25, "moco": 0.8, "byol": 0.7}
-HEAD_SKILL = {"avg2d_s": 1.0, "avg1d_s": 0.75, "pro1d_s": 0.6}
+SKILL = {"e2e": 0.55, "random": 0.25, "moco": 0.8, "byol": 0.7, "state": 1.0}
+HEAD_SKILL = {"avg2d_s": 1.0, "avg1d_s": 0.75, "pro1d_s": 0.6, "fc_s": 1.0}
 
 
 def make_episodes(skill: float, count: int, seed: int) -> list[EpisodeRecord]:
@@ -137,6 +137,7 @@ def write_run(
     encoder_options: dict[str, Any] | None = None,
     curves_of: tuple[str, str] | None = None,
     exclude: list[dict[str, str]] | None = None,
+    control: bool = False,
 ) -> Path:
     """Write one run directory ``root/<suite>/<encoder>-<head>-s<seed>`` with the real writer.
 
@@ -161,11 +162,12 @@ def write_run(
         probe=probe(skill) if with_probe else None,
         records=records(skill, seed) if schema == 2 else (),
         exclude=exclude or (),
+        control=control,
     )
     if schema == 2:
         write_result(directory, result, history)
     else:  # a result as version 1 wrote it: no records, evaluation or digest
-        for key in ("digest", "records", "evaluation"):
+        for key in ("digest", "records", "evaluation", "control"):
             result.pop(key)
         result["schema_version"] = 1
         write_curves(directory, history)

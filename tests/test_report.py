@@ -76,6 +76,7 @@ def test_report_writes_every_file_and_the_tables_agree(matrix, tmp_path):
         for stem in (
             "curves-avg2d_s",
             "curves-pro1d_s",
+            "reward-vs-steps",
             "heads-heatmap",
             "e2e-vs-frozen",
             "reward-iqm",

@@ -121,7 +121,7 @@ def test_page_renders_table_and_figures_and_sorts(browser, page, tmp_path):
     assert "driving score IQM [95% CI]" in titles and "probe R^2 fmap" in titles
 
     images = browser.find_elements("css selector", "figure img")
-    assert len(images) == len(list((page.parent / "figures").glob("*.svg"))) == 7
+    assert len(images) == len(list((page.parent / "figures").glob("*.svg"))) == 8
     for image in images:
         loaded = browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth", image)
         assert loaded and loaded > 100, image.get_attribute("alt")

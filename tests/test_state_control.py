@@ -3,6 +3,7 @@ observation, and the suite's ``controls:`` key."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -11,12 +12,14 @@ import pytest
 import torch
 from offenc_bench_plugins.encoders.state import SCALES, build
 from offenc_bench_plugins.envs.road import RouteGeometry
+from report_synthetic import write_run
 from test_vecenv import LaneToyEnv
 
 from offenc_bench import RewardCoefficients
 from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS
 from offenc_bench.harness import check_suite, probe_shapes, reduced_shape
 from offenc_bench.plugins import get_registry
+from offenc_bench.report import Settings, build_report
 from offenc_bench.rl.vecenv import EncodedVecEnv
 from offenc_bench.routes import select_routes
 from offenc_bench.suite import SuiteError, load_suite
@@ -150,8 +153,8 @@ def write_suite(tmp_path: Path, controls: str) -> Path:
 def test_controls_run_every_seed_beside_the_matrix_and_are_checked(tmp_path):
     suite = load_suite(write_suite(tmp_path, "[{encoder: state, head: fc_s}]"), registry=REGISTRY)
     cells = [(r.encoder.name, r.head.name, r.seed, r.control) for r in suite.runs()]
-    assert cells == [("random", "avg1d_s", 0, False), ("random", "avg1d_s", 1, False),
-                     ("state", "fc_s", 0, True), ("state", "fc_s", 1, True)]
+    assert cells == [("state", "fc_s", 0, True), ("state", "fc_s", 1, True),
+                     ("random", "avg1d_s", 0, False), ("random", "avg1d_s", 1, False)]
     found = check_suite(suite, REGISTRY)
     assert found["features"]["state/fc_s"] == [len(STATE_KEYS)]
 
@@ -174,3 +177,50 @@ def test_bad_controls_are_refused_with_the_line(tmp_path, controls, message):
     with pytest.raises(SuiteError, match=message) as err:
         load_suite(write_suite(tmp_path, controls), registry=REGISTRY)
     assert "suite.yaml:6" in str(err.value)
+
+
+# -- the report: controls are marked, never ranked, and decide whether the board is valid ----------------------
+
+
+def write_board(root: Path, state_curves: tuple[str, str] | None = None) -> Path:
+    for encoder in ("random", "moco"):
+        for seed in (0, 1, 2):
+            write_run(root, "board", encoder, "avg2d_s", seed, schema=2, episodes=120)
+    for seed in (0, 1, 2):
+        write_run(root, "board", "state", "fc_s", seed, schema=2, episodes=120, control=True,
+                  curves_of=state_curves)
+    return root / "board"
+
+
+def test_the_report_marks_controls_normalises_auc_and_gives_the_verdict(tmp_path):
+    report = build_report([write_board(tmp_path / "runs")], tmp_path / "report", settings=Settings(resamples=200))
+    assert not report.issues  # the control is a row of its own, not a missing matrix cell
+    rows = json.loads((tmp_path / "report" / "leaderboard.json").read_text())["rows"]
+    assert [(r["encoder"], r["control"]) for r in rows] == [("moco", False), ("random", False), ("state", True)]
+    auc = {r["encoder"]: r["auc"] for r in rows}
+    assert auc["random"] == pytest.approx(0.0, abs=0.15) and auc["state"] == pytest.approx(1.0, abs=0.15)
+    assert 0.2 < auc["moco"] < 0.95  # learns faster than random, slower than the state control
+    pairs = json.loads((tmp_path / "report" / "leaderboard.json").read_text())["probability_of_improvement"]
+    assert pairs and all("state" not in (p["x"], p["y"]) for p in pairs)
+    (verdict,) = report.verdicts
+    assert verdict.valid is True and "P(state/fc_s > random/avg2d_s)" in verdict.text
+    markdown = (tmp_path / "report" / "leaderboard.md").read_text()
+    assert "Valid board: board: valid" in markdown and "| state (control) | fc_s |" in markdown
+
+
+def test_a_state_control_that_does_not_beat_random_makes_the_board_invalid(tmp_path):
+    runs = write_board(tmp_path / "runs", state_curves=("random", "avg2d_s"))
+    report = build_report([runs], tmp_path / "report", settings=Settings(resamples=200))
+    (verdict,) = report.verdicts
+    assert verdict.valid is False
+    assert "reaches only" in verdict.text and "is not separated from random/avg2d_s" in verdict.text
+    assert "**Board not valid**" in (tmp_path / "report" / "leaderboard.md").read_text()
+
+
+def test_a_board_without_a_state_control_says_it_cannot_tell(tmp_path):
+    for seed in (0, 1):
+        write_run(tmp_path / "runs", "plain", "random", "avg2d_s", seed, schema=2)
+    report = build_report([tmp_path / "runs"], tmp_path / "report", settings=Settings(resamples=200))
+    assert [v.valid for v in report.verdicts] == [None] and "no `state` control" in report.verdicts[0].text
+    row = json.loads((tmp_path / "report" / "leaderboard.json").read_text())["rows"][0]
+    assert row["auc"] is None  # no references: no normalised AUC

@@ -18,6 +18,8 @@ from pathlib import Path
 from offenc_bench.report.aggregate import (
     Entry,
     Settings,
+    Verdict,
+    board_verdicts,
     build_entries,
     identical_curve_warnings,
     pairwise_improvements,
@@ -59,6 +61,7 @@ class Report:
     figures: list[Figure]
     issues: list[Issue]
     warnings: list[str]  # rows that do not measure what their names say (identical curves)
+    verdicts: list[Verdict]  # per suite: can the board rank at its budget (the state control's rule)
 
 
 def build_report(
@@ -79,6 +82,8 @@ def build_report(
     columns = display_columns(rows, settings)
     meta = metadata(loaded.runs, settings, loaded.issues)
     meta["warnings"] = identical_curve_warnings(entries)
+    verdicts = board_verdicts(entries, settings)
+    meta["verdicts"] = [{"suite": v.suite, "valid": v.valid, "text": v.text} for v in verdicts]
     meta["probe_table"], meta["probe_units"] = probe_rows(entries), probe_units(entries)
     pairs = pairwise_improvements(entries, settings)
     out = Path(out)
@@ -97,4 +102,4 @@ def build_report(
         files.append(out / name)
     files += [path for figure in figures for path in (figure.png, figure.svg)]
     return Report(out=out, files=files, entries=entries, figures=figures, issues=loaded.issues,
-                  warnings=meta["warnings"])
+                  warnings=meta["warnings"], verdicts=verdicts)

@@ -34,6 +34,16 @@ from offenc_bench.stats import (
 
 #: The encoder the paper compares the offline-trained ones against (trained by the RL loss).
 END_TO_END = "e2e"
+#: The control row whose learning says what the budget allows (``controls: [{encoder: state, ...}]``).
+STATE_CONTROL = "state"
+#: The floor of the normalised AUC: the untrained encoder.
+RANDOM = "random"
+#: The validity rule: the state control's paper-view reward (median over seeds of its last-window mean) must
+#: reach this (at most 2 lane invasions and no collision per 400 steps)...
+VALID_REWARD = -5.0
+#: ... and P(state > random) must be above 1/2 at the lower end of its confidence interval.
+SEPARATED_P = 0.5
+
 #: For results written before ``head_tap`` was recorded: heads whose network reads the ``proj`` tap (every
 #: other built-in head reads ``fmap``). Newer results say which tap their head read.
 LEGACY_PROJ_HEAD_PREFIXES = ("pro1d",)
@@ -82,6 +92,9 @@ class Entry:
     baseline: str | None = None
     improvement: Interval | None = None  # P(this > baseline with the same head)
     identical_to: list[str] = field(default_factory=list)  # entries whose curves equal this one's, seed by seed
+    control: bool = False  # a control row (suite `controls:`): shown, never ranked
+    auc_by_route: dict[str, list[float]] = field(default_factory=dict)  # per route, each run's reward AUC
+    auc: Interval | None = None  # normalised AUC (random 0, state 1), IQM over runs x routes
 
     @property
     def key(self) -> tuple[str, str, str]:
@@ -90,6 +103,11 @@ class Entry:
     @property
     def name(self) -> str:
         return f"{self.encoder}/{self.head}"
+
+    @property
+    def label(self) -> str:
+        """The encoder as tables show it: controls say so."""
+        return f"{self.encoder} (control)" if self.control else self.encoder
 
     @property
     def probe_tap(self) -> str:
@@ -105,6 +123,19 @@ def per_route_rewards(run: RunResult, window: int = LAST_WINDOW) -> dict[str, fl
     for episode in tail:
         sums[str(episode["route_id"])].append(float(episode["reward"]))
     return {route: float(np.mean(values)) for route, values in sums.items()}
+
+
+def per_route_auc(run: RunResult) -> dict[str, float]:
+    """Per route, the area under the run's reward-vs-env-steps curve divided by its env steps: every env
+    step carries the reward of the episode it belongs to, so the value is ``sum(reward * steps) / sum(steps)``
+    over the route's training episodes. It counts the whole budget, so it separates entries that learn at
+    different speeds before any of them converges."""
+    totals: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
+    for e in run.episodes:
+        t = totals[str(e["route_id"])]
+        t[0] += float(e["reward"]) * float(e["steps"])
+        t[1] += float(e["steps"])
+    return {route: area / steps for route, (area, steps) in totals.items() if steps > 0}
 
 
 def per_route_scores(run: RunResult) -> dict[str, dict[str, float]]:
@@ -185,7 +216,13 @@ def build_entry(suite: str, encoder: str, head: str, runs: Sequence[RunResult], 
         reached=sum(r is not None for r in reached),
         reward_iqm=_interval(dict(reward_by_route), settings),
         reward_by_route=dict(reward_by_route),
+        control=any(r.control for r in runs),
     )
+    auc_by_route: dict[str, list[float]] = defaultdict(list)
+    for run in runs:
+        for route, value in per_route_auc(run).items():
+            auc_by_route[route].append(value)
+    entry.auc_by_route = dict(auc_by_route)
     score_strata: dict[str, dict[str, list[float]]] = {name: defaultdict(list) for name in SCORE_FIELDS}
     for run in runs:
         entry.records += len(run.records)
@@ -208,15 +245,102 @@ def build_entries(runs: Sequence[RunResult], settings: Settings | None = None) -
     for run in runs:
         groups[(run.suite_key, run.encoder_label, run.head_label)].append(run)
     entries = [build_entry(*key, group, settings) for key, group in groups.items()]
-    by_head = {(e.suite, e.head, e.encoder): e for e in entries}
+    by_head = {(e.suite, e.head, e.encoder): e for e in entries if not e.control}
     for entry in entries:
         base = baseline_for(entry, by_head, settings)
         if base is not None and base is not entry:
             entry.baseline = base.encoder
             entry.improvement = improvement(entry, base, settings)
+    for entry in entries:
+        entry.auc = normalised_auc(entry, entries, settings)
     flag_identical_curves(entries)
-    entries.sort(key=lambda e: (e.suite, -_sortable(e.last["reward"]), e.encoder, e.head))
+    entries.sort(key=rank_key)
     return entries
+
+
+def rank_key(entry: Entry) -> tuple:
+    """Rows of a suite best first, controls last (never ranked): by the normalised AUC where the suite has
+    both references, else by the paper-view reward."""
+    primary = entry.auc.value if entry.auc is not None else entry.last["reward"]
+    return (entry.suite, entry.control, -_sortable(primary), -_sortable(entry.last["reward"]), entry.encoder,
+            entry.head)
+
+
+def _size(head: str) -> str:
+    """A head's size suffix (``avg2d_xl`` -> ``xl``), to pair a pixel head with the state head of its size."""
+    return head.rsplit("_", 1)[-1] if "_" in head else ""
+
+
+def references_for(entry: Entry, entries: Sequence[Entry]) -> tuple[Entry | None, Entry | None]:
+    """The ``random`` row (same head, else any) and the ``state`` control (same head size, else any) of the
+    entry's suite: the 0 and the 1 of its normalised AUC."""
+    suite = [e for e in entries if e.suite == entry.suite]
+    randoms = [e for e in suite if e.encoder == RANDOM and not e.control]
+    states = [e for e in suite if e.encoder == STATE_CONTROL and e.control]
+    random = next((e for e in randoms if e.head == entry.head), randoms[0] if randoms else None)
+    state = next((e for e in states if _size(e.head) == _size(entry.head)), states[0] if states else None)
+    return random, state
+
+
+def normalised_auc(entry: Entry, entries: Sequence[Entry], settings: Settings) -> Interval | None:
+    """IQM over runs x routes of ``(auc - random_r) / (state_r - random_r)``, per route ``r`` the references'
+    mean AUC there (see :func:`references_for`), with the stratified bootstrap interval; None without
+    both references or where they do not differ."""
+    random, state = references_for(entry, entries)
+    if random is None or state is None:
+        return None
+    strata: dict[str, list[float]] = {}
+    for route, values in entry.auc_by_route.items():
+        lo, hi = random.auc_by_route.get(route), state.auc_by_route.get(route)
+        if not lo or not hi or abs(float(np.mean(hi)) - float(np.mean(lo))) < 1e-9:
+            continue
+        low, span = float(np.mean(lo)), float(np.mean(hi)) - float(np.mean(lo))
+        strata[route] = [(v - low) / span for v in values]
+    return _interval(strata, settings) if strata else None
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Whether a suite's board can rank at its budget: its state control learns and beats ``random``."""
+
+    suite: str
+    valid: bool | None  # None: the suite has no state control, so nobody can say
+    text: str
+
+
+def board_verdicts(entries: Sequence[Entry], settings: Settings) -> list[Verdict]:
+    """One :class:`Verdict` per suite (see :data:`VALID_REWARD`, :data:`SEPARATED_P`)."""
+    out = []
+    for suite in sorted({e.suite for e in entries}):
+        rows = [e for e in entries if e.suite == suite]
+        states = [e for e in rows if e.encoder == STATE_CONTROL and e.control]
+        randoms = [e for e in rows if e.encoder == RANDOM and not e.control]
+        if not states:
+            out.append(Verdict(suite, None, f"{suite}: no `state` control, so this board cannot say whether its "
+                                            "budget lets any agent learn the task (add `controls: [{encoder: "
+                                            "state, head: fc_s}]`)"))
+            continue
+        problems, facts = [], []
+        for state in states:
+            reward = state.last["reward"]
+            facts.append(f"{state.name} reaches {reward:.2f}")
+            if not reward >= VALID_REWARD:
+                problems.append(f"{state.name} reaches only {reward:.2f} < {VALID_REWARD:g}")
+            for random in randoms:
+                p = improvement(state, random, settings)
+                facts.append(f"P({state.name} > {random.name}) = {p.value:.2f} [{p.low:.2f}, {p.high:.2f}]")
+                if not p.low > SEPARATED_P:  # NaN (a single run per route) fails too
+                    problems.append(f"{state.name} is not separated from {random.name} "
+                                    f"(P = {p.value:.2f} [{p.low:.2f}, {p.high:.2f}])")
+        if not randoms:
+            problems.append("no `random` row to separate the state control from")
+        rule = (f"the state control's reward must reach {VALID_REWARD:g} and P(state > random) be above "
+                f"{SEPARATED_P:g} at the lower end of its {settings.confidence:.0%} interval")
+        if problems:
+            out.append(Verdict(suite, False, f"{suite}: NOT VALID at this budget: {'; '.join(problems)} ({rule})"))
+        else:
+            out.append(Verdict(suite, True, f"{suite}: valid: {'; '.join(facts)} ({rule})"))
+    return out
 
 
 def _curve_key(run: RunResult) -> str:
@@ -289,6 +413,7 @@ def pairwise_improvements(entries: Sequence[Entry], settings: Settings) -> list[
     for entry in entries:
         groups[(entry.suite, entry.head)].append(entry)
     for (suite, head), group in sorted(groups.items()):
+        group = [e for e in group if not e.control]  # controls are not compared with the entries
         for a in group:
             for b in group:
                 if a is b:
@@ -360,5 +485,21 @@ def rules(settings: Settings) -> dict[str, str]:
             "same width trained on the targets; raw pixels), and marks targets whose ridge penalty is an end of the "
             "grid."
         ),
-        "sorting": "Rows sorted by suite, then paper-view reward, best first.",
+        "normalised_auc": (
+            "Per run and route: the area under the reward-vs-env-steps curve over the whole budget, divided "
+            "by the env steps (each step carries its episode's reward: sum(reward x steps) / sum(steps) over "
+            "the route's training episodes). Normalised per route between the suite's `random` row (0, same "
+            "head when there is one) and its `state` control (1, same head size): (x - random) / (state - "
+            "random) with the references' mean over their runs. Each row: IQM over runs x routes with the "
+            f"same stratified bootstrap {pct} interval. It separates entries that learn at different speeds "
+            "before they converge."
+        ),
+        "validity": (
+            f"A board ranks only where its `state` control (privileged ground truth, FC head of the same size) "
+            f"learns at the budget: its paper-view reward reaches {VALID_REWARD:g} (at most 2 lane invasions "
+            f"and no collision per 400 steps) and P(state > random) is above {SEPARATED_P:g} at the lower end "
+            f"of its {pct} interval. Control rows are shown for reference and never ranked."
+        ),
+        "sorting": "Rows sorted by suite, then normalised AUC (the paper-view reward where a suite has no "
+                   "random row or state control), best first; control rows last.",
     }

@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import scipy.stats  # noqa: E402
 
 from offenc_bench.report.aggregate import END_TO_END, Entry, Settings  # noqa: E402
-from offenc_bench.stats import best_smoothed, median_curve, run_window  # noqa: E402
+from offenc_bench.stats import best_smoothed, median_curve, median_curve_over_steps, run_window  # noqa: E402
 
 #: Per-episode metrics the learning curves show, with their axis titles.
 CURVE_METRICS = (
@@ -79,10 +79,16 @@ def _curve(entry: Entry, metric: str, settings: Settings) -> dict[str, np.ndarra
 
 
 def _groups(entries: Sequence[Entry]) -> dict[tuple[str, str], list[Entry]]:
+    """Entries by suite and head; controls are not a group of their own (they are drawn as references)."""
     groups: dict[tuple[str, str], list[Entry]] = defaultdict(list)
     for entry in entries:
-        groups[(entry.suite, entry.head)].append(entry)
+        if not entry.control:
+            groups[(entry.suite, entry.head)].append(entry)
     return dict(sorted(groups.items()))
+
+
+def _controls(entries: Sequence[Entry], suite: str) -> list[Entry]:
+    return [e for e in entries if e.control and e.suite == suite]
 
 
 def learning_curves(entries: Sequence[Entry], out: Path, settings: Settings) -> list[Figure]:
@@ -93,15 +99,17 @@ def learning_curves(entries: Sequence[Entry], out: Path, settings: Settings) -> 
     for (suite, head), group in groups.items():
         fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(12.5, 3.6), layout="constrained")
         for ax, (metric, label) in zip(axes, CURVE_METRICS, strict=True):
-            for entry in sorted(group, key=lambda e: e.encoder):
+            for entry in [*sorted(group, key=lambda e: e.encoder), *_controls(entries, suite)]:
                 curve = _curve(entry, metric, settings)
-                colour = colours[entry.encoder]
+                colour = "black" if entry.control else colours[entry.encoder]
                 ax.plot(
                     curve["episode"],
                     curve["median"],
                     color=colour,
                     lw=1.6,
-                    label=f"{entry.encoder} ({len(entry.seeds)} seed{'s' if len(entry.seeds) != 1 else ''})",
+                    ls="--" if entry.control else "-",
+                    label=f"{entry.label}{f' {entry.head}' if entry.control else ''} "
+                          f"({len(entry.seeds)} seed{'s' if len(entry.seeds) != 1 else ''})",
                 )
                 if len(entry.runs) > 1:
                     ax.fill_between(
@@ -125,9 +133,40 @@ def learning_curves(entries: Sequence[Entry], out: Path, settings: Settings) -> 
                 f"Learning curves: head {head}",
                 "Median over seeds of each run's moving average (window: the paper view's "
                 "window), with the min-max band over seeds; runs cut to the shortest one. "
-                "The paper's Fig. 5.",
+                "Dashed black: control rows (never ranked). The paper's Fig. 5.",
             )
         )
+    return figures
+
+
+def reward_vs_env_steps(entries: Sequence[Entry], out: Path, settings: Settings) -> list[Figure]:
+    """One figure per suite: every row's smoothed reward against env steps (the budget's axis), controls
+    dashed, so a reader sees where the state control converges and whether the pixel rows still move."""
+    colours, figures = _colours(entries), []
+    suites = sorted({e.suite for e in entries})
+    for suite in suites:
+        group = sorted((e for e in entries if e.suite == suite), key=lambda e: (e.control, e.name))
+        fig, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
+        for entry in group:
+            runs = [[(e["steps"], e["reward"]) for e in run.episodes] for run in entry.runs]
+            curve = median_curve_over_steps(runs, _window(entry, settings))
+            colour = "black" if entry.control else colours[entry.encoder]
+            style = "--" if entry.control else ("-" if entry.head.endswith("_s") else ":")
+            ax.plot(curve["env_steps"], curve["median"], color=colour, ls=style, lw=1.6,
+                    label=f"{entry.label} {entry.head} ({len(entry.seeds)} seed{'s' if len(entry.seeds) != 1 else ''})")
+            if len(entry.runs) > 1:
+                ax.fill_between(curve["env_steps"], curve["low"], curve["high"], color=colour, alpha=0.12, lw=0)
+        ax.set_xlabel("env steps (all envs)")
+        ax.set_ylabel("episode reward (moving average)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=7, frameon=False)
+        ax.set_title("Reward against env steps" + (f" (suite {suite})" if len(suites) > 1 else ""))
+        name = "reward-vs-steps" + (f"-{_slug(suite)}" if len(suites) > 1 else "")
+        figures.append(_save(
+            fig, out, name, "Reward against env steps",
+            "Per run, each episode's moving-average reward (the paper view's window) at the env steps when it "
+            "ended; median over seeds on a common grid, min-max band. Dashed black: control rows.",
+        ))
     return figures
 
 
@@ -136,7 +175,7 @@ def heads_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -> li
     figures = []
     suites = sorted({e.suite for e in entries})
     for suite in suites:
-        group = [e for e in entries if e.suite == suite]
+        group = [e for e in entries if e.suite == suite and not e.control]
         encoders, heads = sorted({e.encoder for e in group}), sorted({e.head for e in group})
         if len(encoders) * len(heads) < 2:
             continue
@@ -245,7 +284,8 @@ def reward_iqm(entries: Sequence[Entry], out: Path, settings: Settings) -> list[
                 [low, high], [y, y], color=colours[entry.encoder], lw=5, alpha=0.45, solid_capstyle="butt"
             )
         ax.plot([value], [y], "o", color=colours[entry.encoder], ms=6)
-    ax.set_yticks(range(len(ordered)), [(f"{e.suite}: " if multi else "") + e.name for e in ordered])
+    ax.set_yticks(range(len(ordered)), [(f"{e.suite}: " if multi else "") + e.name + (" (control)" if e.control
+                                        else "") for e in ordered])
     ax.set_xlabel(f"reward IQM over runs x routes ({settings.confidence:.0%} stratified bootstrap CI)")
     ax.grid(axis="x", alpha=0.3)
     ax.set_title("Robust view: interquartile mean reward")
@@ -324,6 +364,7 @@ def write_figures(entries: Sequence[Entry], out: Path, settings: Settings) -> li
     """Every figure the entries support, written under ``out``."""
     with plt.rc_context(_RC):
         figures = []
-        for make in (learning_curves, heads_heatmap, e2e_vs_frozen, reward_iqm, probe_vs_score):
+        for make in (learning_curves, reward_vs_env_steps, heads_heatmap, e2e_vs_frozen, reward_iqm,
+                     probe_vs_score):
             figures.extend(make(entries, out, settings))
     return figures

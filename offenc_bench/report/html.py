@@ -22,6 +22,7 @@ body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; margin:
        padding: 0 16px; color: #1d2433; }
 h1 { font-size: 22px; margin-bottom: 4px; } h2 { font-size: 17px; margin-top: 28px; }
 .meta { color: #556; } .issues { background: #fff4e0; border-left: 4px solid #e6a23c; padding: 6px 12px; }
+.verdict-valid { background: #e8f6e8; border-left: 4px solid #2e8b57; padding: 6px 12px; }
 .warnings { background: #fde8e8; border-left: 4px solid #c0392b; padding: 6px 12px; color: #7b1d1d; }
 tr.flagged td { background: #fde8e8; color: #a31515; }
 .wrap { overflow-x: auto; }
@@ -142,6 +143,9 @@ def to_html(
 ) -> str:
     """The self-contained report page."""
     issues = ""
+    for verdict in meta.get("verdicts") or []:
+        style = {True: "verdict-valid", False: "warnings", None: "issues"}[verdict["valid"]]
+        issues += f'<div class="{style}"><b>Board:</b> {html.escape(verdict["text"])}</div>'
     if meta.get("warnings"):
         items = "".join(f"<li>{html.escape(w)}</li>" for w in meta["warnings"])
         issues += (f'<div class="warnings"><b>Warning: these rows do not measure what their names say:</b>'

@@ -96,6 +96,11 @@ class RunResult:
     def probe(self) -> dict[str, Any] | None:
         return self.data.get("probe")
 
+    @property
+    def control(self) -> bool:
+        """True for a control row of its suite (``controls:``, e.g. the ``state`` control): never ranked."""
+        return self.data.get("control") is True
+
 
 @dataclass(frozen=True)
 class Issue:
@@ -526,13 +531,14 @@ def find_inconsistencies(runs: Sequence[RunResult]) -> list[Issue]:
                     )
                 )
         seeds = sorted({run.seed for run in suite_runs})
-        encoders = sorted({e for e, _ in entries})
-        heads = sorted({h for _, h in entries})
-        excluded = _excluded_cells(suite_runs)
-        for encoder in encoders:
-            for head in heads:
-                if (encoder, head) in excluded:
-                    continue
+        matrix = [r for r in suite_runs if not r.control]  # controls are rows of their own, not matrix cells
+        encoders = sorted({r.encoder_label for r in matrix})
+        heads = sorted({r.head_label for r in matrix})
+        excluded = _excluded_cells(matrix)
+        cells = [(e, h) for e in encoders for h in heads if (e, h) not in excluded]
+        cells += sorted({(r.encoder_label, r.head_label) for r in suite_runs if r.control})
+        for encoder, head in cells:
+            if True:
                 have = sorted({r.seed for r in entries.get((encoder, head), [])})
                 missing = [s for s in seeds if s not in have]
                 if not missing:

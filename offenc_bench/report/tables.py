@@ -60,6 +60,7 @@ def flat_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
             "suite": e.suite,
             "encoder": e.encoder,
             "head": e.head,
+            "control": e.control,
             "seeds": len(e.seeds),
             "seed_list": " ".join(str(s) for s in e.seeds),
             "episodes": e.episodes,
@@ -72,6 +73,7 @@ def flat_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
             "threshold_reached_seeds": e.reached,
         }
         _put(row, "reward_iqm", e.reward_iqm)
+        _put(row, "auc", e.auc)
         row["vs"] = e.baseline
         _put(row, "p_improvement", e.improvement)
         if records:
@@ -131,7 +133,8 @@ def display_columns(rows: Sequence[dict[str, Any]], settings: Settings) -> list[
     suite = [Column("suite", lambda r: r["suite"], lambda r: r["suite"], numeric=False)]
     columns = [
         *(suite if len({r["suite"] for r in rows}) > 1 else []),
-        Column("encoder", lambda r: r["encoder"], lambda r: r["encoder"], numeric=False),
+        Column("encoder", lambda r: f"{r['encoder']} (control)" if r.get("control") else r["encoder"],
+               lambda r: r["encoder"], numeric=False),
         Column("head", lambda r: r["head"], lambda r: r["head"], numeric=False),
         Column("seeds", lambda r: str(r["seeds"]), lambda r: r["seeds"]),
         Column("episodes", lambda r: str(r["episodes"]), lambda r: r["episodes"]),
@@ -145,6 +148,8 @@ def display_columns(rows: Sequence[dict[str, Any]], settings: Settings) -> list[
             lambda r: "never" if r["episodes_to_threshold"] is None else f"{r['episodes_to_threshold']:.0f}",
             lambda r: r["episodes_to_threshold"],
         ),
+        *([Column(f"AUC random=0 state=1 [{pct} CI]", lambda r: fmt_interval(r, "auc"), lambda r: r["auc"])]
+          if any(r.get("auc") is not None for r in rows) else []),
         Column(f"reward IQM [{pct} CI]", lambda r: fmt_interval(r, "reward_iqm"), lambda r: r["reward_iqm"]),
         Column("vs", lambda r: r["vs"] or "", lambda r: r["vs"] or None, numeric=False),
         Column(
@@ -301,6 +306,9 @@ def to_markdown(
         f"{', '.join(str(v) for v in meta['schema_versions'])}; {meta['generated_by']}.",
         "",
     ]
+    for verdict in meta.get("verdicts") or []:
+        mark = {True: "Valid board", False: "**Board not valid**", None: "Validity unknown"}[verdict["valid"]]
+        lines += [f"{mark}: {_md_escape(verdict['text'])}", ""]
     if meta.get("warnings"):
         lines += ["**Warning: these rows do not measure what their names say:**", ""]
         lines += [f"- {_md_escape(w)}" for w in meta["warnings"]] + [""]
