@@ -132,6 +132,20 @@ def _parser() -> argparse.ArgumentParser:
                         help="bootstrap resamples for the confidence intervals (default: 2000)")
     report.add_argument("--seed", type=int, default=0, help="bootstrap random seed (default: 0)")
 
+    verify = commands.add_parser(
+        "verify", help="check this install: run a small fixed suite and compare it with the shipped reference",
+        description="Run the packaged verify suite (random avg2d_s and the state control on the quick suite's "
+                    "env, about a minute on 2 cores) into --out, read its results back through the report's "
+                    "checks and compare each run's episodes, reward curve, events and route records with the "
+                    "reference numbers shipped in the package, within the tolerances written there. Exit 0 on "
+                    "PASS, 1 on FAIL. Finished runs in --out are reused, so a result file edited by hand fails.")
+    verify.add_argument("--out", type=Path, default=Path("runs/verify"), help="results directory "
+                        "(default: runs/verify)")
+    verify.add_argument("--reference", type=Path, default=None,
+                        help="reference numbers to compare with (default: the packaged reference.json)")
+    verify.add_argument("--write-reference", type=Path, default=None, metavar="FILE",
+                        help="write the reference from these results instead of comparing (maintainers)")
+
     plugins = commands.add_parser("plugins", help="list installed plugins",
                                   description="List every registered encoder, head, env and algorithm.")
     plugins.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
@@ -194,6 +208,8 @@ def _main(argv: Sequence[str] | None) -> int:
             return _report(args)
         if args.command == "submit":
             return _submit(args)
+        if args.command == "verify":
+            return _verify(registry, args)
         return _run(registry, args)
     except (SuiteError, UsageError, CheckpointError) as err:
         console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
@@ -359,6 +375,50 @@ def _pretrain(registry, args) -> int:
           f" -> {summary.get('loss_end', float('nan')):.4g}; {summary.get('clips_per_s', float('nan')):.1f} clips/s "
           f"on {summary.get('device', '?')}")
     print(f"  curves: {out.with_name(out.stem + '.losses.csv')}, {out.with_name(out.stem + '.losses.png')}")
+    return 0
+
+
+def _verify(registry, args) -> int:
+    from offenc_bench.report.load import ReportError
+    from offenc_bench.results import process_commit
+    from offenc_bench.runner import run_suite
+    from offenc_bench.runs import write_atomic
+    from offenc_bench.verify import (
+        SUITE_RESOURCE,
+        compare,
+        format_checks,
+        load_measured,
+        load_reference,
+        packaged,
+        reference_document,
+    )
+
+    suite = load_suite(packaged(SUITE_RESOURCE), (), registry)
+    run_suite(suite, registry, args.out)
+    try:
+        measured = load_measured(args.out / suite.config.suite)
+    except ReportError as err:
+        console.print(f"[red]verify: FAIL[/]: {escape(str(err))}", highlight=False)
+        return 1
+    if args.write_reference is not None:
+        write_atomic(args.write_reference, json.dumps(reference_document(measured, process_commit()), indent=2) + "\n")
+        print(f"wrote the verify reference of {len(measured)} runs to {args.write_reference}")
+        return 0
+    try:
+        reference = load_reference(args.reference)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    checks = compare(reference, measured)
+    for line in format_checks(checks):
+        print(line)
+    failed = [c for c in checks if not c.passed]
+    source = f"reference of commit {reference.get('commit') or 'unknown'}"
+    if failed:
+        console.print(f"[red]verify: FAIL[/]: {len(failed)} of {len(checks)} numbers differ from the {source} "
+                      "beyond their tolerance (lines marked FAIL)", highlight=False)
+        return 1
+    console.print(f"[green]verify: PASS[/]: {len(checks)} numbers within tolerance of the {source}",
+                  highlight=False)
     return 0
 
 

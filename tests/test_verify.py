@@ -1,0 +1,89 @@
+"""``offenc-bench verify``: the comparison rules, and the whole command on its packaged suite."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+
+from offenc_bench.cli import main
+from offenc_bench.suite import load_suite
+from offenc_bench.verify import (
+    REFERENCE_RESOURCE,
+    SUITE_RESOURCE,
+    TOLERANCES,
+    compare,
+    load_reference,
+    packaged,
+    run_numbers,
+)
+
+NUMBERS = {
+    "episodes": 60,
+    "curve": [-34.0, -33.0, -30.0, -28.0],
+    "lane_invasions": 150,
+    "collisions": 50,
+    "records": {"RouteScenario_31": {"score_route": 5.0, "score_penalty": 0.6, "score_composed": 3.0}},
+}
+REFERENCE = {"suite": "verify", "commit": "abc", "tolerances": TOLERANCES, "runs": {"random/avg2d_s/s0": NUMBERS}}
+
+
+def test_identical_numbers_pass_and_each_kind_of_difference_fails():
+    assert all(c.passed for c in compare(REFERENCE, {"random/avg2d_s/s0": NUMBERS}))
+    for change, quantity in [
+        (lambda n: n["curve"].__setitem__(2, -20.0), "reward, quarter 3 of the episodes"),
+        (lambda n: n.__setitem__("episodes", 80), "episodes"),
+        (lambda n: n.__setitem__("collisions", 90), "collisions (sum)"),
+        (lambda n: n["records"]["RouteScenario_31"].__setitem__("score_composed", 30.0),
+         "route RouteScenario_31 score_composed"),
+    ]:
+        numbers = copy.deepcopy(NUMBERS)
+        change(numbers)
+        failed = [c.quantity for c in compare(REFERENCE, {"random/avg2d_s/s0": numbers}) if not c.passed]
+        assert failed == [quantity]
+    small = copy.deepcopy(NUMBERS)
+    small["curve"][0] += TOLERANCES["curve_reward_abs"] / 2  # inside the tolerance
+    assert all(c.passed for c in compare(REFERENCE, {"random/avg2d_s/s0": small}))
+    missing = compare(REFERENCE, {"other/avg2d_s/s0": NUMBERS})
+    assert [(c.run, c.quantity, c.passed) for c in missing] == [
+        ("random/avg2d_s/s0", "run present", False), ("other/avg2d_s/s0", "run in the reference", False)]
+
+
+def test_run_numbers_cut_the_curve_into_quarters():
+    episodes = [{"reward": float(-i), "lane_invasions": 1, "collisions": 0} for i in range(8)]
+    numbers = run_numbers({"episodes": episodes, "records": []})
+    assert numbers["curve"] == [-0.5, -2.5, -4.5, -6.5] and numbers["lane_invasions"] == 8
+
+
+def test_the_shipped_reference_covers_the_shipped_suite():
+    suite = load_suite(packaged(SUITE_RESOURCE))
+    reference = load_reference()
+    assert sorted(reference["runs"]) == sorted(f"{r.encoder.name}/{r.head.name}/s{r.seed}" for r in suite.runs())
+    assert reference["commit"] and not reference["commit"].endswith("+dirty")
+    assert set(reference["tolerances"]) == set(TOLERANCES)
+    assert packaged(REFERENCE_RESOURCE).is_file()
+
+
+@pytest.mark.slow
+def test_verify_passes_on_its_own_reference_and_fails_on_a_hand_edited_result(tmp_path, capsys):
+    out, reference = tmp_path / "verify", tmp_path / "reference.json"
+    assert main(["verify", "--out", str(out), "--write-reference", str(reference)]) == 0
+    assert main(["verify", "--out", str(out), "--reference", str(reference)]) == 0
+    assert "verify: PASS" in capsys.readouterr().err
+
+    # a number moved beyond its tolerance fails the comparison
+    moved = json.loads(reference.read_text())
+    moved["runs"]["random/avg2d_s/s0"]["curve"][0] += 10.0
+    reference.write_text(json.dumps(moved))
+    assert main(["verify", "--out", str(out), "--reference", str(reference)]) == 1
+    assert "FAIL random/avg2d_s/s0 reward, quarter 1 of the episodes" in capsys.readouterr().out
+
+    # a result edited by hand (finished runs are reused) fails its digest
+    result = next(out.glob("verify/random-*/result.json"))
+    data = json.loads(result.read_text())
+    data["episodes"][0]["reward"] = 0.0
+    result.write_text(json.dumps(data))
+    assert main(["verify", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "verify: FAIL" in err and str(result.name) in err and "digest" in err
