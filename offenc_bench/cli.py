@@ -394,10 +394,10 @@ def _verify(registry, args) -> int:
     )
 
     suite = load_suite(packaged(SUITE_RESOURCE), (), registry)
-    run_suite(suite, registry, args.out)
     try:
+        run_suite(suite, registry, args.out)  # finished runs are reread, digest checked
         measured = load_measured(args.out / suite.config.suite)
-    except ReportError as err:
+    except (ReportError, ValueError) as err:
         console.print(f"[red]verify: FAIL[/]: {escape(str(err))}", highlight=False)
         return 1
     if args.write_reference is not None:
