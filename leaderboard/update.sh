@@ -1,29 +1,60 @@
 #!/usr/bin/env bash
-# Run (or resume) the published leaderboard's suite and rebuild the page from its results.
+# Run (or resume) the published CPU boards and rebuild their pages.
 #
-#   leaderboard/update.sh            # from the repository root, after the README's install line
+#   leaderboard/update.sh                      # both boards, the encoder board first (from the repo root,
+#                                              # after the README's install line)
+#   leaderboard/update.sh head-board           # one board
+#   leaderboard/update.sh --partial [BOARD..]  # publish what has finished so far, without running anything
 #
-# Runs go to runs/leaderboard/ (not committed: checkpoints, TensorBoard logs); a rerun skips every finished
-# run, so an interrupted update resumes where it stopped, also from the runs already published in
-# leaderboard/runs/ (on a fresh clone the corpus is rendered again and, when every run of an encoder is
-# finished, its pretraining is not redone). When the suite has run to the end, leaderboard/runs/ is made
-# to hold exactly its current runs (the ids in runs/leaderboard/paper-cpu/runs.txt: result.json and
-# curves.csv of each; runs of an earlier version of the suite or code are dropped) and the report is
-# rebuilt over them and leaderboard/submissions/.
+# Board -> leaderboard directory: suites/encoder-board.yaml -> leaderboard/encoders/, suites/head-board.yaml ->
+# leaderboard/heads/. Each holds its runs (runs/<suite>/), accepted submissions (submissions/, see
+# `offenc-bench submit --leaderboard leaderboard/encoders`) and the report built over both.
+# Runs go to runs/leaderboard/ (not committed: checkpoints, corpus, logs; both boards share its corpus and
+# pretrained checkpoints); a rerun skips every finished run, so an interrupted update resumes where it
+# stopped, also from the runs already published in leaderboard/*/runs/ (copied back in first). When a board
+# has run to the end, its runs/<suite>/ is made to hold exactly its current runs (the ids in
+# runs/leaderboard/<suite>/runs.txt: result.json and curves.csv of each) and its page is rebuilt over them.
+# --partial copies every finished run of the board and builds its page with --allow-mixed, so a board that
+# takes several stretches of background compute can be committed as it lands; the page then says which
+# seeds are missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-suite=paper-cpu
-# Runs already published count as finished even on a fresh clone: seed runs/leaderboard with them.
-if [ -d "leaderboard/runs/$suite" ]; then
-  mkdir -p runs/leaderboard && cp -rn "leaderboard/runs/$suite" runs/leaderboard/
-fi
-.venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard "$@"
-fresh="leaderboard/runs/$suite.new"
-rm -rf "$fresh" && mkdir -p "$fresh"
-while read -r id; do
-  mkdir "$fresh/$id" && cp "runs/leaderboard/$suite/$id/result.json" "runs/leaderboard/$suite/$id/curves.csv" "$fresh/$id/"
-done < "runs/leaderboard/$suite/runs.txt"
-rm -rf "leaderboard/runs/$suite" && mv "$fresh" "leaderboard/runs/$suite"
-places=(leaderboard/runs)
-[ -d leaderboard/submissions ] && places+=(leaderboard/submissions)
-.venv/bin/offenc-bench report "${places[@]}" --out leaderboard
+partial=0
+if [ "${1:-}" = "--partial" ]; then partial=1; shift; fi
+boards=("$@")
+[ ${#boards[@]} -eq 0 ] && boards=(encoder-board head-board)
+page() {
+  case "$1" in
+    encoder-board) echo leaderboard/encoders ;;
+    head-board) echo leaderboard/heads ;;
+    *) echo "unknown board '$1' (boards: encoder-board, head-board)" >&2; exit 2 ;;
+  esac
+}
+for suite in "${boards[@]}"; do
+  out=$(page "$suite")
+  published="$out/runs/$suite"
+  places=("$out/runs")
+  [ -d "$out/submissions" ] && places+=("$out/submissions")
+  if [ "$partial" = 1 ]; then
+    mkdir -p "$published"
+    for dir in runs/leaderboard/"$suite"/*/; do
+      [ -f "$dir/result.json" ] || continue
+      id=$(basename "$dir")
+      mkdir -p "$published/$id" && cp "$dir/result.json" "$dir/curves.csv" "$published/$id/"
+    done
+    .venv/bin/offenc-bench report "${places[@]}" --out "$out" --allow-mixed
+    continue
+  fi
+  # Runs already published count as finished even on a fresh clone: seed runs/leaderboard with them.
+  if [ -d "$published" ]; then
+    mkdir -p "runs/leaderboard/$suite" && cp -rn "$published/." "runs/leaderboard/$suite/"
+  fi
+  .venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard
+  fresh="$published.new"
+  rm -rf "$fresh" && mkdir -p "$fresh"
+  while read -r id; do
+    mkdir "$fresh/$id" && cp "runs/leaderboard/$suite/$id/result.json" "runs/leaderboard/$suite/$id/curves.csv" "$fresh/$id/"
+  done < "runs/leaderboard/$suite/runs.txt"
+  rm -rf "$published" && mv "$fresh" "$published"
+  .venv/bin/offenc-bench report "${places[@]}" --out "$out"
+done

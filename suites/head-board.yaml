@@ -1,0 +1,39 @@
+# The CPU head board (leaderboard/heads/): the paper's heatmap, the six heads on three encoders (random, the
+# floor; MoCo and BYOL, the paper's best schemes), 3 seeds, the state control with the FC layers of both head
+# sizes beside them. Everything else is suites/encoder-board.yaml's (same env, budget, corpus, pretraining,
+# probe and PPO settings; the same --out shares its corpus and checkpoints), whose header lists every
+# departure from the paper.
+# Compute: about 5 CPU-hours on 2 cores (54 runs of ~5 min; the pretraining is the encoder board's).
+suite: head-board
+description: CPU head board - random, moco, byol (width 8) x 6 heads x 3 seeds + state controls, bullet 48 px, 100k env steps per run
+routes:
+  file: routes_training.xml
+  ids: ["31", "35", "46"]
+env:
+  name: bullet
+  options:
+    image_size: 48
+    max_steer: 0.35
+episode:
+  max_steps: 400
+  reward: {lane_invasion: -2.0, collision: -30.0}
+corpus: {dir: data/corpus-bullet-cpu, hours: 0.25, image_size: 48, video_seconds: 10, env: bullet}
+controls:
+  - {encoder: state, head: fc_s}
+  - {encoder: state, head: fc_xl}
+encoders:
+  - {name: random, options: {width: 8}}
+  - {name: moco, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
+  - {name: byol, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
+heads: [pro1d_s, pro1d_xl, avg1d_s, avg1d_xl, avg2d_s, avg2d_xl]
+probe: {data: data/corpus-bullet-cpu, clips: 512}
+algorithm:
+  name: ppo
+  options:
+    learning_rate: 1.0e-3
+    init_noise_std: 0.3
+    tensorboard: false
+seeds: [0, 1, 2]
+num_envs: 10
+budget:
+  env_steps: 100000
