@@ -50,6 +50,11 @@ for suite in "${boards[@]}"; do
     mkdir -p "runs/leaderboard/$suite" && cp -rn "$published/." "runs/leaderboard/$suite/"
   fi
   .venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard
+  # the pretraining loss curves of the boards' checkpoints (the checkpoints themselves stay in runs/)
+  mkdir -p leaderboard/pretraining
+  for curve in runs/leaderboard/checkpoints/*.losses.csv runs/leaderboard/checkpoints/*.losses.png; do
+    [ -f "$curve" ] && cp "$curve" leaderboard/pretraining/
+  done
   fresh="$published.new"
   rm -rf "$fresh" && mkdir -p "$fresh"
   while read -r id; do

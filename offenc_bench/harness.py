@@ -522,11 +522,11 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     label = f"encoder {spec.encoder.name}"
     if trainable:
         return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
-                            frame_interval=frame_interval), "references": references}
+                            frame_interval=frame_interval, targets=spec.probe.targets), "references": references}
     # what the encoder's probe depends on: not supervised_steps (that is the reference rows'), but the
     # probe's grid, targets and bootstrap, so a change to them is not served from an old cache file
     key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
-                      "probe": spec.probe.model_dump(exclude={"supervised_steps"}), "rule": RULE,
+                      "probe": spec.probe.model_dump(exclude={"supervised_steps"}, exclude_none=True), "rule": RULE,
                       "ridges": list(RIDGES), "targets": list(PROBE_TARGETS), "resamples": RESAMPLES,
                       "data": fingerprint,
                       "image_size": image_size, "frame_interval": frame_interval}, sort_keys=True)
@@ -534,7 +534,7 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     if file.is_file():
         return {**json.loads(file.read_text()), "references": references}
     probe = run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
-                      frame_interval=frame_interval)
+                      frame_interval=frame_interval, targets=spec.probe.targets)
     write_json_atomic(file, probe)
     return {**probe, "references": references}
 

@@ -241,12 +241,15 @@ EDGE_MEANING = {
 def score_taps(
     label: str, train_x: Mapping[str, np.ndarray], train_y: np.ndarray, test_x: Mapping[str, np.ndarray],
     test_y: np.ndarray, train_videos: np.ndarray, test_videos: np.ndarray,
+    counted: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """The probe of each feature tap: ``r2`` (per tap, ``ridge`` = the largest per-target strength and
-    R^2 per target), ``ci`` (``[low, high]`` per tap and target, null with fewer than two held-out
-    videos), ``ridges`` (per tap and target) and ``ridge_at_edge`` (per tap, the targets whose strength
-    is an end of the grid and which end); warns with :class:`ProbeWarning` for every such target.
-    ``label`` names what was probed, for the warnings."""
+    """The probe of each feature tap: ``r2`` (per tap, ``ridge`` = the largest per-target strength of the
+    counted targets and R^2 per target), ``ci`` (``[low, high]`` per tap and target, null with fewer than
+    two held-out videos), ``ridges`` (per tap and target) and ``ridge_at_edge`` (per tap, the targets whose
+    strength is an end of the grid and which end); warns with :class:`ProbeWarning` for every such counted
+    target. ``label`` names what was probed, for the warnings. ``counted`` (default all of
+    :data:`PROBE_TARGETS`) are the targets the summary counts; every target is still fitted and reported."""
+    counted = list(counted or PROBE_TARGETS)
     out: dict[str, dict[str, Any]] = {"r2": {}, "ci": {}, "ridges": {}, "ridge_at_edge": {}}
     intervals = len(np.unique(test_videos)) >= 2
     if not intervals:
@@ -254,7 +257,8 @@ def score_taps(
                       ProbeWarning, stacklevel=2)
     for tap in train_x:
         fit = linear_probe(train_x[tap], train_y, test_x[tap], test_y, groups=train_videos)
-        out["r2"][tap] = {"ridge": float(fit.ridges.max()),
+        ridge = max(float(v) for t, v in zip(PROBE_TARGETS, fit.ridges, strict=True) if t in counted)
+        out["r2"][tap] = {"ridge": ridge,
                           **{t: round(float(v), 4) for t, v in zip(PROBE_TARGETS, fit.r2, strict=True)}}
         if intervals:
             low, high = bootstrap_r2(fit.test_y, fit.prediction, test_videos)
@@ -268,11 +272,14 @@ def score_taps(
         edges = {t: edge for t, v in zip(PROBE_TARGETS, fit.ridges, strict=True) if (edge := edge_of_grid(v))}
         out["ridge_at_edge"][tap] = edges
         for target, edge in edges.items():
+            if target not in counted:
+                continue  # a target the suite does not count (see its probe.targets): no warning
             warnings.warn(
                 f"probe of {label}, tap {tap}, target {target}: the chosen ridge strength "
                 f"{out['ridges'][tap][target]:g} is the {edge} of the grid: {EDGE_MEANING[edge]}",
                 ProbeWarning, stacklevel=2,
             )
+    out["targets"] = counted
     return out
 
 
@@ -359,11 +366,12 @@ def probe_entry(data: str | Path, probe: ProbeData, scores: Mapping[str, Any]) -
 
 def run_probe(
     encoder: torch.nn.Module, data: str | Path, clips: int, image_size: int, probe: ProbeData | None = None,
-    label: str | None = None, frame_interval: float | None = None,
+    label: str | None = None, frame_interval: float | None = None, targets: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Probe ``encoder`` on a corpus: ``clips`` training clips, a quarter as many from its val split
     (``probe``: those clips, already loaded by :func:`load_probe_data`; ``label``: what the warnings call
-    the encoder; ``frame_interval``: seconds between a clip's frames, the env's step).
+    the encoder; ``frame_interval``: seconds between a clip's frames, the env's step; ``targets``: the
+    targets its summary counts, see :func:`score_taps`).
 
     Returns the result's ``probe`` entry: the rule, the corpus, the targets' units, the clip and video
     counts, the bootstrap settings and per tap and target the held-out R^2 (``r2``, with the largest
@@ -375,5 +383,5 @@ def run_probe(
     n, m = len(probe.train_y), len(probe.test_y)
     scores = score_taps(label or f"encoder {type(encoder).__name__}", {k: v[:n] for k, v in train_x.items()},
                         probe.train_y, {k: v[:m] for k, v in test_x.items()}, probe.test_y, probe.train_videos,
-                        probe.test_videos)
+                        probe.test_videos, counted=targets)
     return probe_entry(data, probe, scores)

@@ -168,6 +168,19 @@ class ProbeConfig(_Strict):
     clips: int = Field(256, ge=16, le=100_000, description="training clips; a quarter as many held out")
     supervised_steps: int = Field(600, ge=1, le=100_000, description="training steps (32 clips each) of the "
                                   "supervised reference row (offenc_bench.probe_references)")
+    targets: list[str] | None = Field(None, min_length=1, description="the targets the probe's summary counts "
+                                      "(mean R^2, ridge, warnings); default all of offenc_bench.probe.PROBE_TARGETS")
+
+    @field_validator("targets")
+    @classmethod
+    def _known_targets(cls, value: list[str] | None) -> list[str] | None:
+        from offenc_bench.probe import PROBE_TARGETS
+
+        if value is not None:
+            unknown = [t for t in value if t not in PROBE_TARGETS]
+            if unknown or len(set(value)) != len(value):
+                raise ValueError(f"targets must be distinct names of {', '.join(PROBE_TARGETS)}, got {value}")
+        return value
 
 
 class EvaluationConfig(_Strict):
@@ -318,7 +331,7 @@ class RunSpec:
         if self.checkpoint_id is not None:
             config["encoder_checkpoint"] = self.checkpoint_id
         if self.probe is not None:  # only when asked for, so runs without a probe keep their ids
-            config["probe"] = self.probe.model_dump()
+            config["probe"] = self.probe.model_dump(exclude_none=True)  # no `targets`: ids as before it
         return config  # not `exclude`: a new rule must not change the ids of the cells it leaves alone
 
 

@@ -128,6 +128,37 @@ def test_a_pure_noise_target_is_flagged_at_the_edge_of_the_grid():
     assert abs(out["r2"]["x"]["road_offset"]) < 0.05 and out["r2"]["x"]["lateral_offset"] > 0.5
 
 
+def test_a_target_the_suite_does_not_count_stays_in_the_table_but_out_of_the_summary(recwarn):
+    rng = np.random.default_rng(3)
+    videos = np.repeat(np.arange(40), 10)
+    x = rng.normal(size=(400, 30))
+    signal = x[:, :3] @ rng.normal(size=(3, 3))
+    y = np.column_stack([signal + 0.5 * rng.normal(size=(400, 3)), rng.normal(size=400)])  # road_offset: noise
+    train, test = videos < 30, videos >= 30
+    counted = ["lateral_offset", "heading_error", "gap_ahead"]
+    out = score_taps("a test", {"x": x[train]}, y[train], {"x": x[test]}, y[test], videos[train], videos[test],
+                     counted=counted)
+    assert not [w for w in recwarn if issubclass(w.category, ProbeWarning)]  # the noise target is not counted
+    assert out["targets"] == counted and out["ridge_at_edge"]["x"] == {"road_offset": "largest"}
+    assert out["r2"]["x"]["ridge"] < max(RIDGES)  # the largest penalty of the counted targets
+    assert set(out["r2"]["x"]) == set(PROBE_TARGETS) | {"ridge"}  # every target is still reported
+
+    from offenc_bench.report.aggregate import probe_values
+
+    values = probe_values(out)
+    assert values["x"] == pytest.approx(np.mean([out["r2"]["x"][t] for t in counted]))
+    assert "x.road_offset" in values
+
+
+def test_probe_targets_must_be_known_and_distinct():
+    from offenc_bench.suite import ProbeConfig
+
+    assert ProbeConfig(data="d", targets=["lateral_offset"]).targets == ["lateral_offset"]
+    for bad in (["lateral"], ["heading_error", "heading_error"], []):
+        with pytest.raises(ValueError):
+            ProbeConfig(data="d", targets=bad)
+
+
 def test_the_bootstrap_interval_holds_the_estimate_and_resamples_videos_not_clips():
     rng = np.random.default_rng(4)
     videos = np.repeat(np.arange(20), 5)

@@ -159,14 +159,17 @@ def probe_tap(result: Mapping[str, Any]) -> str:
 
 
 def probe_values(probe: dict[str, Any] | None) -> dict[str, float]:
-    """``tap`` (mean R^2 over targets) and ``tap.target`` values of one run's probe."""
+    """``tap`` (mean R^2 over the counted targets: the probe's ``targets``, all for probes without it) and
+    ``tap.target`` values (every target) of one run's probe."""
     if not probe:
         return {}
     values = {}
+    counted = probe.get("targets")
     for tap, targets in (probe.get("r2") or {}).items():
         numbers = {t: float(v) for t, v in targets.items() if t != "ridge"}
-        if numbers:
-            values[tap] = float(np.mean(list(numbers.values())))
+        mean_of = [v for t, v in numbers.items() if counted is None or t in counted]
+        if mean_of:
+            values[tap] = float(np.mean(mean_of))
             values.update({f"{tap}.{t}": v for t, v in numbers.items()})
     return values
 

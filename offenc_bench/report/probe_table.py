@@ -78,8 +78,9 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
                 for key, reference in (p.get("references") or {}).items():
                     references.setdefault(key, []).append(reference)
             encoder_rows += [_row(suite, encoder, tap, "encoder", probes) for tap in probes[0]["r2"]]
-        encoder_rows.sort(key=lambda r: -np.mean([v for k, v in r.items() if k in _targets(r) and v is not None]
-                                                 or [-np.inf]))
+        counted = next((p.get("targets") for ps in by_encoder.values() for p in ps if p.get("targets")), None)
+        encoder_rows.sort(key=lambda r: -np.mean([v for k, v in r.items() if k in _targets(r) and v is not None
+                                                  and (counted is None or k in counted)] or [-np.inf]))
         top, bottom = [], []
         for key, found in references.items():
             name, place = REFERENCES.get(key, (f"{key} (reference)", 2))
@@ -87,6 +88,8 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
                 width = f" w{reference['width']}" if len(_distinct(found)) > 1 and "width" in reference else ""
                 made = [_row(suite, name + width, tap, "reference", [reference]) for tap in reference["r2"]]
                 (top if place == 0 else bottom).extend(made)
+        for row in top + encoder_rows + bottom:
+            row["counted"] = counted
         rows += top + encoder_rows + bottom
     return rows
 
@@ -106,7 +109,9 @@ def _cell(row: dict[str, Any], target: str) -> str:
 
 def _header(rows: Sequence[dict[str, Any]], units: dict[str, str]) -> tuple[list[str], list[str]]:
     targets = _targets(rows[0])
-    titles = [f"{t.replace('_', ' ')} ({units[t]})" if t in units else t.replace("_", " ") for t in targets]
+    counted = rows[0].get("counted")
+    titles = [(f"{t.replace('_', ' ')} ({units[t]})" if t in units else t.replace("_", " "))
+              + (" (not counted)" if counted is not None and t not in counted else "") for t in targets]
     return targets, titles
 
 
@@ -114,7 +119,9 @@ NOTE = ("Held-out R^2 [95% bootstrap interval over the held-out videos] per feat
         "brackets), between two reference rows on the same clips: the backbone trained on the targets "
         "(above) and raw pixels (below); an encoder reads as well as its row sits between them. "
         "(ridge max): the penalty chosen for that target is the grid's largest, so the probe predicts about "
-        "the training mean and the R^2 says nothing about the features; (ridge min): the grid's smallest.")
+        "the training mean and the R^2 says nothing about the features; (ridge min): the grid's smallest. "
+        "Targets marked (not counted) are left out of the mean R^2 columns of the leaderboard by the suite's "
+        "probe.targets (its header says why).")
 
 
 def probe_markdown(rows: Sequence[dict[str, Any]], units: dict[str, str] | None = None) -> list[str]:
