@@ -112,13 +112,19 @@ def test_the_supervised_reference_beats_random_features_and_raw_pixels(synthetic
     assert set(references["pixels"]["ci"]["pixels"]) == set(PROBE_TARGETS)
 
 
-def test_a_pure_noise_target_is_flagged_at_the_edge_of_the_grid():
+def noise_target_data():
+    """Features with three linear targets and a pure-noise road_offset; 30 train and 10 test videos."""
     rng = np.random.default_rng(3)
     videos = np.repeat(np.arange(40), 10)
     x = rng.normal(size=(400, 30))
     signal = x[:, :3] @ rng.normal(size=(3, 3))
     y = np.column_stack([signal + 0.5 * rng.normal(size=(400, 3)), rng.normal(size=400)])  # road_offset: noise
     train, test = videos < 30, videos >= 30
+    return x, y, videos, train, test
+
+
+def test_a_pure_noise_target_is_flagged_at_the_edge_of_the_grid():
+    x, y, videos, train, test = noise_target_data()
     with pytest.warns(ProbeWarning, match="target road_offset.*largest of the grid"):
         out = score_taps("a test", {"x": x[train]}, y[train], {"x": x[test]}, y[test], videos[train],
                          videos[test])
@@ -129,12 +135,7 @@ def test_a_pure_noise_target_is_flagged_at_the_edge_of_the_grid():
 
 
 def test_a_target_the_suite_does_not_count_stays_in_the_table_but_out_of_the_summary(recwarn):
-    rng = np.random.default_rng(3)
-    videos = np.repeat(np.arange(40), 10)
-    x = rng.normal(size=(400, 30))
-    signal = x[:, :3] @ rng.normal(size=(3, 3))
-    y = np.column_stack([signal + 0.5 * rng.normal(size=(400, 3)), rng.normal(size=400)])  # road_offset: noise
-    train, test = videos < 30, videos >= 30
+    x, y, videos, train, test = noise_target_data()
     counted = ["lateral_offset", "heading_error", "gap_ahead"]
     out = score_taps("a test", {"x": x[train]}, y[train], {"x": x[test]}, y[test], videos[train], videos[test],
                      counted=counted)
