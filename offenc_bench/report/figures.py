@@ -159,7 +159,7 @@ def reward_vs_env_steps(entries: Sequence[Entry], out: Path, settings: Settings)
         ax.set_xlabel("env steps (all envs)")
         ax.set_ylabel("episode reward (moving average)")
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize=7, frameon=False)
+        ax.legend(loc="best", fontsize=7, frameon=False)
         ax.set_title("Reward against env steps" + (f" (suite {suite})" if len(suites) > 1 else ""))
         name = "reward-vs-steps" + (f"-{_slug(suite)}" if len(suites) > 1 else "")
         figures.append(_save(
