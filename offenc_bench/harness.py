@@ -474,7 +474,7 @@ def execute_run(
     probe = None
     if spec.probe is not None and encoder_spec.observation == "frames":  # after training: for e2e this probes the encoder the RL loss trained
         probe = probe_encoder(spec, encoder, encoder_spec.trainable, int(probe_env.observation_space.shape[0]),
-                              Path(out) / PROBE_DIR, env_frame_interval(probe_env.metadata))
+                              Path(out) / PROBE_DIR, env_frame_interval(probe_env.metadata), head.tap)
     result = build_result(
         run_id=run_id(spec),
         config=spec.resolved_config(),
@@ -501,12 +501,14 @@ def execute_run(
 
 
 def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, image_size: int,
-                  cache: Path, frame_interval: float | None = None) -> dict[str, Any]:
-    """The run's linear probe (:func:`offenc_bench.probe.run_probe`).
+                  cache: Path, frame_interval: float | None = None, tap: str = "fmap") -> dict[str, Any]:
+    """The run's linear probe (:func:`offenc_bench.probe.run_probe`) of ``tap``, the feature tap its head
+    reads (a board of ``avg2d`` heads is not judged by a ``proj`` no head of it reads).
 
-    A frozen encoder is the same for every head and seed of its entry, so its probe is computed once and
-    cached in ``cache`` under a hash of the encoder entry, its checkpoint, the probe settings and rule, the
-    corpus' fingerprint and the image size; an encoder the RL loss trained (``e2e``) is probed every run.
+    A frozen encoder is the same for every head and seed of its entry, so its probe of a tap is computed
+    once and cached in ``cache`` under a hash of the encoder entry, its checkpoint, the tap, the probe
+    settings and rule, the corpus' fingerprint and the image size; an encoder the RL loss trained (``e2e``)
+    is probed every run.
     The entry's ``references`` are the probe's two reference rows for this corpus, image size and width
     (:func:`offenc_bench.probe_references.cached_references`, cached in ``cache`` too). Clips take frames
     ``frame_interval`` seconds apart: the env's step, the RL frame stack's time scale.
@@ -522,19 +524,20 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     label = f"encoder {spec.encoder.name}"
     if trainable:
         return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
-                            frame_interval=frame_interval, targets=spec.probe.targets), "references": references}
+                            frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap]),
+                "references": references}
     # what the encoder's probe depends on: not supervised_steps (that is the reference rows'), but the
     # probe's grid, targets and bootstrap, so a change to them is not served from an old cache file
     key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
                       "probe": spec.probe.model_dump(exclude={"supervised_steps"}, exclude_none=True), "rule": RULE,
                       "ridges": list(RIDGES), "targets": list(PROBE_TARGETS), "resamples": RESAMPLES,
                       "data": fingerprint,
-                      "image_size": image_size, "frame_interval": frame_interval}, sort_keys=True)
-    file = cache / f"{spec.encoder.name}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
+                      "image_size": image_size, "frame_interval": frame_interval, "tap": tap}, sort_keys=True)
+    file = cache / f"{spec.encoder.name}-{tap}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():
         return {**json.loads(file.read_text()), "references": references}
     probe = run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
-                      frame_interval=frame_interval, targets=spec.probe.targets)
+                      frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
     write_json_atomic(file, probe)
     return {**probe, "references": references}
 

@@ -367,11 +367,13 @@ def probe_entry(data: str | Path, probe: ProbeData, scores: Mapping[str, Any]) -
 def run_probe(
     encoder: torch.nn.Module, data: str | Path, clips: int, image_size: int, probe: ProbeData | None = None,
     label: str | None = None, frame_interval: float | None = None, targets: Sequence[str] | None = None,
+    taps: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Probe ``encoder`` on a corpus: ``clips`` training clips, a quarter as many from its val split
     (``probe``: those clips, already loaded by :func:`load_probe_data`; ``label``: what the warnings call
     the encoder; ``frame_interval``: seconds between a clip's frames, the env's step; ``targets``: the
-    targets its summary counts, see :func:`score_taps`).
+    targets its summary counts, see :func:`score_taps`; ``taps``: the feature taps to probe, default every
+    tap the encoder returns that the probe reads).
 
     Returns the result's ``probe`` entry: the rule, the corpus, the targets' units, the clip and video
     counts, the bootstrap settings and per tap and target the held-out R^2 (``r2``, with the largest
@@ -380,6 +382,11 @@ def run_probe(
     """
     probe = probe or load_probe_data(data, clips, image_size, frame_interval)
     train_x, test_x = encode(encoder, probe.train_clips), encode(encoder, probe.test_clips)
+    if taps is not None:
+        missing = sorted(set(taps) - set(train_x))
+        if missing:
+            raise ValueError(f"cannot probe taps {missing}: the encoder's probe features are {sorted(train_x)}")
+        train_x, test_x = ({k: v for k, v in x.items() if k in taps} for x in (train_x, test_x))
     n, m = len(probe.train_y), len(probe.test_y)
     scores = score_taps(label or f"encoder {type(encoder).__name__}", {k: v[:n] for k, v in train_x.items()},
                         probe.train_y, {k: v[:m] for k, v in test_x.items()}, probe.test_y, probe.train_videos,

@@ -201,15 +201,19 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
         probe: {data: corpus, clips: 64, supervised_steps: 3}
         """))
     assert main(["run", str(suite), "--out", str(tmp_path / "out")]) == 0
-    first, second = sorted((tmp_path / "out" / "probe-tiny").glob("*/result.json"))
-    probe = json.loads(first.read_text())["probe"]
-    # the frozen encoder is the same under both heads: probed once, cached, the same numbers in both results
-    assert len(list((tmp_path / "out" / "probes").glob("random-*.json"))) == 1
+    results = [json.loads(f.read_text()) for f in (tmp_path / "out" / "probe-tiny").glob("*/result.json")]
+    by_head = {r["head"]: r["probe"] for r in results}
+    # each run probes the tap its head reads; a frozen encoder's probe of a tap is computed once and cached
+    assert {head: set(p["r2"]) for head, p in by_head.items()} == {"avg1d_s": {"fmap"}, "pro1d_s": {"proj"}}
+    assert sorted(f.name.split("-")[1] for f in (tmp_path / "out" / "probes").glob("random-*.json")) == [
+        "fmap", "proj"]
     assert len(list((tmp_path / "out" / "probes").glob("references-*.json"))) == 1  # per corpus, size, width
-    assert json.loads(second.read_text())["probe"] == probe
+    assert by_head["avg1d_s"]["references"] == by_head["pro1d_s"]["references"]
+    probe = {**by_head["avg1d_s"], "r2": {**by_head["avg1d_s"]["r2"], **by_head["pro1d_s"]["r2"]},
+             "ci": {**by_head["avg1d_s"]["ci"], **by_head["pro1d_s"]["ci"]},
+             "ridge_at_edge": {**by_head["avg1d_s"]["ridge_at_edge"], **by_head["pro1d_s"]["ridge_at_edge"]}}
     assert probe["clips"] == {"train": 64, "val": 16} and probe["videos"]["val"] >= 2
     assert probe["stride"] == 2  # the env steps every 0.2 s, the corpus has 10 fps: one time scale
-    assert set(probe["r2"]) == {"proj", "fmap"}
     assert probe["units"] == dict.fromkeys(PROBE_TARGETS, "px")  # the top-down view: all in pixels
     for tap, scores in probe["r2"].items():
         assert set(PROBE_TARGETS) | {"ridge"} == set(scores) and scores["ridge"] in RIDGES

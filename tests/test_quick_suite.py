@@ -25,7 +25,7 @@ def test_quick_suite_learns_within_its_budget(tmp_path):
     for result in results:
         # 256 training clips drawn from the corpus' 66 training videos; every one of its 21 held-out videos
         assert result["probe"]["videos"] == {"train": 64, "val": 21}
-        assert set(result["probe"]["r2"]) == {"proj", "fmap"}
+        assert set(result["probe"]["r2"]) == {"fmap"}  # the tap avg2d_s reads
         assert set(result["probe"]["references"]) == {"pixels", "supervised"}
     rows = {row.encoder: row for row in build_rows(results)}
     # The spatial head on the random encoder learns to keep its lane: its last third of episodes is

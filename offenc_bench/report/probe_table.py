@@ -77,7 +77,9 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
             for p in by_encoder[encoder]:
                 for key, reference in (p.get("references") or {}).items():
                     references.setdefault(key, []).append(reference)
-            encoder_rows += [_row(suite, encoder, tap, "encoder", probes) for tap in probes[0]["r2"]]
+            taps = sorted({tap for p in probes for tap in p["r2"]}, key=lambda t: (t != "proj", t))
+            encoder_rows += [_row(suite, encoder, tap, "encoder", [p for p in probes if tap in p["r2"]])
+                             for tap in taps]
         counted = next((p.get("targets") for ps in by_encoder.values() for p in ps if p.get("targets")), None)
         encoder_rows.sort(key=lambda r: -np.mean([v for k, v in r.items() if k in _targets(r) and v is not None
                                                   and (counted is None or k in counted)] or [-np.inf]))
