@@ -15,6 +15,7 @@ from offenc_bench.stats import (
     episodes_to_threshold,
     iqm,
     median_curve,
+    median_curve_over_steps,
     median_of,
     moving_average,
     probability_of_improvement,
@@ -109,6 +110,19 @@ def test_median_of_moving_averages_over_seeds():
     assert curve["low"].tolist() == [1.0, 2.0, 2.0, 2.0]
     assert curve["high"].tolist() == [3.0, 4.0, 6.0, 8.0]
     assert len(median_curve([], window=2)["median"]) == 0
+
+
+def test_reward_against_env_steps_places_each_episode_at_its_end_and_cuts_to_the_shortest_run():
+    # run a: four episodes of 100 steps (ends 100..400); run b: two of 200 steps (ends 200, 400)
+    a = [(100, -30.0), (100, -20.0), (100, -10.0), (100, 0.0)]
+    b = [(200, -30.0), (200, -10.0)]
+    curve = median_curve_over_steps([a, b], window=1, points=3)
+    assert curve["env_steps"].tolist() == [200.0, 300.0, 400.0]  # from the latest first end to the earliest last
+    # at 200 steps: a -20, b -30; at 300: a -10, b halfway (-20); at 400: a 0, b -10
+    assert curve["median"].tolist() == pytest.approx([-25.0, -15.0, -5.0])
+    assert curve["low"].tolist() == pytest.approx([-30.0, -20.0, -10.0])
+    assert curve["high"].tolist() == pytest.approx([-20.0, -10.0, 0.0])
+    assert len(median_curve_over_steps([], window=3)["median"]) == 0
 
 
 def test_median_of_counts_never_as_infinitely_late():
