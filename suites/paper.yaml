@@ -50,6 +50,9 @@
 # - aggregation: each run's reward is smoothed (mean over the last 100 episodes), then the median is
 #   taken over seeds. The paper plots medians over seeds of smoothed curves without saying which comes
 #   first; taking the median per episode and then smoothing gives slightly different numbers.
+# - a control the paper does not have: `state` (`controls:`), PPO with the FC layers of each head size
+#   (fc_s, fc_xl) on the env's ground truth instead of pixels, never ranked; the report says whether it
+#   learns at the budget (the board's validity verdict).
 # - the global record: CARLA leaderboard 1.0's (statistics_manager.compute_global_statistics), with
 #   scores_std_dev; our episodes end at a collision, where CARLA drives on.
 suite: paper
@@ -74,6 +77,9 @@ encoders:
   - {name: vae, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 64, image_size: 128, beta: 1.0, reduction: clip}}
   - {name: yolopv2, options: {preset: paper}, pretrain: {data: data/corpus, steps: 100000, batch_size: 32, image_size: 128}}
 heads: [pro1d_s, pro1d_xl, avg1d_s, avg1d_xl, avg2d_s, avg2d_xl]
+controls:
+  - {encoder: state, head: fc_s}
+  - {encoder: state, head: fc_xl}
 # DPC and YOLOPv2 train no projection layer, so they have no proj tap for the pro1d heads.
 exclude:
   - {encoder: dpc, head: "pro1d_*"}

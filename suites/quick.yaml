@@ -9,6 +9,8 @@
 #   per run instead of 1800 episodes.
 # - one seed and one small head (avg2d_s, which keeps the 4x4 spatial map); encoders `random` and `vae`
 #   only (e2e trains the encoder by backprop: ~27 env steps/s on this CPU, too slow for a smoke run).
+# - the `state` control beside them (fc_s on the env's ground truth, never ranked): with one seed the
+#   report's validity verdict cannot pass (no interval), but the row shows what the budget allows.
 # - pretraining: the VAE trains for 60 steps of 16 clips (960 clips, ~40 s) on a 7-minute
 #   corpus that `run` renders first into suites/data/corpus-quick (87 videos of 5 s, 64 px, each with
 #   its own look, none the RL env's); the paper trained for days on BDD100K. The linear probe (R^2 of
@@ -37,6 +39,8 @@ encoders:
   - {name: random, options: {width: 16}}
   - {name: vae, options: {width: 16}, pretrain: {data: data/corpus-quick, steps: 60, batch_size: 16}}
 heads: [avg2d_s]
+controls:
+  - {encoder: state, head: fc_s}
 probe: {data: data/corpus-quick, clips: 256, supervised_steps: 150}
 algorithm:
   name: ppo

@@ -17,12 +17,13 @@ REPO = Path(__file__).resolve().parents[1]
 def test_quick_suite_learns_within_its_budget(tmp_path):
     assert main(["run", str(REPO / "suites" / "quick.yaml"), "--out", str(tmp_path)]) == 0
     results = [load_result(p) for p in find_results(tmp_path)]
-    assert {(r["encoder"], r["head"]) for r in results} == {("random", "avg2d_s"), ("vae", "avg2d_s")}
+    assert {(r["encoder"], r["head"]) for r in results} == {("random", "avg2d_s"), ("vae", "avg2d_s"),
+                                                            ("state", "fc_s")}
     assert all(r["env_steps"] >= 25600 for r in results)
     # the VAE was pretrained by this run, on the corpus the suite renders, and both encoders were probed
     assert len(list((tmp_path / "checkpoints").glob("vae-*.pt"))) == 1
     assert (REPO / "suites" / "data" / "corpus-quick" / "corpus.json").is_file()
-    for result in results:
+    for result in (r for r in results if r["encoder"] != "state"):  # the state control has no probe
         # 256 training clips drawn from the corpus' 66 training videos; every one of its 21 held-out videos
         assert result["probe"]["videos"] == {"train": 64, "val": 21}
         assert set(result["probe"]["r2"]) == {"fmap"}  # the tap avg2d_s reads
@@ -34,4 +35,4 @@ def test_quick_suite_learns_within_its_budget(tmp_path):
     best = rows["random"]
     assert best.values["reward"] > best.first_reward + 3.0
     assert best.values["steps"] > 100
-    assert (tmp_path / "leaderboard.md").read_text().count("| quick |") == 2
+    assert (tmp_path / "leaderboard.md").read_text().count("| quick |") == 3
