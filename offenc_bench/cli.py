@@ -54,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="override a suite field, e.g. --set budget.episodes=20 (YAML value; repeatable)")
     run.add_argument("--device", default="cpu", help="torch device for encoder and PPO (default: cpu)")
     run.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
+    run.add_argument("--shard", default=None, metavar="I/N",
+                     help="run only the I-th of N round-robin slices of the suite (e.g. a SLURM array task); "
+                          "`report` merges the shard folders and refuses gaps and overlaps")
 
     validate = commands.add_parser("validate", help="check a suite without running it",
                                    description="Validate a suite: schema, routes, plugin names, and one "
@@ -471,8 +474,14 @@ def _run(registry, args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    from offenc_bench.shards import parse_shard
+
+    try:
+        shard = parse_shard(args.shard) if args.shard is not None else None
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     suite = load_suite(args.suite, args.overrides, registry)
-    run_suite(suite, registry, args.out, device=args.device)
+    run_suite(suite, registry, args.out, device=args.device, shard=shard)
     return 0
 
 

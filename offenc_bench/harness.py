@@ -369,13 +369,15 @@ def prepare_checkpoints(
     device: str = "cpu",
     console: Console | None = None,
     plans: dict[int, PretrainPlan] | None = None,
+    positions: set[int] | None = None,
 ) -> list[RunSpec]:
     """The suite's runs with each encoder's checkpoint filled in, pretraining those still missing.
 
     An entry's ``checkpoint`` is used as is (identified by its SHA-256). A ``pretrain`` block's
     checkpoint is ``OUT/checkpoints/<scheme>-<key>.pt``, ``key`` hashing the data fingerprint and the
     resolved configuration: it is trained (or resumed) only when absent and some run that uses it is not
-    finished, so a rerun skips it. Entries with the same block share one checkpoint.
+    finished, so a rerun skips it. Entries with the same block share one checkpoint. With ``positions``
+    (indices into the suite's run order: a shard's slice) only the checkpoints those runs need are trained.
     """
     console = console or Console(stderr=True)
     plans = plan_suite_pretraining(suite, registry, device) if plans is None else plans
@@ -402,7 +404,8 @@ def prepare_checkpoints(
         if path.exists():
             console.print(f"{name}: pretrained checkpoint cached, skipped ({path})", highlight=False)
             continue
-        if all(is_finished(run_dir(out, r)) for r in runs if _entry_key(r.encoder) == key):
+        mine = [r for i, r in enumerate(runs) if positions is None or i in positions]
+        if all(is_finished(run_dir(out, r)) for r in mine if _entry_key(r.encoder) == key):
             console.print(f"{name}: every run using it is finished; not pretraining {path.name}", highlight=False)
             continue
         console.print(f"{name}: pretraining {plan.config.steps} steps on {plan.data} "

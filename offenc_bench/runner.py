@@ -16,6 +16,7 @@ from offenc_bench.leaderboard import HEADER, build_rows, row_cells, rule_text, t
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results import load_result, process_commit
 from offenc_bench.runs import MANIFEST_FILE, is_finished, run_dir, run_id, write_atomic
+from offenc_bench.shards import shard_slice, write_shard_file
 from offenc_bench.suite import RunSpec, Suite
 from offenc_bench.suite_corpus import ensure_corpus
 
@@ -54,7 +55,7 @@ def _train_with_progress(progress: Progress, label: str, spec: RunSpec, registry
 
 
 def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "cpu",
-              console: Console | None = None) -> list[dict]:
+              console: Console | None = None, shard: tuple[int, int] | None = None) -> list[dict]:
     """Run every entry of ``suite`` into ``out``; returns the result documents (finished ones reread).
 
     Finished runs (their ``result.json`` exists) are skipped, so an interrupted suite resumes where it
@@ -62,14 +63,25 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     are pretrained next into ``out/checkpoints`` unless cached there (see
     :func:`~offenc_bench.harness.prepare_checkpoints`). At the end the leaderboard is printed and
     written to ``out/leaderboard.md``, the run ids to ``out/<suite>/runs.txt`` and the report of these
-    runs (not of older runs left in the folder) to ``out/report``.
+    runs (not of older runs left in the folder) to ``out/report``. With ``shard=(I, N)`` only the I-th of
+    N round-robin slices of the runs is run (:mod:`offenc_bench.shards`), with the checkpoints it needs,
+    and ``out/<suite>/shard-I-of-N.json`` replaces ``runs.txt``.
     """
     console = console or Console(stderr=True)
     process_commit()  # pin the commit now: a long suite's results name the code it started with
     ensure_corpus(suite, console)  # before planning: the pretrain and probe blocks read it
     plans = plan_suite_pretraining(suite, registry, device)
     check_suite(suite, registry, plans)
-    runs = prepare_checkpoints(suite, registry, out, device=device, console=console, plans=plans)
+    positions = None
+    if shard is not None:
+        positions = set(range(len(suite.runs()))[shard[0] - 1 :: shard[1]])
+        console.print(f"shard {shard[0]}/{shard[1]}: {len(positions)} of the suite's {len(suite.runs())} runs",
+                      highlight=False)
+    runs = prepare_checkpoints(suite, registry, out, device=device, console=console, plans=plans,
+                               positions=positions)
+    total = len(runs)
+    if shard is not None:
+        runs = shard_slice(runs, *shard)
     results = []
     with _progress(console) as progress:
         for index, spec in enumerate(runs, start=1):
@@ -92,7 +104,10 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
         stdout = Console(width=max(stdout.width, 140))
     stdout.print(table)
     write_atomic(out / LEADERBOARD_FILE, to_markdown(rows))
-    write_atomic(out / suite.config.suite / MANIFEST_FILE, "".join(f"{run_id(spec)}\n" for spec in runs))
+    if shard is None:
+        write_atomic(out / suite.config.suite / MANIFEST_FILE, "".join(f"{run_id(spec)}\n" for spec in runs))
+    else:
+        write_shard_file(out / suite.config.suite, suite.config.suite, *shard, [run_id(s) for s in runs], total)
     console.print(f"results in {out / suite.config.suite}; table in {out / LEADERBOARD_FILE}")
     _write_report(out, [run_dir(out, spec) for spec in runs], console)
     return results

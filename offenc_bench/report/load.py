@@ -595,13 +595,20 @@ def load_runs(paths: Iterable[Path], allow_mixed: bool = False) -> LoadedRuns:
     """Read, check and label every result under ``paths``; refuse inconsistent runs unless ``allow_mixed``.
 
     With ``allow_mixed`` duplicate runs keep the first file (sorted by path) and every issue is returned,
-    so the report's metadata can list what it mixed.
+    so the report's metadata can list what it mixed. Folders written by ``run --shard I/N`` are merged
+    through their shard files: only the runs they list, and gaps or overlaps among the shards are issues
+    (:func:`offenc_bench.shards.check_shards`).
     """
-    runs = read_results(paths)
+    from offenc_bench.shards import check_shards, shard_run_dirs
+
+    paths = list(paths)
+    shard_dirs = shard_run_dirs(paths)  # shard folders: the runs their shard files list
+    shard_issues = [Issue(f"shard {p.kind}", p.message) for p in check_shards(paths)] if shard_dirs is not None else []
+    runs = read_results(shard_dirs if shard_dirs else paths)
     if not runs:
         raise ReportError("no result files given")
     label_runs(runs)
-    issues = find_inconsistencies(runs)
+    issues = shard_issues + find_inconsistencies(runs)
     if issues and not allow_mixed:
         lines = "\n".join(f"  - {issue.message}" for issue in issues)
         raise ReportError(
