@@ -52,7 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=Path("runs"), help="results directory (default: runs)")
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override a suite field, e.g. --set budget.episodes=20 (YAML value; repeatable)")
-    run.add_argument("--device", default="cpu", help="torch device for encoder and PPO (default: cpu)")
+    run.add_argument("--device", default="auto",
+                     help="torch device for the encoder, heads and PPO: auto (default: cuda when there is a GPU, "
+                          "else cpu), cpu, cuda, cuda:1, ...")
     run.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
     run.add_argument("--shard", default=None, metavar="I/N",
                      help="run only the I-th of N round-robin slices of the suite (e.g. a SLURM array task); "
@@ -480,8 +482,14 @@ def _run(registry, args) -> int:
         shard = parse_shard(args.shard) if args.shard is not None else None
     except ValueError as err:
         raise UsageError(str(err)) from None
+    from offenc_bench.pretrain import OptionError, resolve_device
+
+    try:
+        device = str(resolve_device(args.device))
+    except OptionError as err:
+        raise UsageError(f"--device {args.device}: {err}") from None
     suite = load_suite(args.suite, args.overrides, registry)
-    run_suite(suite, registry, args.out, device=args.device, shard=shard)
+    run_suite(suite, registry, args.out, device=device, shard=shard)
     return 0
 
 

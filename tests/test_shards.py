@@ -1,5 +1,5 @@
-"""``run --shard I/N`` slices a suite deterministically; ``report`` merges the shards and refuses gaps and
-overlaps, naming them."""
+"""``run``'s options for spreading a suite: ``--shard I/N`` slices it deterministically (``report`` merges
+the shards and refuses gaps and overlaps, naming them), ``--device`` picks where it runs."""
 
 from __future__ import annotations
 
@@ -66,3 +66,10 @@ def test_shards_run_their_slices_and_the_report_merges_them_or_names_the_gap(tmp
 
     assert main(["run", str(suite), "--out", str(tmp_path / "bad"), "--shard", "3/2"]) == 2
     assert "I must be between 1 and N" in capsys.readouterr().err
+
+
+def test_run_refuses_a_device_torch_cannot_name(tmp_path, capsys):
+    suite = tmp_path / "suite.yaml"
+    suite.write_text(SUITE)
+    assert main(["run", str(suite), "--out", str(tmp_path / "out"), "--device", "gpu!"]) == 2
+    assert "--device gpu!" in capsys.readouterr().err and not (tmp_path / "out").exists()
