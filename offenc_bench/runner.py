@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from pathlib import Path
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 from offenc_bench.contracts import EpisodeRecord
@@ -32,7 +40,9 @@ def _progress(console: Console) -> Progress:
         MofNCompleteColumn(),
         TextColumn("{task.fields[unit]}"),
         TextColumn("mean reward (last 10) {task.fields[reward]}"),
+        TextColumn("{task.fields[rate]}"),
         TimeElapsedColumn(),
+        TimeRemainingColumn(),
         console=console,
     )
 
@@ -41,13 +51,18 @@ def _train_with_progress(progress: Progress, label: str, spec: RunSpec, registry
                          out: Path, device: str) -> dict:
     by_episodes = spec.budget.episodes is not None
     total = spec.budget.episodes if by_episodes else spec.budget.env_steps
-    task = progress.add_task(label, total=total, unit="episodes" if by_episodes else "env steps", reward="-")
+    task = progress.add_task(label, total=total, unit="episodes" if by_episodes else "env steps", reward="-",
+                             rate="")
     recent: deque[float] = deque(maxlen=10)
+    started, steps = time.perf_counter(), 0
 
     def on_episode(episode: EpisodeRecord) -> None:
+        nonlocal steps
         recent.append(episode.reward)
+        steps += episode.steps  # env steps of finished episodes: the loop's rate, however long episodes are
+        rate = steps / max(time.perf_counter() - started, 1e-9)
         progress.update(task, advance=1 if by_episodes else episode.steps,
-                        reward=f"{sum(recent) / len(recent):.2f}")
+                        reward=f"{sum(recent) / len(recent):.2f}", rate=f"{rate:.0f} env steps/s")
 
     result = execute_run(spec, registry, out, on_episode=on_episode, device=device)
     progress.update(task, completed=total)
