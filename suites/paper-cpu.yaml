@@ -14,7 +14,12 @@
 # - the linear probe on 512 training clips (of 68 videos) and 128 held-out clips (of 22 other videos), in
 #   pixels of the 48 px view; its reference rows are raw pixels and a width-8 backbone trained 600 steps
 #   on the targets. At 48 px a lane is 3-4 px wide, so the lateral offset within it varies by under 1 px
-#   (sd 0.7 px): the probe's lateral-offset column is near its resolution limit here.
+#   (sd 0.6-0.8 px): the probe's lateral-offset column is near its resolution limit here (the CPU boards,
+#   suites/encoder-board.yaml, use the first-person `bullet` view, where its sd is 12 px). The probe's mean
+#   R^2 counts lateral offset and heading error only (`probe.targets`): 68% and 78% of their variance lies
+#   within videos, but only 14% of gap ahead's and 4% of road offset's, which are nearly one number per
+#   video, so a held-out video's value could only be had by recognising its look.
+# - the `state` control (fc_s and fc_xl on the env's ground truth), which the paper does not have.
 # - evaluation as in the paper suite: the final policy drives each whole route once from its start.
 # - as in suites/paper.yaml (see its header): PPO with RLlib's semantics (squared value error clamped at
 #   10, an actor with mean and log-std outputs, critic output gain 1, our L1 1e-5 / L2 1e-4 on the head
@@ -48,7 +53,10 @@ heads: [pro1d_s, pro1d_xl, avg1d_s, avg1d_xl, avg2d_s, avg2d_xl]
 exclude:
   - {encoder: dpc, head: "pro1d_*"}
   - {encoder: yolopv2, head: "pro1d_*"}
-probe: {data: data/corpus-paper-cpu, clips: 512}
+controls:
+  - {encoder: state, head: fc_s}
+  - {encoder: state, head: fc_xl}
+probe: {data: data/corpus-paper-cpu, clips: 512, targets: [lateral_offset, heading_error]}
 algorithm:
   name: ppo
   options:
