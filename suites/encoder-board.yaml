@@ -15,11 +15,12 @@
 #   The VAE keeps the plugin's beta 0.02 per value (the paper's weight 1 is 50x more KL).
 # - the linear probe on 512 training clips and 128 held-out clips of other videos, in pixels of the 48 px view,
 #   between its two reference rows (raw pixels, a width-8 backbone trained 600 steps on the targets). Its
-#   mean R^2 counts lateral offset and heading error only (`probe.targets`): on this corpus 71% and 73% of
-#   their variance lies within videos, but only 16% of gap ahead's and 11% of road offset's. Those two are
-#   nearly one number per video (the traffic and the lane it drives in), so a held-out video's value can only
-#   be had by recognising its look: every probe, the random encoder's included, chooses the largest ridge
-#   penalty for them (a mean predictor). They are still fitted and shown, marked "not counted".
+#   mean R^2 counts lateral offset, heading error and road offset, not gap ahead (`probe.targets`): on this
+#   corpus's held-out videos even the backbone trained on the targets predicts the gap worse than the
+#   training mean (R^2 -0.43 [-1.31, -0.01]; raw pixels -0.08 [-0.47, 0.13]), while it reads the other three
+#   (lateral 0.45 [0.26, 0.62], heading 0.46 [-0.19, 0.63], road 0.59 [0.17, 0.70]; raw pixels 0.30, 0.24,
+#   0.50). 84% of the gap's variance lies between videos (the traffic of each), and the held-out videos'
+#   mean gap differs from the training videos'. The gap is still fitted and shown, marked "not counted".
 # - a control the paper does not have: `state`, PPO with the FC 200/50 actor and critic on the env's ground
 #   truth (README: "The state control"); the board counts as valid only where it learns.
 # - as in suites/paper.yaml (see its header): PPO with RLlib's semantics, clips one env step (0.1 s) apart
@@ -51,7 +52,7 @@ encoders:
   - {name: yolopv2, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
   - {name: e2e, options: {width: 8}}
 heads: [avg2d_s]
-probe: {data: data/corpus-bullet-cpu, clips: 512, targets: [lateral_offset, heading_error]}
+probe: {data: data/corpus-bullet-cpu, clips: 512, targets: [lateral_offset, heading_error, road_offset]}
 algorithm:
   name: ppo
   options:

@@ -16,9 +16,10 @@
 #   on the targets. At 48 px a lane is 3-4 px wide, so the lateral offset within it varies by under 1 px
 #   (sd 0.6-0.8 px): the probe's lateral-offset column is near its resolution limit here (the CPU boards,
 #   suites/encoder-board.yaml, use the first-person `bullet` view, where its sd is 12 px). The probe's mean
-#   R^2 counts lateral offset and heading error only (`probe.targets`): 68% and 78% of their variance lies
-#   within videos, but only 14% of gap ahead's and 4% of road offset's, which are nearly one number per
-#   video, so a held-out video's value could only be had by recognising its look.
+#   R^2 counts lateral offset, heading error and road offset, not gap ahead (`probe.targets`): in a check
+#   run of one seed every one of its eight probes scored -0.44 on the gap on held-out videos (86% of its
+#   variance lies between videos, and their mean differs from the training videos'), while road offset
+#   was read up to 0.66.
 # - the `state` control (fc_s and fc_xl on the env's ground truth), which the paper does not have.
 # - evaluation as in the paper suite: the final policy drives each whole route once from its start.
 # - as in suites/paper.yaml (see its header): PPO with RLlib's semantics (squared value error clamped at
