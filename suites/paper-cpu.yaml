@@ -57,7 +57,7 @@ exclude:
 controls:
   - {encoder: state, head: fc_s}
   - {encoder: state, head: fc_xl}
-probe: {data: data/corpus-paper-cpu, clips: 512, targets: [lateral_offset, heading_error]}
+probe: {data: data/corpus-paper-cpu, clips: 512, targets: [lateral_offset, heading_error, road_offset]}
 algorithm:
   name: ppo
   options:
