@@ -174,7 +174,18 @@ def test_validate_reports_the_matrix_and_shapes(tmp_path, capsys):
     assert "8 runs" in out and "encoder random: fmap" in out
 
 
-@pytest.mark.parametrize("name", ["quick.yaml", "paper.yaml"])
+SHIPPED = sorted(p.name for p in (REPO / "suites").glob("*.yaml"))
+
+
+def test_every_suite_file_is_tested():
+    assert {"quick.yaml", "paper.yaml", "paper-cpu.yaml", "encoder-board.yaml", "head-board.yaml",
+            "budget.yaml", "budget-highway.yaml"} <= set(SHIPPED)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_suites_are_valid(name):
     suite = load_suite(REPO / "suites" / name, registry=get_registry())
-    assert suite.runs()
+    runs = suite.runs()
+    assert runs and len({(r.encoder.name, r.head.name, r.seed) for r in runs}) == len(runs)
+    # every shipped suite carries the state control that the validity rule needs
+    assert any(r.control and r.encoder.name == "state" for r in runs)
