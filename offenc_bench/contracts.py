@@ -164,9 +164,10 @@ class HeadSpec:
             (``output_dim`` = 1). The network's last layer should be an ``nn.Linear`` (the algorithm may
             re-draw it at another init gain).
         description: one line shown by ``offenc-bench plugins``.
-        tap: the feature tap ``reduce`` reads (a key of :data:`TAP_RANKS`): ``"fmap"`` or ``"proj"``. The
-            harness refuses the head on an encoder without that tap, results record it, and the report
-            sets the head's score against the probe of this tap.
+        tap: the feature tap ``reduce`` reads (a key of :data:`TAP_RANKS`): ``"fmap"`` or ``"proj"``, or
+            ``"state"`` for the state control's heads. The harness refuses the head on an encoder without
+            that tap, results record it, each run probes this tap, and the report sets the head's score
+            against that probe.
     """
 
     name: str

@@ -106,7 +106,7 @@ class ResultDocument(_Closed):
     suite: str
     encoder: str
     head: str
-    # The feature tap the head reads (HeadSpec.tap: fmap or proj); absent in files written before it was
+    # The feature tap the head reads (HeadSpec.tap: fmap, proj, or state for the state control); absent in files written before it was
     # recorded, where readers fall back to the head's name (pro1d heads read proj).
     head_tap: Literal["fmap", "proj", "state"] | None = None
     # True for a control row (a suite's `controls:`, such as the `state` control): tables mark it and never
