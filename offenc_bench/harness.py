@@ -475,7 +475,8 @@ def execute_run(
         records, evaluation = evaluate_policy(spec, registry, outcome.policy, encoder, head,
                                               encoder_spec.trainable, device, encoder_spec.observation)
     probe = None
-    if spec.probe is not None and encoder_spec.observation == "frames":  # after training: for e2e this probes the encoder the RL loss trained
+    # after training: for e2e this probes the encoder the RL loss trained; a state encoder has no probe
+    if spec.probe is not None and encoder_spec.observation == "frames":
         probe = probe_encoder(spec, encoder, encoder_spec.trainable, int(probe_env.observation_space.shape[0]),
                               Path(out) / PROBE_DIR, env_frame_interval(probe_env.metadata), head.tap)
     result = build_result(

@@ -274,12 +274,16 @@ def _size(head: str) -> str:
     return head.rsplit("_", 1)[-1] if "_" in head else ""
 
 
+def _reference_rows(rows: Sequence[Entry]) -> tuple[list[Entry], list[Entry]]:
+    """The ``random`` rows and the ``state`` control rows among ``rows``."""
+    return ([e for e in rows if e.encoder == RANDOM and not e.control],
+            [e for e in rows if e.encoder == STATE_CONTROL and e.control])
+
+
 def references_for(entry: Entry, entries: Sequence[Entry]) -> tuple[Entry | None, Entry | None]:
     """The ``random`` row (same head, else any) and the ``state`` control (same head size, else any) of the
     entry's suite: the 0 and the 1 of its normalised AUC."""
-    suite = [e for e in entries if e.suite == entry.suite]
-    randoms = [e for e in suite if e.encoder == RANDOM and not e.control]
-    states = [e for e in suite if e.encoder == STATE_CONTROL and e.control]
+    randoms, states = _reference_rows([e for e in entries if e.suite == entry.suite])
     random = next((e for e in randoms if e.head == entry.head), randoms[0] if randoms else None)
     state = next((e for e in states if _size(e.head) == _size(entry.head)), states[0] if states else None)
     return random, state
@@ -295,9 +299,11 @@ def normalised_auc(entry: Entry, entries: Sequence[Entry], settings: Settings) -
     strata: dict[str, list[float]] = {}
     for route, values in entry.auc_by_route.items():
         lo, hi = random.auc_by_route.get(route), state.auc_by_route.get(route)
-        if not lo or not hi or abs(float(np.mean(hi)) - float(np.mean(lo))) < 1e-9:
+        if not lo or not hi:
             continue
         low, span = float(np.mean(lo)), float(np.mean(hi)) - float(np.mean(lo))
+        if abs(span) < 1e-9:
+            continue
         strata[route] = [(v - low) / span for v in values]
     return _interval(strata, settings) if strata else None
 
@@ -315,9 +321,7 @@ def board_verdicts(entries: Sequence[Entry], settings: Settings) -> list[Verdict
     """One :class:`Verdict` per suite (see :data:`VALID_REWARD`, :data:`SEPARATED_P`)."""
     out = []
     for suite in sorted({e.suite for e in entries}):
-        rows = [e for e in entries if e.suite == suite]
-        states = [e for e in rows if e.encoder == STATE_CONTROL and e.control]
-        randoms = [e for e in rows if e.encoder == RANDOM and not e.control]
+        randoms, states = _reference_rows([e for e in entries if e.suite == suite])
         if not states:
             out.append(Verdict(suite, None, f"{suite}: no `state` control, so this board cannot say whether its "
                                             "budget lets any agent learn the task (add `controls: [{encoder: "

@@ -9,8 +9,9 @@ A frame travels like this::
 
 So rsl-rl's rollout storage holds reduced features for a frozen encoder and uint8 clips for the ``e2e``
 baseline, never float frames. For a state encoder (the ``state`` control, ``observation="state"``) the
-frame is not used: each env's ``info["driving_state"]`` (float32 ``(D,)``, from ``reset`` and every step)
-goes through the encoder and ``head.reduce`` instead, one vector per env and no stack. The envs are stepped in this process: on 2 cores a subprocess vector env
+frame is not used: each env's ``info["driving_state"]`` (from ``reset`` and every step, as float32
+``(D,)``) goes through the encoder and ``head.reduce`` instead, one vector per env and no stack. The envs
+are stepped in this process: on 2 cores a subprocess vector env
 gains only ~1.2-1.6x (DESIGN facts), while one batched encoder call for all envs gains ~3-4x.
 
 Episode accounting (rewards, lane invasions, collisions) happens here too, because only the adapter sees
