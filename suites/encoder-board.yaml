@@ -10,8 +10,9 @@
 #   control at lr 1e-3 drifts off again.
 # - a narrow 3D-ResNet18 (width 8, fmap (64, 1, 3, 3)) for every encoder, e2e included.
 # - pretraining on a 15-minute corpus of our first-person videos (48 px, 91 videos of 10 s, each in its own
-#   look, none the RL env's) that `run` renders first, 1,500 steps of 16 samples per scheme (the loss
-#   curves and where they flatten are in leaderboard/README.md) instead of days on BDD100K dashcam video.
+#   look, none the RL env's) that `run` renders first, 1,500 steps of 16 samples per scheme and 3,000 for
+#   BYOL (its loss still fell 7% over the last 150 of 1,500 steps; the loss curves and where they flatten
+#   are in leaderboard/README.md) instead of days on BDD100K dashcam video.
 #   The VAE keeps the plugin's beta 0.02 per value (the paper's weight 1 is 50x more KL).
 # - the linear probe on 512 training clips and 128 held-out clips of other videos, in pixels of the 48 px view,
 #   between its two reference rows (raw pixels, a width-8 backbone trained 600 steps on the targets). Its
@@ -46,7 +47,7 @@ controls:
 encoders:
   - {name: random, options: {width: 8}}
   - {name: moco, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
-  - {name: byol, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
+  - {name: byol, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 3000, batch_size: 16}}
   - {name: dpc, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
   - {name: vae, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
   - {name: yolopv2, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}

@@ -24,7 +24,7 @@ controls:
 encoders:
   - {name: random, options: {width: 8}}
   - {name: moco, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
-  - {name: byol, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 1500, batch_size: 16}}
+  - {name: byol, options: {width: 8}, pretrain: {data: data/corpus-bullet-cpu, steps: 3000, batch_size: 16}}
 heads: [pro1d_s, pro1d_xl, avg1d_s, avg1d_xl, avg2d_s, avg2d_xl]
 probe: {data: data/corpus-bullet-cpu, clips: 512, targets: [lateral_offset, heading_error, road_offset]}
 algorithm:
