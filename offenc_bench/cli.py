@@ -24,8 +24,8 @@ os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 from rich.console import Console  # noqa: E402
-from rich.table import Table  # noqa: E402
 from rich.markup import escape  # noqa: E402
+from rich.table import Table  # noqa: E402
 
 from offenc_bench.checkpoints import CheckpointError  # noqa: E402
 from offenc_bench.plugins import PluginError, get_registry, unknown_name_message  # noqa: E402
@@ -59,6 +59,24 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--shard", default=None, metavar="I/N",
                      help="run only the I-th of N round-robin slices of the suite (e.g. a SLURM array task); "
                           "`report` merges the shard folders and refuses gaps and overlaps")
+    run.add_argument("--executor", choices=("local", "ray"), default="local",
+                     help="local (default): one run after another in this process; ray: every pretraining "
+                          "and run a Ray task (pip install -e '.[ray]')")
+    run.add_argument("--address", default=None,
+                     help="Ray cluster address (e.g. ray://head:10001 or auto); default: start Ray on this machine")
+    run.add_argument("--max-parallel", type=int, default=None, metavar="N",
+                     help="Ray: at most N runs at once (default: as many as the cluster's resources allow)")
+    run.add_argument("--cpus-per-run", type=float, default=None, metavar="C",
+                     help="CPUs per run and per pretraining (overrides the suite's resources.cpus; default 1)")
+    run.add_argument("--gpus-per-run", type=float, default=None, metavar="G",
+                     help="GPUs per run, fractions allowed (overrides the suite's resources.gpus; default 0)")
+    run.add_argument("--ray-results", choices=("shared", "driver"), default="shared",
+                     help="Ray: shared (default): workers write into --out, which every node can reach; "
+                          "driver: workers send their files back and this process writes them")
+    run.add_argument("--num-cpus", type=int, default=None, metavar="N",
+                     help="Ray started here (no --address): the CPUs it may use (default: all of this machine's)")
+    run.add_argument("--max-retries", type=int, default=2, metavar="N",
+                     help="Ray: retries of a task whose worker died (default 2)")
 
     validate = commands.add_parser("validate", help="check a suite without running it",
                                    description="Validate a suite: schema, routes, plugin names, and one "
@@ -472,10 +490,8 @@ def _submit(args) -> int:
 def _run(registry, args) -> int:
     import torch
 
-    from offenc_bench.runner import run_suite
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    from offenc_bench.ray_executor import RayUnavailableError
+    from offenc_bench.runner import RunsFailedError, run_suite
     from offenc_bench.shards import parse_shard
 
     try:
@@ -489,7 +505,40 @@ def _run(registry, args) -> int:
     except OptionError as err:
         raise UsageError(f"--device {args.device}: {err}") from None
     suite = load_suite(args.suite, args.overrides, registry)
-    run_suite(suite, registry, args.out, device=device, shard=shard)
+    ray = None
+    if args.executor == "ray":
+        from offenc_bench.ray_executor import RayOptions
+
+        if args.max_parallel is not None and args.max_parallel < 1:
+            raise UsageError(f"--max-parallel {args.max_parallel}: must be at least 1")
+        if args.max_retries < 0:
+            raise UsageError(f"--max-retries {args.max_retries}: must be 0 or more")
+        if args.num_cpus is not None and args.num_cpus < 1:
+            raise UsageError(f"--num-cpus {args.num_cpus}: must be at least 1")
+        if args.address is not None and args.num_cpus is not None:
+            raise UsageError("--num-cpus sizes a Ray started here; with --address the cluster has its own CPUs")
+        if args.gpus_per_run is not None and args.gpus_per_run < 0:
+            raise UsageError(f"--gpus-per-run {args.gpus_per_run}: must be 0 or more")
+        ray = RayOptions(address=args.address, max_parallel=args.max_parallel, cpus=args.cpus_per_run,
+                         gpus=args.gpus_per_run, results=args.ray_results, max_retries=args.max_retries,
+                         num_cpus=args.num_cpus)
+        device = args.device  # resolved by each worker: `auto` is cuda only where the task holds a GPU
+    elif (any(v is not None for v in (args.address, args.max_parallel, args.gpus_per_run, args.num_cpus))
+          or args.ray_results != "shared"):
+        raise UsageError("--address, --max-parallel, --gpus-per-run, --num-cpus and --ray-results need "
+                         "--executor ray")
+    if args.cpus_per_run is not None and args.cpus_per_run <= 0:
+        raise UsageError(f"--cpus-per-run {args.cpus_per_run}: must be more than 0")
+    threads = args.threads or (max(1, int(args.cpus_per_run)) if args.cpus_per_run else None)
+    if threads and ray is None:
+        torch.set_num_threads(threads)
+    try:
+        run_suite(suite, registry, args.out, device=device, shard=shard, ray=ray, threads=threads)
+    except RayUnavailableError as err:
+        raise UsageError(str(err)) from None
+    except RunsFailedError as err:
+        console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
+        return 1
     return 0
 
 

@@ -362,24 +362,39 @@ def _entry_key(ref: PluginRef) -> str:
     return json.dumps(ref.identity() if isinstance(ref, EncoderRef) else ref.model_dump(), sort_keys=True)
 
 
-def prepare_checkpoints(
+@dataclasses.dataclass(frozen=True)
+class PendingPretraining:
+    """One checkpoint a suite's ``pretrain`` block asks for: its plan, its cache file and the runs it feeds
+    (their indices in the suite's run order)."""
+
+    key: str
+    plan: PretrainPlan
+    path: Path
+    runs: tuple[int, ...]
+
+    def skip_reason(self, runs: list[RunSpec], out: Path, positions: set[int] | None = None) -> str | None:
+        """Why it need not be trained (cached, or every run of ``positions`` using it is finished)."""
+        if self.path.exists():
+            return f"pretrained checkpoint cached, skipped ({self.path})"
+        mine = [i for i in self.runs if positions is None or i in positions]
+        if all(is_finished(run_dir(out, runs[i])) for i in mine):
+            return f"every run using it is finished; not pretraining {self.path.name}"
+        return None
+
+
+def resolve_checkpoints(
     suite: Suite,
     registry: PluginRegistry,
     out: Path,
     device: str = "cpu",
-    console: Console | None = None,
     plans: dict[int, PretrainPlan] | None = None,
-    positions: set[int] | None = None,
-) -> list[RunSpec]:
-    """The suite's runs with each encoder's checkpoint filled in, pretraining those still missing.
+) -> tuple[list[RunSpec], list[PendingPretraining]]:
+    """The suite's runs with each encoder's checkpoint file filled in, and the pretrainings behind them.
 
     An entry's ``checkpoint`` is used as is (identified by its SHA-256). A ``pretrain`` block's
     checkpoint is ``OUT/checkpoints/<scheme>-<key>.pt``, ``key`` hashing the data fingerprint and the
-    resolved configuration: it is trained (or resumed) only when absent and some run that uses it is not
-    finished, so a rerun skips it. Entries with the same block share one checkpoint. With ``positions``
-    (indices into the suite's run order: a shard's slice) only the checkpoints those runs need are trained.
+    resolved configuration; entries with the same block share one. Nothing is trained here.
     """
-    console = console or Console(stderr=True)
     plans = plan_suite_pretraining(suite, registry, device) if plans is None else plans
     weights: dict[str, tuple[str, str]] = {}
     pending: dict[str, tuple[PretrainPlan, Path]] = {}
@@ -399,18 +414,40 @@ def prepare_checkpoints(
     for run in suite.runs():
         path, ident = weights.get(_entry_key(run.encoder), (None, None))
         runs.append(dataclasses.replace(run, checkpoint=path, checkpoint_id=ident))
-    for key, (plan, path) in pending.items():
-        name = plan.spec.name
-        if path.exists():
-            console.print(f"{name}: pretrained checkpoint cached, skipped ({path})", highlight=False)
+    jobs = [
+        PendingPretraining(key, plan, path, tuple(i for i, r in enumerate(runs) if _entry_key(r.encoder) == key))
+        for key, (plan, path) in pending.items()
+    ]
+    return runs, jobs
+
+
+def prepare_checkpoints(
+    suite: Suite,
+    registry: PluginRegistry,
+    out: Path,
+    device: str = "cpu",
+    console: Console | None = None,
+    plans: dict[int, PretrainPlan] | None = None,
+    positions: set[int] | None = None,
+) -> list[RunSpec]:
+    """The suite's runs with each encoder's checkpoint filled in (:func:`resolve_checkpoints`), pretraining
+    those still missing, one after another.
+
+    A checkpoint is trained (or resumed) only when absent and some run that uses it is not finished, so a
+    rerun skips it. With ``positions`` (indices into the suite's run order: a shard's slice) only the
+    checkpoints those runs need are trained.
+    """
+    console = console or Console(stderr=True)
+    runs, jobs = resolve_checkpoints(suite, registry, out, device, plans)
+    for job in jobs:
+        name = job.plan.spec.name
+        reason = job.skip_reason(runs, out, positions)
+        if reason is not None:
+            console.print(f"{name}: {reason}", highlight=False)
             continue
-        mine = [r for i, r in enumerate(runs) if positions is None or i in positions]
-        if all(is_finished(run_dir(out, r)) for r in mine if _entry_key(r.encoder) == key):
-            console.print(f"{name}: every run using it is finished; not pretraining {path.name}", highlight=False)
-            continue
-        console.print(f"{name}: pretraining {plan.config.steps} steps on {plan.data} "
-                      f"({len(plan.source)} videos) into {path}", highlight=False)
-        run_plan(plan, path, console=console)
+        console.print(f"{name}: pretraining {job.plan.config.steps} steps on {job.plan.data} "
+                      f"({len(job.plan.source)} videos) into {job.path}", highlight=False)
+        run_plan(job.plan, job.path, console=console)
     return runs
 
 
@@ -544,6 +581,31 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
                       frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
     write_json_atomic(file, probe)
     return {**probe, "references": references}
+
+
+def reference_group(spec: RunSpec) -> str | None:
+    """Runs with one key read the same probe reference rows (:func:`prepare_probe_references`); None for a
+    run without a probe, or whose reference width is known only once its encoder is built."""
+    if spec.probe is None or spec.control or not spec.encoder.options.get("width"):
+        return None
+    return json.dumps({"probe": spec.probe.model_dump(), "data": spec.probe_data,
+                       "width": spec.encoder.options["width"], "env": spec.env.model_dump()}, sort_keys=True)
+
+
+def prepare_probe_references(spec: RunSpec, registry: PluginRegistry, out: Path) -> None:
+    """Compute (or find) in ``out/probes`` the probe's reference rows that ``spec``'s run will read, so runs
+    started in parallel (the Ray executor) find them cached instead of each training them."""
+    from offenc_bench.data import open_source
+    from offenc_bench.probe_references import cached_references, encoder_width
+
+    env = make_env_factory(registry, spec)(0)
+    try:
+        image_size, interval = int(env.observation_space.shape[0]), env_frame_interval(env.metadata)
+    finally:
+        env.close()
+    cached_references(spec.probe_data, spec.probe.clips, image_size, encoder_width(spec.encoder.options),
+                      Path(out) / PROBE_DIR, open_source(spec.probe_data).fingerprint(),
+                      steps=spec.probe.supervised_steps, frame_interval=interval)
 
 
 def evaluate_policy(

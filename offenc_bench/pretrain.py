@@ -400,12 +400,16 @@ class History:
 
 # -------------------------------------------------------------------------------------- loop
 Batches = Iterator[Mapping[str, Any]] | Callable[[int], Iterator[Mapping[str, Any]]]
+#: ``on_step(steps_done, total_steps, smoothed_loss, clips_per_s)``, after every optimizer step (the Ray
+#: executor's progress display uses it where no progress bar can be drawn).
+StepCallback = Callable[[int, int, float, float], None]
 
 
 class _Bar:
     """The rich progress bar: step M/N, smoothed loss, clips/s, elapsed and remaining time."""
 
-    def __init__(self, label: str, total: int, done: int, console: Console | None, enabled: bool) -> None:
+    def __init__(self, label: str, total: int, done: int, console: Console | None, enabled: bool,
+                 on_step: StepCallback | None = None) -> None:
         from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
                                    TimeRemainingColumn)
 
@@ -418,6 +422,7 @@ class _Bar:
         self.task = self.progress.add_task(label, total=total, completed=done, loss="-", rate="-")
         self.loss: float | None = None
         self.rate: float | None = None
+        self.total, self.done, self.on_step = total, done, on_step
 
     def __enter__(self) -> _Bar:
         self.progress.__enter__()
@@ -432,6 +437,9 @@ class _Bar:
         rate = clips / max(seconds, 1e-9)
         self.rate = rate if self.rate is None else 0.9 * self.rate + 0.1 * rate
         self.progress.update(self.task, advance=1, loss=f"{self.loss:.4f}", rate=f"{self.rate:.1f}")
+        self.done += 1
+        if self.on_step is not None:
+            self.on_step(self.done, self.total, self.loss, self.rate)
 
 
 def pretrain(
@@ -447,6 +455,7 @@ def pretrain(
     data_config: Mapping[str, Any] | None = None,
     console: Console | None = None,
     progress: bool = True,
+    on_step: StepCallback | None = None,
 ) -> Path:
     """Pretrain ``spec``'s encoder with its scheme and write the encoder checkpoint ``out``.
 
@@ -466,6 +475,7 @@ def pretrain(
         data_config: extra data settings recorded in the checkpoint's ``config`` (e.g. the data path).
         console: where the progress bar goes (default: stderr).
         progress: show the progress bar.
+        on_step: called after every optimizer step (see :data:`StepCallback`).
 
     Returns:
         ``out``.
@@ -525,7 +535,7 @@ def pretrain(
     objective.train()
     clock = time.perf_counter()
     clips_seen = 0
-    with _Bar(f"pretrain {spec.name}", cfg.steps, start, console, progress) as bar:
+    with _Bar(f"pretrain {spec.name}", cfg.steps, start, console, progress, on_step) as bar:
         for step in range(start, cfg.steps):
             tick = time.perf_counter()
             try:
@@ -760,7 +770,7 @@ def _run_config(cfg: LoopConfig, scheme: PretrainScheme, data_config: Mapping[st
 
 def run_plan(
     plan: PretrainPlan, out: str | Path, resume: bool = True, *, console: Console | None = None,
-    progress: bool = True,
+    progress: bool = True, on_step: StepCallback | None = None,
 ) -> Path:
     """Train ``plan`` into ``out`` with the data loader of :mod:`offenc_bench.data` (see :func:`pretrain`).
 
@@ -776,7 +786,7 @@ def run_plan(
 
     return pretrain(plan.spec, plan.encoder_options, plan.scheme_options, plan.config, batches, out, resume,
                     data_fingerprint=plan.fingerprint, data_config=plan.data_config, console=console,
-                    progress=progress)
+                    progress=progress, on_step=on_step)
 
 
 def pretrain_from_data(

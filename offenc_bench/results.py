@@ -74,11 +74,24 @@ def git_commit(path: Path | None = None) -> str | None:
     return f"{commit}+dirty" if dirty else commit
 
 
+_PINNED_COMMIT: list[str | None] = []
+
+
+def pin_commit(commit: str | None) -> None:
+    """Make :func:`process_commit` answer ``commit``: a Ray worker names the commit its driver started with
+    (a worker's node may hold another checkout, or none)."""
+    _PINNED_COMMIT[:] = [commit]
+
+
 @functools.cache
+def _first_commit() -> str | None:
+    return git_commit()
+
+
 def process_commit() -> str | None:
     """:func:`git_commit` when this process first asked: the code it imported, even if the checkout moves
-    on while a long suite runs."""
-    return git_commit()
+    on while a long suite runs (or the commit :func:`pin_commit` set)."""
+    return _PINNED_COMMIT[0] if _PINNED_COMMIT else _first_commit()
 
 
 def provenance() -> dict[str, Any]:

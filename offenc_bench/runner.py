@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.markup import escape
@@ -22,11 +23,15 @@ from offenc_bench.contracts import EpisodeRecord
 from offenc_bench.harness import check_suite, execute_run, plan_suite_pretraining, prepare_checkpoints
 from offenc_bench.leaderboard import HEADER, build_rows, row_cells, rule_text, to_markdown
 from offenc_bench.plugins import PluginRegistry
+from offenc_bench.resources import torch_threads
 from offenc_bench.results import load_result, process_commit
 from offenc_bench.runs import MANIFEST_FILE, is_finished, run_dir, run_id, write_atomic
 from offenc_bench.shards import shard_slice, write_shard_file
 from offenc_bench.suite import RunSpec, Suite
 from offenc_bench.suite_corpus import ensure_corpus
+
+if TYPE_CHECKING:
+    from offenc_bench.ray_executor import RayOptions
 
 LEADERBOARD_FILE = "leaderboard.md"
 #: Where ``run`` writes the full report (what ``offenc-bench report`` makes of the suite's runs).
@@ -69,8 +74,19 @@ def _train_with_progress(progress: Progress, label: str, spec: RunSpec, registry
     return result
 
 
+class RunsFailedError(RuntimeError):
+    """Some runs of a suite failed (under Ray, where the others finish); the message lists them."""
+
+    def __init__(self, failures: list) -> None:
+        self.failures = failures
+        lines = "\n".join(f"  {f.run_id}: {f.error}" for f in failures)
+        super().__init__(f"{len(failures)} run(s) failed; the others finished and are in the table:\n{lines}\n"
+                         "fix the cause and rerun the same command: finished runs are skipped")
+
+
 def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "cpu",
-              console: Console | None = None, shard: tuple[int, int] | None = None) -> list[dict]:
+              console: Console | None = None, shard: tuple[int, int] | None = None,
+              ray: RayOptions | None = None, threads: int | None = None) -> list[dict]:
     """Run every entry of ``suite`` into ``out``; returns the result documents (finished ones reread).
 
     Finished runs (their ``result.json`` exists) are skipped, so an interrupted suite resumes where it
@@ -80,7 +96,11 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     written to ``out/leaderboard.md``, the run ids to ``out/<suite>/runs.txt`` and the report of these
     runs (not of older runs left in the folder) to ``out/report``. With ``shard=(I, N)`` only the I-th of
     N round-robin slices of the runs is run (:mod:`offenc_bench.shards`), with the checkpoints it needs,
-    and ``out/<suite>/shard-I-of-N.json`` replaces ``runs.txt``.
+    and ``out/<suite>/shard-I-of-N.json`` replaces ``runs.txt``. With ``ray`` every pretraining and run
+    is a Ray task (:mod:`offenc_bench.ray_executor`); runs that fail there are reported and raise
+    :class:`RunsFailedError` after the others have finished and the table is written. ``threads`` is
+    what ``--threads`` set (the caller set it); without it the suite's ``resources.cpus`` sets torch's
+    threads for the local executor.
     """
     console = console or Console(stderr=True)
     process_commit()  # pin the commit now: a long suite's results name the code it started with
@@ -88,15 +108,36 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     plans = plan_suite_pretraining(suite, registry, device)
     check_suite(suite, registry, plans)
     positions = None
+    total = len(suite.runs())
     if shard is not None:
-        positions = set(range(len(suite.runs()))[shard[0] - 1 :: shard[1]])
-        console.print(f"shard {shard[0]}/{shard[1]}: {len(positions)} of the suite's {len(suite.runs())} runs",
+        positions = set(range(total)[shard[0] - 1 :: shard[1]])
+        console.print(f"shard {shard[0]}/{shard[1]}: {len(positions)} of the suite's {total} runs",
                       highlight=False)
+    failures = []
+    if ray is None:
+        runs, results = _run_local(suite, registry, out, device, console, plans, positions, shard, threads)
+    else:
+        from offenc_bench.ray_executor import run_on_ray
+
+        runs, results, failures = run_on_ray(suite, registry, out, plans, device, console, ray, positions)
+    _finish(suite, out, runs, results, console, shard, total)
+    if failures:
+        raise RunsFailedError(failures)
+    return results
+
+
+def _run_local(suite: Suite, registry: PluginRegistry, out: Path, device: str, console: Console,
+               plans: dict, positions: set[int] | None, shard: tuple[int, int] | None,
+               threads: int | None) -> tuple[list[RunSpec], list[dict]]:
+    """The embedded executor: pretrainings, then each run in turn, in this process."""
     runs = prepare_checkpoints(suite, registry, out, device=device, console=console, plans=plans,
                                positions=positions)
-    total = len(runs)
     if shard is not None:
         runs = shard_slice(runs, *shard)
+    if threads is None and suite.config.resources is not None:  # the run's declared CPUs
+        import torch
+
+        torch.set_num_threads(torch_threads(suite.config.resources))
     results = []
     with _progress(console) as progress:
         for index, spec in enumerate(runs, start=1):
@@ -107,6 +148,12 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
                 results.append(load_result(directory))
                 continue
             results.append(_train_with_progress(progress, label, spec, registry, out, device))
+    return runs, results
+
+
+def _finish(suite: Suite, out: Path, runs: list[RunSpec], results: list[dict], console: Console,
+            shard: tuple[int, int] | None, total: int) -> None:
+    """The table (printed and ``out/leaderboard.md``), the run list or shard file, and the report."""
     rows = build_rows(results)
     table = Table(title=f"offenc-bench leaderboard: {suite.config.suite}", caption=rule_text())
     for column in HEADER:
@@ -124,8 +171,9 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     else:
         write_shard_file(out / suite.config.suite, suite.config.suite, *shard, [run_id(s) for s in runs], total)
     console.print(f"results in {out / suite.config.suite}; table in {out / LEADERBOARD_FILE}")
-    _write_report(out, [run_dir(out, spec) for spec in runs], console)
-    return results
+    finished = [run_dir(out, spec) for spec in runs if is_finished(run_dir(out, spec))]
+    if finished:
+        _write_report(out, finished, console)
 
 
 def _write_report(out: Path, directories: list[Path], console: Console) -> None:

@@ -191,6 +191,18 @@ class EvaluationConfig(_Strict):
     start: Literal["route_start", "random"] = Field("route_start", description="where each episode spawns")
 
 
+class ResourcesConfig(_Strict):
+    """What one run (and one pretraining) asks of a machine: CPU cores and a share of a GPU.
+
+    The Ray executor schedules each task with these (``--cpus-per-run``/``--gpus-per-run`` override them);
+    on the CPU a run's torch threads are set to ``cpus`` (at least 1), so parallel runs do not
+    oversubscribe the cores. Not part of any run id: where a run ran does not change what it computes.
+    """
+
+    cpus: float = Field(1.0, gt=0, le=1024, description="CPU cores per run")
+    gpus: float = Field(0.0, ge=0, le=64, description="GPUs per run; fractions share one GPU (e.g. 0.25)")
+
+
 class CorpusConfig(_Strict):
     """A video corpus ``offenc-bench run`` renders with ``make-videos`` before pretraining needs it.
 
@@ -257,6 +269,8 @@ class SuiteConfig(_Strict):
     probe: ProbeConfig | None = None
     corpus: CorpusConfig | None = None
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
+    resources: ResourcesConfig | None = Field(None, description="per-run CPUs and GPUs (the Ray executor, "
+                                              "torch threads); not part of run ids")
 
     @field_validator("encoders", "heads", mode="before")
     @classmethod

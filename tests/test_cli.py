@@ -141,12 +141,12 @@ def test_results_name_the_commit_the_process_started_with(monkeypatch):
 
     commits = iter(["aaa", "bbb"])
     monkeypatch.setattr(results, "git_commit", lambda: next(commits))
-    results.process_commit.cache_clear()
+    results._first_commit.cache_clear()
     try:
         assert results.provenance()["git_commit"] == "aaa"
         assert results.provenance()["git_commit"] == "aaa"  # a commit made mid-suite does not leak in
     finally:
-        results.process_commit.cache_clear()
+        results._first_commit.cache_clear()
 
 
 def test_our_warnings_print_as_one_line_and_the_hook_is_restored(monkeypatch, capsys):

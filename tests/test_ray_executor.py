@@ -1,0 +1,141 @@
+"""``run --executor ray`` with a real local Ray: the same results as the local executor with workers
+writing into ``--out`` (shared) or sending their files back (driver); a killed worker's task is retried;
+a run whose retries are spent is reported while the others finish."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.result_compare import run_folders, same_results
+
+pytest.importorskip("ray")
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+# A corpus, one pretrained encoder (so a run waits on a pretraining task), a probe (so runs share one
+# references task), a state control: every kind of task the executor makes.
+SUITE = textwrap.dedent("""\
+    suite: ray-test
+    routes: {file: routes_training.xml, ids: ["31"]}
+    env: {name: highway, options: {image_size: 32}}
+    corpus: {dir: videos, hours: 0.005, image_size: 32, video_seconds: 6}
+    encoders:
+      - {name: random, options: {width: 8}}
+      - {name: vae, options: {width: 8}, pretrain: {data: videos, steps: 2, batch_size: 4, num_workers: 0}}
+    heads: [avg1d_s]
+    controls: [{encoder: state, head: fc_s}]
+    probe: {data: videos, clips: 16, supervised_steps: 5}
+    algorithm: {name: ppo, options: {num_steps_per_env: 8, tensorboard: false}}
+    seeds: [0]
+    num_envs: 2
+    budget: {env_steps: 128}
+    evaluation: {max_steps: 10}
+    resources: {cpus: 1}
+    """)
+
+# Runs long enough to be killed mid-way.
+LONG = textwrap.dedent("""\
+    suite: ray-kill
+    routes: {file: routes_training.xml, ids: ["31"]}
+    env: {name: highway, options: {image_size: 32}}
+    encoders: [{name: random, options: {width: 8}}]
+    heads: [avg1d_s]
+    algorithm: {name: ppo, options: {num_steps_per_env: 16, tensorboard: false}}
+    seeds: [0, 1]
+    num_envs: 2
+    budget: {env_steps: 3000}
+    evaluation: {max_steps: 10}
+    """)
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen", "GIT_PYTHON_REFRESH": "quiet", "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "offenc_bench", *args], cwd=cwd, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+
+
+def _finish(process: subprocess.Popen, timeout: float = 400) -> tuple[int, str]:
+    out, err = process.communicate(timeout=timeout)
+    return process.returncode, out + err
+
+
+def test_ray_shared_and_driver_results_equal_the_local_executors(tmp_path):
+    (tmp_path / "suite.yaml").write_text(SUITE)
+    code, log = _finish(_cli("run", "suite.yaml", "--out", "local", cwd=tmp_path))
+    assert code == 0, log
+    for mode in ("shared", "driver"):
+        code, log = _finish(_cli("run", "suite.yaml", "--out", mode, "--executor", "ray", "--ray-results", mode,
+                                 "--num-cpus", "2", cwd=tmp_path))
+        assert code == 0, log
+        assert "Traceback" not in log
+        assert "pretrain vae: done" in log and "probe references: done" in log
+        assert "3 done, 0 running, 0 queued, 0 failed" in log  # the progress display's last state
+        assert len(run_folders(tmp_path / mode)) == 3
+        assert same_results(tmp_path / "local", tmp_path / mode) == []
+        # the pretrained checkpoint and the reference rows reached --out either way
+        assert list((tmp_path / mode / "checkpoints").glob("vae-*.pt"))
+        assert list((tmp_path / mode / "probes").glob("references-*.json"))
+        assert (tmp_path / mode / "report" / "index.html").is_file()
+    # a second time every run is finished: skipped, nothing submitted
+    code, log = _finish(_cli("run", "suite.yaml", "--out", "driver", "--executor", "ray", "--ray-results",
+                             "driver", "--num-cpus", "2", cwd=tmp_path))
+    assert code == 0 and log.count("finished earlier, skipped") == 3, log
+
+
+def _kill_one_run_task(process: subprocess.Popen, deadline_s: float = 240) -> int:
+    """kill -9 the first Ray worker that is executing a run (its process title is ``ray::run_task``)."""
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end and process.poll() is None:
+        found = subprocess.run(["pgrep", "-f", "^ray::run_task"], capture_output=True, text=True).stdout.split()
+        if found:
+            time.sleep(2)  # inside the run, not at its first line
+            os.kill(int(found[0]), signal.SIGKILL)
+            return int(found[0])
+        time.sleep(0.5)
+    raise AssertionError("no Ray worker ever ran a run task")
+
+
+def test_a_killed_worker_is_retried_and_the_suite_completes(tmp_path):
+    (tmp_path / "suite.yaml").write_text(LONG)
+    process = _cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--max-retries", "1",
+                   "--num-cpus", "2", cwd=tmp_path)
+    _kill_one_run_task(process)
+    code, log = _finish(process)
+    assert code == 0, log
+    assert len(run_folders(tmp_path / "out")) == 2
+
+
+def test_a_run_whose_retries_are_spent_is_reported_and_the_others_finish(tmp_path):
+    (tmp_path / "suite.yaml").write_text(LONG)
+    process = _cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--max-retries", "0",
+                   "--num-cpus", "2", cwd=tmp_path)
+    _kill_one_run_task(process)
+    code, log = _finish(process)
+    assert code == 1, log
+    assert "1 run(s) failed" in log and "its worker process died" in log and "--max-retries" in log
+    assert "Traceback" not in log
+    assert len(run_folders(tmp_path / "out")) == 1  # the other run finished, and is in the table
+    assert (tmp_path / "out" / "leaderboard.md").is_file()
+    # the same command again redoes only the failed run
+    code, log = _finish(_cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--num-cpus", "2",
+                             cwd=tmp_path))
+    assert code == 0 and log.count("finished earlier, skipped") == 1, log
+    assert len(run_folders(tmp_path / "out")) == 2
+
+
+def test_ray_only_flags_need_the_ray_executor(tmp_path, capsys):
+    from offenc_bench.cli import main
+
+    (tmp_path / "suite.yaml").write_text(LONG)
+    assert main(["run", str(tmp_path / "suite.yaml"), "--out", str(tmp_path / "o"), "--max-parallel", "2"]) == 2
+    assert "need --executor ray" in capsys.readouterr().err
+    assert main(["run", str(tmp_path / "suite.yaml"), "--out", str(tmp_path / "o"), "--executor", "ray",
+                 "--max-parallel", "0"]) == 2
+    assert "--max-parallel 0: must be at least 1" in capsys.readouterr().err
