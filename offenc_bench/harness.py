@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -461,6 +462,10 @@ def execute_run(
     """Train one run and write its ``result.json`` and ``curves.csv``; returns the result document."""
     started = time.perf_counter()
     directory = run_dir(out, spec)
+    if directory.exists() and not is_finished(directory):
+        # an interrupted attempt (killed, Ctrl-C): its partial TensorBoard curve and files would sit beside
+        # the new ones, so the folder starts empty; runs do not resume mid-way
+        shutil.rmtree(directory)
     directory.mkdir(parents=True, exist_ok=True)
     ref = spec.encoder
     if (getattr(ref, "checkpoint", None) or getattr(ref, "pretrain", None)) and spec.checkpoint is None:
