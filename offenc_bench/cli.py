@@ -78,6 +78,23 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--max-retries", type=int, default=2, metavar="N",
                      help="Ray: retries of a task whose worker died (default 2)")
 
+    plan = commands.add_parser("plan", help="the runs, pretrainings and resources of a suite, and its predicted "
+                                            "wall time on given resources",
+                               description="Time each distinct env and encoder here, then predict the suite's "
+                                           "wall time on --gpus/--cpus/--nodes (default: the suite's "
+                                           "compute_budget, else this machine).")
+    plan.add_argument("suite", type=Path)
+    plan.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    plan.add_argument("--gpus", type=int, default=None, help="GPUs per node")
+    plan.add_argument("--cpus", type=int, default=None, help="CPU cores per node")
+    plan.add_argument("--nodes", type=int, default=None, help="nodes")
+    plan.add_argument("--cpus-per-run", type=float, default=None, metavar="C",
+                      help="overrides the suite's resources.cpus")
+    plan.add_argument("--gpus-per-run", type=float, default=None, metavar="G",
+                      help="overrides the suite's resources.gpus")
+    plan.add_argument("--gpu-tflops", type=float, default=None,
+                      help="effective TFLOP/s of one GPU (default: offenc_bench.plan.GPU_TFLOPS, an assumption)")
+
     validate = commands.add_parser("validate", help="check a suite without running it",
                                    description="Validate a suite: schema, routes, plugin names, and one "
                                                "build of the env, every encoder and every head.")
@@ -219,6 +236,10 @@ def _main(argv: Sequence[str] | None) -> int:
             return _routes(args)
         if args.command == "validate":
             return _validate(registry, args)
+        if args.command == "plan":
+            from offenc_bench.plan_cli import plan_command
+
+            return plan_command(registry, args, console)
         if args.command == "pretrain":
             return _pretrain(registry, args)
         if args.command == "make-videos":

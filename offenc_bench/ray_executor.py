@@ -328,7 +328,10 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
         else:
             console.print(f"{job.plan.spec.name}: pretraining {job.plan.config.steps} steps on {job.plan.data} "
                           f"into {job.path} (a Ray task)", highlight=False)
-            ref = ray.remote(pretrain_task).options(**task_options).remote(job.plan, str(job.path), *common)
+            own = resources.for_pretraining()
+            ref = ray.remote(pretrain_task).options(**{**task_options, "num_cpus": own.cpus, "num_gpus": own.gpus}
+                                                    ).remote(job.plan, str(job.path), out_text, mode, commit, own,
+                                                             board)
             side[ref] = (f"pretrain {job.plan.spec.name}", job.path.parent)
         for i in job.runs:
             checkpoint_refs[i] = ref

@@ -8,8 +8,8 @@ from offenc_bench.suite import ResourcesConfig, Suite
 def run_resources(suite: Suite, cpus: float | None = None, gpus: float | None = None) -> ResourcesConfig:
     """The suite's ``resources`` (defaults 1 CPU, no GPU) with ``--cpus-per-run``/``--gpus-per-run`` on top."""
     declared = suite.config.resources or ResourcesConfig()
-    return ResourcesConfig(cpus=declared.cpus if cpus is None else cpus,
-                           gpus=declared.gpus if gpus is None else gpus)
+    return declared.model_copy(update={"cpus": declared.cpus if cpus is None else cpus,
+                                       "gpus": declared.gpus if gpus is None else gpus})
 
 
 def torch_threads(resources: ResourcesConfig) -> int:

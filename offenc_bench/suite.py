@@ -201,6 +201,24 @@ class ResourcesConfig(_Strict):
 
     cpus: float = Field(1.0, gt=0, le=1024, description="CPU cores per run")
     gpus: float = Field(0.0, ge=0, le=64, description="GPUs per run; fractions share one GPU (e.g. 0.25)")
+    pretrain_cpus: float | None = Field(None, gt=0, le=1024, description="CPU cores per pretraining "
+                                        "(default: cpus); its data loader decodes video on them")
+    pretrain_gpus: float | None = Field(None, ge=0, le=64, description="GPUs per pretraining (default: gpus)")
+
+    def for_pretraining(self) -> ResourcesConfig:
+        """What a pretraining task asks for: ``pretrain_cpus``/``pretrain_gpus``, else a run's."""
+        return ResourcesConfig(cpus=self.pretrain_cpus or self.cpus,
+                               gpus=self.gpus if self.pretrain_gpus is None else self.pretrain_gpus)
+
+
+class ComputeBudget(_Strict):
+    """The compute a suite is meant to fit: ``plan`` predicts its wall time on these resources and says
+    whether it fits within ``hours`` (CLI ``--gpus``/``--cpus``/``--nodes`` override the machine)."""
+
+    hours: float = Field(gt=0, description="wall-clock hours the whole suite should take")
+    gpus: int = Field(0, ge=0, le=1024, description="GPUs per node")
+    cpus: int = Field(1, ge=1, le=100_000, description="CPU cores per node")
+    nodes: int = Field(1, ge=1, le=10_000)
 
 
 class CorpusConfig(_Strict):
@@ -271,6 +289,7 @@ class SuiteConfig(_Strict):
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     resources: ResourcesConfig | None = Field(None, description="per-run CPUs and GPUs (the Ray executor, "
                                               "torch threads); not part of run ids")
+    compute_budget: ComputeBudget | None = Field(None, description="what the suite should fit (offenc-bench plan)")
 
     @field_validator("encoders", "heads", mode="before")
     @classmethod

@@ -55,6 +55,9 @@
 #   learns at the budget (the board's validity verdict).
 # - the global record: CARLA leaderboard 1.0's (statistics_manager.compute_global_statistics), with
 #   scores_std_dev; our episodes end at a collision, where CARLA drives on.
+# Compute (not the paper's; `offenc-bench plan suites/paper.yaml` predicts it): each run takes 1 CPU core
+# and an eighth of a GPU (8 runs share one GPU), each pretraining a whole GPU and 8 cores (its loader
+# decodes video); the target is 4 hours on one 8-GPU node with ~100 cores.
 suite: paper
 description: The paper's study - routes 31/35/46, 128 px, all heads, 3 seeds, 1800 episodes (GPU-sized)
 routes:
@@ -91,3 +94,5 @@ seeds: [0, 1, 2]
 num_envs: 10
 budget:
   episodes: 1800
+resources: {cpus: 1, gpus: 0.125, pretrain_cpus: 8, pretrain_gpus: 1}
+compute_budget: {hours: 4, gpus: 8, cpus: 96, nodes: 1}

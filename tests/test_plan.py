@@ -1,0 +1,79 @@
+"""``offenc-bench plan``: the runs, pretrainings and resources of a suite, and a predicted wall time whose
+parts come from measurements made here (env steps timed, encoder FLOPs counted)."""
+
+from __future__ import annotations
+
+import textwrap
+
+import pytest
+
+from offenc_bench.cli import main
+from offenc_bench.plan import Machine, _pack, _slots, bottleneck, flops_of, plan_suite
+from offenc_bench.plugins import get_registry
+from offenc_bench.suite import ResourcesConfig, load_suite
+
+SUITE = textwrap.dedent("""\
+    suite: plan-test
+    routes: {file: routes_training.xml, ids: ["31"]}
+    env: {name: highway, options: {image_size: 32}}
+    encoders: [{name: random, options: {width: 8}}, {name: e2e, options: {width: 8}}]
+    heads: [avg1d_s]
+    controls: [{encoder: state, head: fc_s}]
+    seeds: [0, 1]
+    num_envs: 2
+    budget: {env_steps: 10000}
+    evaluation: {max_steps: 50}
+    resources: {cpus: 1, gpus: 0.5}
+    compute_budget: {hours: 1000, gpus: 1, cpus: 4}
+    """)
+
+
+def test_slots_follow_the_scarcer_resource_and_packing_is_longest_first():
+    assert _slots(Machine(gpus=8, cpus=100), ResourcesConfig(cpus=1, gpus=0.125)) == 64
+    assert _slots(Machine(gpus=8, cpus=40), ResourcesConfig(cpus=1, gpus=0.125)) == 40
+    assert _slots(Machine(gpus=0, cpus=16, nodes=3), ResourcesConfig(cpus=4)) == 12
+    # longest first onto the earliest free slot (greedy: 7, where the best split {3, 3} {2, 2, 2} is 6)
+    assert _pack([3.0, 3.0, 2.0, 2.0, 2.0], 2) == 7.0
+    assert _pack([5.0, 1.0, 1.0], 4) == 5.0 and _pack([], 3) == 0.0
+
+
+def test_flops_are_counted_per_multiply_add():
+    import torch
+
+    assert flops_of(torch.nn.Linear(10, 4, bias=False), torch.zeros(1, 10)) == 2 * 10 * 4
+
+
+def test_plan_measures_each_cell_and_predicts_from_its_parts(tmp_path):
+    path = tmp_path / "suite.yaml"
+    path.write_text(SUITE)
+    suite = load_suite(path, registry=get_registry())
+    on_gpu = plan_suite(suite, get_registry(), Machine(gpus=1, cpus=4, gpu_tflops=50.0))
+    assert len(on_gpu.runs) == 6 and on_gpu.slots == 2  # half a GPU each
+    by_encoder = {run.spec.encoder.name: run for run in on_gpu.runs}
+    random, e2e, state = by_encoder["random"], by_encoder["e2e"], by_encoder["state"]
+    assert random.steps == 10000 and random.eval_steps == 50
+    assert random.cost.env_s > 0 and random.cost.encoder_gflop > 0 and state.cost.encoder_gflop == 0
+    assert e2e.cost.update_s > 10 * random.cost.update_s  # its update backpropagates through the encoder
+    # the GPU share sets the encoder's time: twice the TFLOP/s, half the time
+    faster = plan_suite(suite, get_registry(), Machine(gpus=1, cpus=4, gpu_tflops=100.0))
+    assert faster.runs[2].cost.encoder_s == pytest.approx(random.cost.encoder_s / 2, rel=1e-6)
+    assert faster.seconds < on_gpu.seconds
+    # on a CPU-only machine the runs use the CPU, at the rate measured here
+    on_cpu = plan_suite(suite, get_registry(), Machine(gpus=0, cpus=4))
+    assert on_cpu.slots == 4 and on_cpu.runs[2].cost.encoder_s > random.cost.encoder_s
+    part, share = bottleneck(on_gpu)
+    assert part in ("env", "encoder", "update", "evaluation") and 0 < share <= 1
+
+
+def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp_path, capsys):
+    path = tmp_path / "suite.yaml"
+    path.write_text(SUITE)
+    assert main(["plan", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "6 runs, each 1 CPU(s) and 0.5 GPU(s): 2 at once" in out and "(the suite's compute_budget)" in out
+    assert "predicted wall time:" in out and "basis: env steps timed here" in out
+    assert "compute budget: 1000 h" in out and "fits" in out
+    assert main(["plan", str(path), "--set", "compute_budget.hours=0.0001"]) == 0
+    assert "does not fit" in capsys.readouterr().out
+    assert main(["plan", str(path), "--nodes", "0"]) == 2
+    assert "--nodes 0: must be at least 1" in capsys.readouterr().err
