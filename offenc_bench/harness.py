@@ -506,7 +506,7 @@ def execute_run(
         head=head,
         seed=spec.seed,
         budget=spec.budget,
-        options=dict(spec.algorithm_options),
+        options={**spec.algorithm_options, **({"env_workers": spec.env_workers} if spec.env_workers else {})},
         log_dir=directory / "tensorboard",
         on_episode=record,
         device=device,

@@ -204,6 +204,8 @@ class ResourcesConfig(_Strict):
     pretrain_cpus: float | None = Field(None, gt=0, le=1024, description="CPU cores per pretraining "
                                         "(default: cpus); its data loader decodes video on them")
     pretrain_gpus: float | None = Field(None, ge=0, le=64, description="GPUs per pretraining (default: gpus)")
+    env_workers: int = Field(0, ge=0, le=256, description="subprocesses that step a run's envs (0: in the "
+                             "run's process); same results, more cores")
 
     def for_pretraining(self) -> ResourcesConfig:
         """What a pretraining task asks for: ``pretrain_cpus``/``pretrain_gpus``, else a run's."""
@@ -341,6 +343,8 @@ class RunSpec:
     suite_file: str | None = None
     exclude: tuple[ExcludeRule, ...] = ()
     control: bool = False
+    #: subprocesses stepping the envs (the suite's ``resources.env_workers``): speed only, not in the run id
+    env_workers: int = 0
 
     @property
     def reward(self) -> RewardCoefficients:
@@ -415,6 +419,7 @@ class Suite:
                 suite_file=str(self.path),
                 exclude=tuple(c.exclude),
                 control=control,
+                env_workers=c.resources.env_workers if c.resources else 0,
             )
             for encoder, head, control in cells
             for seed in c.seeds

@@ -155,3 +155,53 @@ def test_pipelines_that_cannot_run_are_refused_clearly(kwargs, message):
     n = kwargs.pop("n", 5)
     with pytest.raises(ValueError, match=message):
         EncodedVecEnv([LaneToyEnv() for _ in range(n)], ColumnEncoder(), FLAT_HEAD, **kwargs)
+
+
+@pytest.mark.parametrize("workers", [1, 2, 5])
+def test_env_workers_give_the_same_steps_and_episodes_as_in_process_stepping(workers):
+    results = {}
+    for count in (0, workers):
+        torch.manual_seed(0)
+        vec = toy_vec("sequential", env_workers=count)
+        try:
+            if count:
+                assert len(vec._env_workers) == count and all(w.process.is_alive() for w in vec._env_workers)
+            results[count] = (drive(vec, 40), list(vec.episodes), vec.episode_envs, vec.total_steps,
+                              [dict(i) for i in vec.last_infos])
+        finally:
+            vec.close()
+    (seq, seq_eps, *seq_rest), (sub, sub_eps, *sub_rest) = results[0], results[workers]
+    assert len(seq_eps) > 5 and sub_eps == seq_eps
+    assert all(torch.equal(a, b) for a, b in zip(seq, sub, strict=True))
+    assert str(seq_rest) == str(sub_rest)
+
+
+def test_env_workers_are_checked_and_end_with_close():
+    with pytest.raises(ValueError, match=r"env_workers must be an integer in \[0, 5\]"):
+        toy_vec("sequential", env_workers=6)
+    with pytest.raises(ValueError, match="use pipeline 'sequential' with env_workers"):
+        toy_vec("overlapped", n=4, env_workers=2)
+    vec = toy_vec("sequential", env_workers=2)
+    processes = [w.process for w in vec._env_workers]
+    drive(vec, 2)
+    vec.close()
+    assert not any(p.is_alive() for p in processes)
+
+
+def test_ppo_on_highway_gives_the_same_episodes_with_env_workers(tmp_path):
+    registry = build_registry()
+    routes = load_routes(packaged_route_file())
+    env_spec = registry.get("env", "highway")
+    episodes = {}
+    for workers in (0, 2):
+        job, records = make_job(tmp_path / str(workers), num_envs=4, budget=Budget(env_steps=2 * 4 * 32),
+                                options={"pipeline": "sequential", "env_workers": workers})
+        job.make_env = lambda i: env_spec.make(routes=[routes["31"]], max_steps=20, reward=RewardCoefficients(),
+                                               image_size=32, max_steer=0.35)
+        torch.manual_seed(0)
+        job.encoder = registry.get("encoder", "random").build(width=4)
+        job.head = registry.get("head", "avg1d_s")
+        result = ppo.train(job)
+        assert result.extra["env_workers"] == workers
+        episodes[workers] = [(r.reward, r.steps, r.lane_invasions, r.collisions, r.route_id) for r in records]
+    assert len(episodes[0]) >= 8 and episodes[2] == episodes[0]

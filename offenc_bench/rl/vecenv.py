@@ -97,6 +97,7 @@ class EncodedVecEnv(VecEnv):
         worker_envs: int | None = None,
         threads: int = 1,
         observation: str = "frames",
+        env_workers: int = 0,
     ) -> None:
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {observation!r}")
@@ -129,6 +130,8 @@ class EncodedVecEnv(VecEnv):
         self._worker: EnvWorker | None = None
         self._threads_before: int | None = None
         self._split = self._check_pipeline(pipeline, worker_envs, threads)
+        self._env_workers: list[EnvWorker] = []
+        self._worker_slices = _slices(self.num_envs, _check_env_workers(env_workers, self.num_envs, pipeline))
         if pipeline == "overlapped":
             self._threads_before = torch.get_num_threads()
             torch.set_num_threads(threads)
@@ -168,7 +171,13 @@ class EncodedVecEnv(VecEnv):
                 k = self._split
                 self._worker = EnvWorker(self.envs[k:], self._stack[k:], partial(self._step_group, k), threads)
                 self._stack = self._stack[:k]  # this process's group; the worker holds the rest
+            self.cfg["env_workers"] = len(self._worker_slices)
+            for first, last in self._worker_slices:  # forked after the reset: each inherits its envs as they are
+                self._env_workers.append(EnvWorker(self.envs[first:last], torch.empty(0),
+                                                   partial(self._worker_frames, first), 1))
         except BaseException:
+            for worker in self._env_workers:
+                worker.close()
             if self._threads_before is not None:  # close() will never run: give torch its threads back now
                 torch.set_num_threads(self._threads_before)
             raise
@@ -197,12 +206,19 @@ class EncodedVecEnv(VecEnv):
         clipped = actions.detach().clamp(-1.0, 1.0).to("cpu", torch.float32).numpy()
         if self._worker is not None:
             return self._step_overlapped(clipped)
+        if self._env_workers:
+            return self._step_env_workers(clipped)
         self._stack, *outcome = self._step_envs(0, self.envs, self._stack, clipped)
         self._obs = self._observe(self._stack)
         return self._account(*outcome)
 
     def close(self) -> None:
-        """Close every env (and end the worker process of the overlapped pipeline)."""
+        """Close every env (and end the worker processes of the overlapped pipeline or ``env_workers``)."""
+        if self._env_workers:
+            workers, self._env_workers = self._env_workers, []
+            for worker in workers:
+                worker.close()  # closes its envs there
+            return
         if self._worker is not None:
             worker, self._worker = self._worker, None
             try:
@@ -239,6 +255,14 @@ class EncodedVecEnv(VecEnv):
         """Step one group of envs (``first`` is its first env's index), auto-resetting finished ones, and
         shift their frames into ``stack``: ``(stack, rewards, terminated, truncated, infos, raw rewards)``.
         Episode accounting is left to :meth:`_account`, which runs in this process for every env."""
+        frames, rewards, terminated, truncated, infos, raw = self._env_frames(first, envs, actions)
+        new = self._to_tensor(frames)
+        return self._push(stack, new, terminated, truncated), rewards, terminated, truncated, infos, raw
+
+    def _env_frames(self, first: int, envs: Sequence[gym.Env], actions: np.ndarray):
+        """Step the envs and auto-reset finished ones: ``(frames, rewards, terminated, truncated, infos, raw
+        rewards)``, ``frames`` what each env shows now (a new episode's first frame where one ended), as the
+        env returned them. What an env worker process runs for its envs (``env_workers``)."""
         n = len(envs)
         rewards = np.zeros(n, dtype=np.float32)
         terminated = np.zeros(n, dtype=bool)
@@ -253,16 +277,39 @@ class EncodedVecEnv(VecEnv):
             if term or trunc:
                 seen = self._seen(*env.reset(options=self.reset_options[first + j]))
             frames.append(seen)
-        new = self._to_tensor(frames)
+        return frames, rewards, terminated, truncated, infos, raw
+
+    def _push(self, stack: torch.Tensor, new: torch.Tensor, terminated: np.ndarray,
+              truncated: np.ndarray) -> torch.Tensor:
+        """The stack after this step: each clip shifted by the new frame, or a new episode's first frame 4x."""
         if self.observation == "state":  # one vector per env, no stack
-            return new, rewards, terminated, truncated, infos, raw
+            return new
         done = torch.from_numpy(terminated | truncated).to(self.device)
         # Out-of-place ops only: the previous observation (rsl-rl still holds it) stays intact, and no
         # in-place write touches a tensor that was created under inference mode.
         shifted = torch.cat((stack[:, :, 1:], new.unsqueeze(2)), dim=2)
         restarted = new.unsqueeze(2).expand_as(shifted)  # a new episode starts from its first frame, 4 times
-        stack = torch.where(done.view(-1, 1, 1, 1, 1), restarted, shifted)
-        return stack, rewards, terminated, truncated, infos, raw
+        return torch.where(done.view(-1, 1, 1, 1, 1), restarted, shifted)
+
+    def _worker_frames(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
+        """An env worker's step (``env_workers``), in :class:`EnvWorker`'s reply layout: the new frames stand
+        where an overlapped group's features would, and no stack is kept there."""
+        frames, rewards, terminated, truncated, infos, raw = self._env_frames(first, envs, actions)
+        return stack, torch.from_numpy(np.stack(frames)), rewards, terminated, truncated, infos, raw  # CPU
+
+    def _step_env_workers(self, clipped: np.ndarray) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        """Every env worker steps its envs at once; the frames are stacked and encoded here in one batch,
+        exactly as the sequential path does, so the episodes are the same."""
+        for (first, last), worker in zip(self._worker_slices, self._env_workers, strict=True):
+            worker.send_step(clipped[first:last])
+        parts = [worker.receive() for worker in self._env_workers]
+        new = self._to_tensor(np.concatenate([p[0] for p in parts]))
+        rewards, terminated, truncated = (np.concatenate([p[k] for p in parts]) for k in (1, 2, 3))
+        infos = [info for p in parts for info in p[4]]
+        raw = [r for p in parts for r in p[5]]
+        self._stack = self._push(self._stack, new, terminated, truncated)
+        self._obs = self._observe(self._stack)
+        return self._account(rewards, terminated, truncated, infos, raw)
 
     def _step_group(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
         """What the worker does for its group: :meth:`_step_envs`, then the frozen encoder on the new stack."""
@@ -368,6 +415,25 @@ class EncodedVecEnv(VecEnv):
                 f"expected a leading batch of {batch}"
             )
         return features.float().clone()  # clone outside inference mode: an ordinary tensor
+
+
+def _check_env_workers(env_workers: int, num_envs: int, pipeline: str) -> int:
+    """``env_workers`` checked: 0 (step in this process) or 1..num_envs subprocesses, sequential only."""
+    if not isinstance(env_workers, int) or isinstance(env_workers, bool) or not 0 <= env_workers <= num_envs:
+        raise ValueError(f"env_workers must be an integer in [0, {num_envs}] (0: step the envs in this "
+                         f"process), got {env_workers!r}")
+    if env_workers and pipeline != "sequential":
+        raise ValueError(f"env_workers steps the envs in subprocesses, which pipeline {pipeline!r} cannot "
+                         "combine with; use pipeline 'sequential' with env_workers")
+    if env_workers and not fork_available():
+        raise ValueError("env_workers needs the 'fork' start method, which this platform lacks")
+    return env_workers
+
+
+def _slices(num_envs: int, workers: int) -> list[tuple[int, int]]:
+    """Contiguous ``(first, last)`` env ranges of ``workers`` near-equal groups (none when 0)."""
+    bounds = [round(k * num_envs / workers) for k in range(workers + 1)] if workers else []
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
 
 
 def overlap_obstacles(num_envs: int, trainable_encoder: bool, device: str | torch.device) -> list[str]:

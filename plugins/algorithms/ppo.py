@@ -150,7 +150,9 @@ DEFAULTS: dict[str, Any] = {
 #: of suites' resolved configs and run ids. ``pipeline``: ``"auto"`` (overlapped where possible, else
 #: sequential), ``"sequential"`` or ``"overlapped"`` (an error where impossible); see
 #: :class:`~offenc_bench.rl.vecenv.EncodedVecEnv`. Its default can be set with ``OFFENC_BENCH_PIPELINE``.
-RUNTIME_DEFAULTS: dict[str, Any] = {"pipeline": "auto"}
+#: ``env_workers``: step the envs in that many forked subprocesses (0: in this process); the harness sets
+#: it from the suite's ``resources.env_workers``; with it the pipeline is sequential (encoding in one batch).
+RUNTIME_DEFAULTS: dict[str, Any] = {"pipeline": "auto", "env_workers": 0}
 PIPELINE_ENV_VAR = "OFFENC_BENCH_PIPELINE"
 
 #: ``value_clip_mode`` values: RLlib's clamp of the squared error, or PPO2's clip of the value change.
@@ -427,6 +429,10 @@ def resolve_options(options: Mapping[str, Any]) -> dict[str, Any]:
     )
     if "pipeline" in opts:
         check("pipeline", opts["pipeline"] in ("auto", *PIPELINES), "'auto', 'sequential' or 'overlapped'")
+    if "env_workers" in opts:
+        value = opts["env_workers"]
+        check("env_workers", isinstance(value, int) and not isinstance(value, bool) and value >= 0,
+              "an integer >= 0 (0: step the envs in this process)")
     for name in ("algorithm_class", "model_class"):
         check(name, isinstance(opts[name], str) and ":" in opts[name], "a 'module:Class' string")
     return opts
@@ -530,8 +536,10 @@ def train(job: TrainJob) -> TrainResult:
 
     cfg = rsl_rl_config(opts, job.num_envs)
     pipeline = choose_pipeline(opts.get("pipeline"))
-    if pipeline == "auto":
-        pipeline = "sequential" if overlap_obstacles(job.num_envs, trainable, device) else "overlapped"
+    env_workers = min(int(opts.get("env_workers", 0)), job.num_envs)
+    if pipeline == "auto":  # subprocess envs encode in one batch here, so they never overlap
+        obstacles = overlap_obstacles(job.num_envs, trainable, device)
+        pipeline = "sequential" if env_workers or obstacles else "overlapped"
     start = time.perf_counter()
     env: EncodedVecEnv | None = None
     try:
@@ -545,6 +553,7 @@ def train(job: TrainJob) -> TrainResult:
             on_episode=on_episode,
             pipeline=pipeline,
             observation=job.encoder_spec.observation,
+            env_workers=env_workers,
         )
         alg = build_algorithm(
             cfg, env, job.head, job.encoder if trainable else None, opts["share_encoder"], device
@@ -580,6 +589,7 @@ def train(job: TrainJob) -> TrainResult:
             "shared_encoder": alg.shared_encoder,
             "steps_per_s": env.total_steps / wall if wall > 0 else None,
             "pipeline": pipeline,
+            "env_workers": env_workers,
             "rsl_rl_config": cfg,
         },
     )
