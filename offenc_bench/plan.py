@@ -19,8 +19,9 @@ The model (every number it uses is printed as its basis):
 
 A run's env steps are its ``budget.env_steps`` or, for an episode budget, ``episodes x episode.max_steps``
 (an upper bound: collisions end episodes sooner). Parts of a step run one after another (the sequential
-bound; the overlapped pipeline or ``env_workers`` can only do better). Runs are packed onto the parallel
-slots the resources allow (longest first), after the pretrainings.
+bound; the overlapped pipeline or ``env_workers`` can only do better). :func:`schedule` then places the
+pretrainings and the runs, in suite order, onto the cluster's CPUs and GPUs as Ray would: each run as soon
+as its encoder's pretraining has ended and its resources are free.
 """
 
 from __future__ import annotations
@@ -257,6 +258,7 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
         plans.append(RunPlan(run_id(spec), spec, _run_steps(spec), _eval_steps(spec, interval), cost, resources))
 
     pretrainings = []
+    feeds: dict[int, Any] = {}  # pretraining index -> the encoder entry it trains
     for ref in suite.config.encoders:
         if ref.pretrain is None:
             continue
@@ -274,12 +276,15 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
         basis = (f"{steps} steps x {batch} x {clips_per_sample} clip(s) x {PRETRAIN_PASSES} passes x "
                  f"{owner.cost.encoder_gflop:.2f} GFLOP; data decoding not counted")
         pretrainings.append((ref.name, flop / rate, basis))
+        feeds[len(pretrainings) - 1] = ref
 
     slots = _slots(machine, resources)
-    # pretrainings first, on the slots their own resources allow; then every run (conservative: runs that
-    # need no checkpoint could start beside them)
-    seconds = _pack([s for _, s, _ in pretrainings], _slots(machine, resources.for_pretraining())) + _pack(
-        [p.seconds for p in plans], slots)
+    own = resources.for_pretraining()
+    tasks = [Task(seconds, own.cpus, own.gpus) for _, seconds, _ in pretrainings]
+    for run in plans:  # a run waits for the pretraining of its encoder entry, as under the Ray executor
+        needs = next((i for i, ref in feeds.items() if ref == run.spec.encoder), None)
+        tasks.append(Task(run.seconds, resources.cpus, resources.gpus, needs))
+    seconds = schedule(tasks, machine)
     here = {"torch threads here": str(threads_here),
             "CPU rate here": f"{measurer.cpu_rate() / 1e9:.1f} GFLOP/s (the fastest encoder forward)"}
     return SuitePlan(plans, pretrainings, machine, slots, seconds, here)
@@ -293,14 +298,42 @@ def _slots(machine: Machine, resources: ResourcesConfig) -> int:
     return max(1, per_node) * machine.nodes
 
 
-def _pack(durations: list[float], slots: int) -> float:
-    """Makespan of ``durations`` on ``slots`` parallel slots, longest first onto the earliest free slot."""
-    if not durations:
-        return 0.0
-    free = [0.0] * max(1, slots)
-    for duration in sorted(durations, reverse=True):
-        heapq.heapreplace(free, free[0] + duration)
-    return max(free)
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """A pretraining or a run for :func:`schedule`: how long, what it holds, which task it waits for."""
+
+    seconds: float
+    cpus: float
+    gpus: float
+    after: int | None = None
+
+
+def schedule(tasks: list[Task], machine: Machine) -> float:
+    """When the last of ``tasks`` ends: each starts, in list order, as soon as the task it waits for has
+    ended and the cluster's free CPUs and GPUs (summed over nodes) hold it, as Ray places tasks."""
+    free_cpus, free_gpus = float(machine.cpus * machine.nodes), float(machine.gpus * machine.nodes)
+    for task in tasks:
+        if task.cpus > machine.cpus or task.gpus > max(machine.gpus, 0):
+            raise ValueError(f"a task needs {task.cpus:g} CPUs and {task.gpus:g} GPUs, more than one node has "
+                             f"({machine.cpus} CPUs, {machine.gpus} GPUs)")
+    ended: dict[int, float] = {}
+    running: list[tuple[float, int]] = []
+    waiting = list(range(len(tasks)))
+    now = 0.0
+    while waiting or running:
+        for i in list(waiting):
+            task = tasks[i]
+            ready = task.after is None or task.after in ended
+            if ready and task.cpus <= free_cpus + 1e-9 and task.gpus <= free_gpus + 1e-9:
+                free_cpus, free_gpus = free_cpus - task.cpus, free_gpus - task.gpus
+                heapq.heappush(running, (now + task.seconds, i))
+                waiting.remove(i)
+        if not running:
+            raise ValueError("a task waits for a task that never runs")
+        now, i = heapq.heappop(running)
+        ended[i] = now
+        free_cpus, free_gpus = free_cpus + tasks[i].cpus, free_gpus + tasks[i].gpus
+    return now
 
 
 def bottleneck(plan: SuitePlan) -> tuple[str, float]:

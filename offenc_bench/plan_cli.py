@@ -63,8 +63,9 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
                       f"{slowest} ({parts[slowest] / run.seconds:.0%})")
     out.print(table)
     part, share = bottleneck(plan)
-    out.print(f"predicted wall time: {hours(plan.seconds)} (pretraining first, then the runs packed on "
-              f"{plan.slots} slots); the bottleneck is the {part} ({share:.0%} of all run time)", highlight=False)
+    out.print(f"predicted wall time: {hours(plan.seconds)} (each run starts once its encoder's pretraining has "
+              f"ended and its resources are free; at most {plan.slots} runs at once); the bottleneck is the {part} "
+              f"({share:.0%} of all run time)", highlight=False)
     basis = plan.runs[0].cost.basis if plan.runs else ""
     out.print(f"basis: env steps timed here; encoder FLOPs counted; encoder and update on {basis}; "
               + "; ".join(f"{k} {v}" for k, v in plan.measured_here.items()), highlight=False)
@@ -72,7 +73,11 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     if declared is not None:
         fits = plan.seconds <= declared.hours * 3600
         colour = "green" if fits else "red"
+        where = ("" if source == "the suite's compute_budget" else
+                 f", declared for {declared.nodes} x {declared.cpus} CPUs, {declared.gpus} GPUs; predicted here for "
+                 f"the machine above")
         out.print(f"[{colour}]compute budget: {declared.hours:g} h on {declared.nodes} x {declared.cpus} CPUs, "
                   f"{declared.gpus} GPUs: {'fits' if fits else 'does not fit'}[/] (predicted "
-                  f"{hours(plan.seconds)}{'' if fits else f'; the {part} is what to speed up'})", highlight=False)
+                  f"{hours(plan.seconds)}{where}{'' if fits else f'; the {part} is what to speed up'})",
+                  highlight=False)
     return 0

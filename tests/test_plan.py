@@ -8,7 +8,7 @@ import textwrap
 import pytest
 
 from offenc_bench.cli import main
-from offenc_bench.plan import Machine, _pack, _slots, bottleneck, flops_of, plan_suite
+from offenc_bench.plan import Machine, Task, _slots, bottleneck, flops_of, plan_suite, schedule
 from offenc_bench.plugins import get_registry
 from offenc_bench.suite import ResourcesConfig, load_suite
 
@@ -32,9 +32,17 @@ def test_slots_follow_the_scarcer_resource_and_packing_is_longest_first():
     assert _slots(Machine(gpus=8, cpus=100), ResourcesConfig(cpus=1, gpus=0.125)) == 64
     assert _slots(Machine(gpus=8, cpus=40), ResourcesConfig(cpus=1, gpus=0.125)) == 40
     assert _slots(Machine(gpus=0, cpus=16, nodes=3), ResourcesConfig(cpus=4)) == 12
-    # longest first onto the earliest free slot (greedy: 7, where the best split {3, 3} {2, 2, 2} is 6)
-    assert _pack([3.0, 3.0, 2.0, 2.0, 2.0], 2) == 7.0
-    assert _pack([5.0, 1.0, 1.0], 4) == 5.0 and _pack([], 3) == 0.0
+    two_cpus = Machine(gpus=0, cpus=2)
+    # in order, each as soon as 1 of the 2 CPUs is free: 3 and 3, then 2, 2, 2
+    assert schedule([Task(s, 1, 0) for s in (3.0, 3.0, 2.0, 2.0, 2.0)], two_cpus) == 7.0
+    # a run waits for the pretraining it needs; one that needs none starts beside it
+    tasks = [Task(10.0, 1, 0), Task(1.0, 1, 0, after=0), Task(4.0, 1, 0)]
+    assert schedule(tasks, two_cpus) == 11.0
+    # GPUs are the scarcer resource: 4 runs of half a GPU on 1 GPU run two at a time
+    assert schedule([Task(1.0, 1, 0.5)] * 4, Machine(gpus=1, cpus=16)) == 2.0
+    assert schedule([], two_cpus) == 0.0
+    with pytest.raises(ValueError, match="more than one node has"):
+        schedule([Task(1.0, 4, 0)], two_cpus)
 
 
 def test_flops_are_counted_per_multiply_add():
