@@ -525,6 +525,8 @@ def _run(registry, args) -> int:
         device = str(resolve_device(args.device))
     except OptionError as err:
         raise UsageError(f"--device {args.device}: {err}") from None
+    if args.executor == "ray":  # a cluster's workers do not start in this directory: every path absolute
+        args.suite, args.out = args.suite.resolve(), args.out.resolve()
     suite = load_suite(args.suite, args.overrides, registry)
     ray = None
     if args.executor == "ray":

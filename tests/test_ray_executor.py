@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -139,3 +140,23 @@ def test_ray_only_flags_need_the_ray_executor(tmp_path, capsys):
     assert main(["run", str(tmp_path / "suite.yaml"), "--out", str(tmp_path / "o"), "--executor", "ray",
                  "--max-parallel", "0"]) == 2
     assert "--max-parallel 0: must be at least 1" in capsys.readouterr().err
+
+
+def test_address_connects_to_a_running_cluster(tmp_path):
+    """``--address`` joins a cluster started apart from the run (here a one-machine head)."""
+    ray_cli = Path(sys.executable).with_name("ray")
+    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen", "GIT_PYTHON_REFRESH": "quiet", "OMP_NUM_THREADS": "1",
+           "RAY_USAGE_STATS_ENABLED": "0"}
+    started = subprocess.run([str(ray_cli), "start", "--head", "--num-cpus", "2", "--include-dashboard", "false",
+                              "--port", "6391", "--temp-dir", tempfile.mkdtemp(prefix="ray", dir="/tmp")],
+                             env=env,
+                             capture_output=True, text=True)
+    assert started.returncode == 0, started.stdout + started.stderr
+    try:
+        (tmp_path / "suite.yaml").write_text(LONG.replace("env_steps: 3000", "env_steps: 256"))
+        code, log = _finish(_cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--address",
+                                 "127.0.0.1:6391", cwd=tmp_path))
+        assert code == 0, log
+        assert len(run_folders(tmp_path / "out")) == 2 and "Started a local Ray instance" not in log
+    finally:
+        subprocess.run([str(ray_cli), "stop", "--force"], env=env, capture_output=True)
