@@ -511,7 +511,7 @@ def _submit(args) -> int:
 def _run(registry, args) -> int:
     import torch
 
-    from offenc_bench.ray_executor import RayUnavailableError
+    from offenc_bench.ray_executor import RayClusterError, RayUnavailableError
     from offenc_bench.runner import RunsFailedError, run_suite
     from offenc_bench.shards import parse_shard
 
@@ -559,7 +559,7 @@ def _run(registry, args) -> int:
         run_suite(suite, registry, args.out, device=device, shard=shard, ray=ray, threads=threads)
     except RayUnavailableError as err:
         raise UsageError(str(err)) from None
-    except RunsFailedError as err:
+    except (RunsFailedError, RayClusterError) as err:
         console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return 1
     return 0

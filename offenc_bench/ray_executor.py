@@ -57,6 +57,10 @@ class RayUnavailableError(RuntimeError):
     """``--executor ray`` without the ``ray`` package."""
 
 
+class RayClusterError(RuntimeError):
+    """The Ray cluster (its raylet, GCS or connection) failed under a suite; finished runs are kept."""
+
+
 @dataclasses.dataclass(frozen=True)
 class RayOptions:
     """How ``run --executor ray`` uses Ray (the CLI's ``--address``, ``--max-parallel``, ...)."""
@@ -298,6 +302,11 @@ def run_on_ray(
     try:
         results, failures = _drive(ray, out, device, console, options, resources, runs, jobs, chosen)
         return [runs[i] for i in chosen], results, failures
+    except Exception as err:
+        if type(err).__module__.startswith("ray."):  # the cluster itself failed, not one of our tasks
+            raise RayClusterError(f"the Ray cluster failed ({type(err).__name__}: {str(err).splitlines()[0]}); "
+                                  "rerun the same command when it is back: finished runs are skipped") from None
+        raise
     finally:
         if started_here:
             ray.shutdown()
@@ -387,7 +396,11 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
                 completed += 1
             running = {run_id(runs[i]) for i in active.values()} | {label for label, _ in side.values()}
             counts = {"done": completed, "running": len(active), "queued": len(queue), "failed": len(failures)}
-            display.update(ray.get(board.snapshot.remote()), running, counts, finished_steps)
+            try:
+                snapshot = ray.get(board.snapshot.remote(), timeout=10)
+            except Exception:  # noqa: BLE001 - the progress actor is a display; the runs go on without it
+                snapshot = {}
+            display.update(snapshot, running, counts, finished_steps)
     for failure in failures:
         console.print(f"[red]failed:[/] {failure.run_id}: {escape(failure.error)}", highlight=False)
     return results, failures

@@ -94,7 +94,8 @@ def _kill_one_run_task(process: subprocess.Popen, deadline_s: float = 240) -> in
     """kill -9 the first Ray worker that is executing a run (its process title is ``ray::run_task``)."""
     end = time.monotonic() + deadline_s
     while time.monotonic() < end and process.poll() is None:
-        found = subprocess.run(["pgrep", "-f", "^ray::run_task"], capture_output=True, text=True).stdout.split()
+        found = subprocess.run(["pgrep", "-f", "^ray::run_task"], capture_output=True, text=True,
+                               check=False).stdout.split()
         if found:
             time.sleep(2)  # inside the run, not at its first line
             os.kill(int(found[0]), signal.SIGKILL)
@@ -143,20 +144,25 @@ def test_ray_only_flags_need_the_ray_executor(tmp_path, capsys):
 
 
 def test_address_connects_to_a_running_cluster(tmp_path):
-    """``--address`` joins a cluster started apart from the run (here a one-machine head)."""
+    """``--address`` joins a cluster started apart from the run (a one-machine head, stopped by ending its
+    own process group: ``ray stop`` would end every Ray on the machine)."""
     ray_cli = Path(sys.executable).with_name("ray")
     env = {**os.environ, "SDL_VIDEODRIVER": "offscreen", "GIT_PYTHON_REFRESH": "quiet", "OMP_NUM_THREADS": "1",
            "RAY_USAGE_STATS_ENABLED": "0"}
-    started = subprocess.run([str(ray_cli), "start", "--head", "--num-cpus", "2", "--include-dashboard", "false",
-                              "--port", "6391", "--temp-dir", tempfile.mkdtemp(prefix="ray", dir="/tmp")],
-                             env=env,
-                             capture_output=True, text=True)
-    assert started.returncode == 0, started.stdout + started.stderr
+    head = subprocess.Popen([str(ray_cli), "start", "--head", "--block", "--num-cpus", "2", "--include-dashboard",
+                             "false", "--port", "6391", "--temp-dir", tempfile.mkdtemp(prefix="ray", dir="/tmp")],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
     try:
+        for line in head.stdout:  # ready once it says so
+            if "Ray runtime started" in line:
+                break
+        assert head.poll() is None, "the Ray head did not start"
         (tmp_path / "suite.yaml").write_text(LONG.replace("env_steps: 3000", "env_steps: 256"))
         code, log = _finish(_cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--address",
                                  "127.0.0.1:6391", cwd=tmp_path))
         assert code == 0, log
         assert len(run_folders(tmp_path / "out")) == 2 and "Started a local Ray instance" not in log
     finally:
-        subprocess.run([str(ray_cli), "stop", "--force"], env=env, capture_output=True)
+        os.killpg(head.pid, signal.SIGTERM)
+        head.wait(timeout=60)
