@@ -21,7 +21,6 @@ from rich.table import Table
 
 from offenc_bench.contracts import EpisodeRecord
 from offenc_bench.harness import check_suite, execute_run, plan_suite_pretraining, prepare_checkpoints
-from offenc_bench.leaderboard import HEADER, build_rows, row_cells, rule_text, to_markdown
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.resources import torch_threads
 from offenc_bench.results import load_result, process_commit
@@ -120,7 +119,7 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
         from offenc_bench.ray_executor import run_on_ray
 
         runs, results, failures = run_on_ray(suite, registry, out, plans, device, console, ray, positions)
-    _finish(suite, out, runs, results, console, shard, total)
+    _finish(suite, out, runs, console, shard, total)
     if failures:
         raise RunsFailedError(failures)
     return results
@@ -151,33 +150,29 @@ def _run_local(suite: Suite, registry: PluginRegistry, out: Path, device: str, c
     return runs, results
 
 
-def _finish(suite: Suite, out: Path, runs: list[RunSpec], results: list[dict], console: Console,
+#: The report's columns `run` prints in the terminal, by title (every column is in OUT/leaderboard.md), and
+#: by title prefix for those whose title carries the confidence level or the tap.
+TERMINAL_COLUMNS = ("suite", "encoder", "head", "seeds", "reward (first)", "reward", "steps", "collisions", "vs")
+TERMINAL_PREFIXES = ("AUC", "P(> vs)", "driving score", "probe R^2", "flag")
+
+
+def _finish(suite: Suite, out: Path, runs: list[RunSpec], console: Console,
             shard: tuple[int, int] | None, total: int) -> None:
-    """The table (printed and ``out/leaderboard.md``), the run list or shard file, and the report."""
-    rows = build_rows(results)
-    table = Table(title=f"offenc-bench leaderboard: {suite.config.suite}", caption=rule_text())
-    for column in HEADER:
-        table.add_column(column, justify="left" if column in ("suite", "encoder", "head") else "right")
-    for row in rows:
-        table.add_row(*row_cells(row))
-    # Piped output gets rich's 80 columns, which truncates every cell: give the table the room it needs.
-    stdout = Console()
-    if not stdout.is_terminal:
-        stdout = Console(width=max(stdout.width, 140))
-    stdout.print(table)
-    write_atomic(out / LEADERBOARD_FILE, to_markdown(rows))
+    """The run list or shard file, then the report of these runs (``out/report``), its table printed and
+    copied to ``out/leaderboard.md``: one table, one set of rules."""
     if shard is None:
         write_atomic(out / suite.config.suite / MANIFEST_FILE, "".join(f"{run_id(spec)}\n" for spec in runs))
     else:
         write_shard_file(out / suite.config.suite, suite.config.suite, *shard, [run_id(s) for s in runs], total)
-    console.print(f"results in {out / suite.config.suite}; table in {out / LEADERBOARD_FILE}")
+    console.print(f"results in {out / suite.config.suite}", highlight=False)
     finished = [run_dir(out, spec) for spec in runs if is_finished(run_dir(out, spec))]
     if finished:
-        _write_report(out, finished, console)
+        _write_report(suite, out, finished, console)
 
 
-def _write_report(out: Path, directories: list[Path], console: Console) -> None:
-    """The full report (tables with CIs, figures, index.html) of this suite's runs into ``OUT/report``."""
+def _write_report(suite: Suite, out: Path, directories: list[Path], console: Console) -> None:
+    """The full report (tables with CIs, figures, index.html) of this suite's runs into ``OUT/report``;
+    its table is printed and written to ``OUT/leaderboard.md``."""
     from offenc_bench.report import ReportError, build_report
 
     try:
@@ -185,9 +180,23 @@ def _write_report(out: Path, directories: list[Path], console: Console) -> None:
     except ReportError as err:  # e.g. a plugin's result the report cannot read
         console.print(f"no report written: {escape(str(err))}; build one with `offenc-bench report`", highlight=False)
         return
+    shown = [c for c in report.columns if c.title in TERMINAL_COLUMNS or c.title.startswith(TERMINAL_PREFIXES)]
+    table = Table(title=f"offenc-bench leaderboard: {suite.config.suite}",
+                  caption=f"all columns and the rules: {out / LEADERBOARD_FILE}")
+    for column in shown:
+        table.add_column(column.title, justify="right" if column.numeric else "left")
+    for row in report.rows:
+        table.add_row(*(escape(column.cell(row)) for column in shown))
+    # Piped output gets rich's 80 columns, which truncates every cell: give the table the room it needs.
+    stdout = Console()
+    if not stdout.is_terminal:
+        stdout = Console(width=max(stdout.width, 160))
+    stdout.print(table)
+    write_atomic(out / LEADERBOARD_FILE, (report.out / LEADERBOARD_FILE).read_text())
     for warning in report.warnings:
         console.print(f"[red]warning:[/] {escape(warning)}", highlight=False)
     for verdict in report.verdicts:
         colour = {True: "green", False: "red", None: "yellow"}[verdict.valid]
         console.print(f"[{colour}]board:[/] {escape(verdict.text)}", highlight=False)
-    console.print(f"report: {report.out / 'index.html'} ({len(report.figures)} figures)", highlight=False)
+    console.print(f"report: {report.out / 'index.html'} ({len(report.figures)} figures); table in "
+                  f"{out / LEADERBOARD_FILE}", highlight=False)

@@ -76,7 +76,8 @@ def test_curves_csv_matches_the_result(finished):
 def test_leaderboard_is_written(finished):
     _, out = finished
     text = (out / "leaderboard.md").read_text()
-    assert "| cli-tiny | random | avg1d_s | 2 |" in text
+    assert text == (out / "report" / "leaderboard.md").read_text()  # one table: the report's
+    assert "| random | avg1d_s | 2 |" in text
     assert "median over seeds" in text
 
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from offenc_bench.cli import main
-from offenc_bench.leaderboard import build_rows
 from offenc_bench.results import find_results, load_result
+from offenc_bench.stats import first_window_means, last_window_means, run_window
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -28,11 +28,15 @@ def test_quick_suite_learns_within_its_budget(tmp_path):
         assert result["probe"]["videos"] == {"train": 64, "val": 21}
         assert set(result["probe"]["r2"]) == {"fmap"}  # the tap avg2d_s reads
         assert set(result["probe"]["references"]) == {"pixels", "supervised"}
-    rows = {row.encoder: row for row in build_rows(results)}
     # The spatial head on the random encoder learns to keep its lane: its last third of episodes is
     # clearly better than its first (measured with the RLlib PPO defaults: -34.8 -> -29.7 reward,
     # ~15 -> 202 steps per episode).
-    best = rows["random"]
-    assert best.values["reward"] > best.first_reward + 3.0
-    assert best.values["steps"] > 100
-    assert (tmp_path / "leaderboard.md").read_text().count("| quick |") == 3
+    episodes = next(r for r in results if r["encoder"] == "random")["episodes"]
+    window = run_window(len(episodes))
+    first, last = first_window_means(episodes, window), last_window_means(episodes, window)
+    assert last["reward"] > first["reward"] + 3.0
+    assert last["steps"] > 100
+    # one table: the report's, printed by run and copied to OUT/leaderboard.md
+    table = (tmp_path / "leaderboard.md").read_text()
+    assert table == (tmp_path / "report" / "leaderboard.md").read_text()
+    assert all(f"| {row} |" in table for row in ("random | avg2d_s", "vae | avg2d_s", "state (control) | fc_s"))

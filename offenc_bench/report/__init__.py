@@ -62,6 +62,8 @@ class Report:
     issues: list[Issue]
     warnings: list[str]  # rows that do not measure what their names say (identical curves)
     verdicts: list[Verdict]  # per suite: can the board rank at its budget (the state control's rule)
+    rows: list[dict]  # the table's rows (flat_rows), in the table's order
+    columns: list  # the table's columns (display_columns)
 
 
 def build_report(
@@ -102,4 +104,4 @@ def build_report(
         files.append(out / name)
     files += [path for figure in figures for path in (figure.png, figure.svg)]
     return Report(out=out, files=files, entries=entries, figures=figures, issues=loaded.issues,
-                  warnings=meta["warnings"], verdicts=verdicts)
+                  warnings=meta["warnings"], verdicts=verdicts, rows=rows, columns=columns)
