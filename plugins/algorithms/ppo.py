@@ -115,8 +115,14 @@ from tensordict import TensorDict
 from torch import nn
 
 from offenc_bench import AlgorithmSpec, Budget, EpisodeRecord, HeadSpec, TrainJob, TrainResult, hookimpl
-from offenc_bench.rl.seeding import env_seed, seed_everything
-from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
+from offenc_bench.plugin_utils import (
+    OBS_GROUP,
+    PIPELINES,
+    EncodedVecEnv,
+    env_seed,
+    overlap_obstacles,
+    seed_everything,
+)
 
 #: The paper's PPO hyperparameters plus harness settings; documented in the module docstring.
 DEFAULTS: dict[str, Any] = {

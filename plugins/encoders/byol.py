@@ -33,13 +33,11 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from offenc_bench_plugins.encoders.resnet3d import build_resnet3d, feature_shapes
 from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench.checkpoints import load_pretrained
-from offenc_bench.contracts import PretrainScheme
-from offenc_bench.pretrain import ema_copy, ema_update
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d, feature_shapes
+from offenc_bench.plugin_utils import PretrainScheme, ema_copy, ema_update, load_pretrained
 
 NAME = "byol"
 

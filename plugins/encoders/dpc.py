@@ -46,13 +46,12 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from offenc_bench_plugins.encoders.convgru import ConvGRU
+from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d
 from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench.checkpoints import load_pretrained
-from offenc_bench.contracts import PretrainScheme
-from offenc_bench_plugins.encoders.convgru import ConvGRU
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d
+from offenc_bench.plugin_utils import PretrainScheme, load_pretrained
 
 NAME = "dpc"
 

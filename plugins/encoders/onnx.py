@@ -19,7 +19,7 @@ from __future__ import annotations
 from typing import Any
 
 from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench.onnx_io import OnnxRuntimeEncoder, load_onnx_encoder
+from offenc_bench.plugin_utils import OnnxRuntimeEncoder, load_onnx_encoder
 
 
 def build(path: str | None = None, threads: int | None = None, **unknown: Any) -> OnnxRuntimeEncoder:

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
 from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
 
 #: This plugin's defaults (below presets and the suite's options).
 DEFAULTS = {"norm": "batch"}

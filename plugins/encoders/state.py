@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS
+from offenc_bench.plugin_utils import STATE_GAP_CAP, STATE_KEYS
 
 #: What one unit of each ``driving_state`` entry is divided by, in the order of ``STATE_KEYS``.
 SCALES: dict[str, float] = {

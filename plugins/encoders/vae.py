@@ -60,12 +60,11 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d, make_norm
 from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench.checkpoints import load_pretrained
-from offenc_bench.contracts import CLIP_FRAMES, PretrainScheme
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d, make_norm
+from offenc_bench.plugin_utils import CLIP_FRAMES, PretrainScheme, load_pretrained
 
 NAME = "vae"
 

@@ -45,11 +45,6 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
-from torch import nn
-
-from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench.checkpoints import load_pretrained
-from offenc_bench.contracts import PretrainScheme
 from offenc_bench_plugins.encoders import centernet
 from offenc_bench_plugins.encoders.multitask_heads import (
     DetectionHead,
@@ -61,6 +56,10 @@ from offenc_bench_plugins.encoders.multitask_heads import (
 )
 from offenc_bench_plugins.encoders.own_encoder import load_torchscript
 from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d
+from torch import nn
+
+from offenc_bench import EncoderSpec, hookimpl
+from offenc_bench.plugin_utils import PretrainScheme, load_pretrained
 
 NAME = "yolopv2"
 

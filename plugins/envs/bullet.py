@@ -84,10 +84,6 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-
-from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
-from offenc_bench.contracts import CURVATURE_LOOKAHEAD
-from offenc_bench.routes import Route
 from offenc_bench_plugins.envs.bullet_look import Appearance, sample_appearance
 from offenc_bench_plugins.envs.bullet_render import BulletRenderer, CarPose
 from offenc_bench_plugins.envs.bullet_scene import RouteScene, SceneBuilder
@@ -102,6 +98,9 @@ from offenc_bench_plugins.envs.common import (
 from offenc_bench_plugins.envs.highway import SPAWN_GAP, TRAFFIC_SPEED_RANGE
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry
 from offenc_bench_plugins.envs.topdown_render import SceneLabels
+
+from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
+from offenc_bench.plugin_utils import CURVATURE_LOOKAHEAD, Route
 
 ENV_ID = "offenc_bench/Bullet-v0"
 

@@ -29,7 +29,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from offenc_bench_plugins.envs.bullet_look import CROWNS, FACADES, PARKED, region_uv
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry
 

@@ -16,10 +16,10 @@ import math
 from pathlib import Path
 
 import numpy as np
-
-from offenc_bench.routes import Route, load_routes, packaged_route_file
 from offenc_bench_plugins.envs.bullet import BulletDrivingEnv
 from offenc_bench_plugins.envs.bullet_look import Appearance, sample_appearance
+
+from offenc_bench.plugin_utils import Route, load_routes, packaged_route_file
 
 #: (route file, route id, reset seed) of each column.
 SPOTS = (

@@ -15,7 +15,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-
 from offenc_bench_plugins.envs.bullet_scene import CAR_LENGTH, CAR_WIDTH
 from offenc_bench_plugins.envs.highway import path_gaps
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry

@@ -89,10 +89,6 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-
-from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
-from offenc_bench.contracts import CURVATURE_LOOKAHEAD
-from offenc_bench.routes import Route, from_carla_frame
 from offenc_bench_plugins.envs.common import (
     Option,
     check_episode_args,
@@ -100,6 +96,9 @@ from offenc_bench_plugins.envs.common import (
     resolve_routes,
     state_vector,
 )
+
+from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
+from offenc_bench.plugin_utils import CURVATURE_LOOKAHEAD, Route, from_carla_frame
 
 ENV_ID = "offenc_bench/Carla-v0"
 INSTALL_HINT = "pip install 'offenc-bench[carla]'"

@@ -18,8 +18,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench import RewardCoefficients
-from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS
-from offenc_bench.routes import Route, RouteFileError, select_routes
+from offenc_bench.plugin_utils import STATE_GAP_CAP, STATE_KEYS, Route, RouteFileError, select_routes
 
 #: The routes an env drives when given neither ``routes`` nor ``route_ids``: the paper's training routes.
 DEFAULT_ROUTE_FILE = "routes_training.xml"

@@ -73,10 +73,6 @@ import numpy as np  # noqa: E402
 from highway_env.road.road import Road  # noqa: E402
 from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
-
-from offenc_bench import EnvSpec, RewardCoefficients, hookimpl  # noqa: E402
-from offenc_bench.contracts import CURVATURE_LOOKAHEAD  # noqa: E402
-from offenc_bench.routes import Route  # noqa: E402
 from offenc_bench_plugins.envs.common import (  # noqa: E402
     Option,
     check_episode_args,
@@ -90,6 +86,12 @@ from offenc_bench_plugins.envs.topdown_render import (  # noqa: E402
     Car,
     EgoViewRenderer,
     SceneLabels,
+)
+
+from offenc_bench import EnvSpec, RewardCoefficients, hookimpl  # noqa: E402
+from offenc_bench.plugin_utils import (
+    CURVATURE_LOOKAHEAD,  # noqa: E402
+    Route,  # noqa: E402
 )
 
 ENV_ID = "offenc_bench/Highway-v0"

@@ -25,9 +25,8 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy import ndimage
-
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry
+from scipy import ndimage
 
 GROUND = (86, 116, 70)
 BARRIER = (178, 178, 172)

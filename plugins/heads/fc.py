@@ -6,10 +6,10 @@ from __future__ import annotations
 from functools import partial
 
 import torch
+from offenc_bench_plugins.heads.common import HEAD_SIZES, build_fc_head, tap
 
 from offenc_bench import HeadSpec, hookimpl
-from offenc_bench.contracts import FeatureTaps
-from offenc_bench_plugins.heads.common import HEAD_SIZES, build_fc_head, tap
+from offenc_bench.plugin_utils import FeatureTaps
 
 
 def reduce(taps: FeatureTaps) -> torch.Tensor:

@@ -1,0 +1,66 @@
+"""The public helpers a plugin may import, beside the specs and ``hookimpl`` of :mod:`offenc_bench`.
+
+Everything here is API: documented, in ``__all__``, and what our own plugins import (a test refuses a
+built-in plugin that reaches into any other core module). Anything not listed may change without notice.
+
+Contracts (shapes and names every plugin agrees on):
+    ``FeatureTaps`` (an encoder's output), ``TAP_RANKS`` (the taps and their ranks), ``CLIP_FRAMES`` (4
+    frames per clip), ``PretrainScheme`` (an encoder's offline-training scheme), ``STATE_KEYS``,
+    ``STATE_GAP_CAP`` and ``CURVATURE_LOOKAHEAD`` (the env's ``info["driving_state"]``).
+Checkpoints and pretraining:
+    ``load_pretrained`` (build an encoder from a checkpoint of the shared pretraining loop, options
+    defaulting to the checkpoint's), ``CheckpointError``, ``ema_copy`` / ``ema_update`` (momentum encoders).
+ONNX:
+    ``export_encoder``, ``load_onnx_encoder``, ``OnnxRuntimeEncoder`` (the frozen-encoder contract).
+RL:
+    ``EncodedVecEnv`` (the rsl-rl VecEnv adapter: frame stack, batched frozen encoder, head reduce,
+    episode records), ``OBS_GROUP``, ``PIPELINES``, ``overlap_obstacles``, ``env_seed``, ``seed_everything``.
+Routes:
+    ``Route``, ``RouteFileError``, ``load_routes``, ``packaged_route_file``, ``select_routes``,
+    ``from_carla_frame`` (CARLA leaderboard route files).
+"""
+
+from offenc_bench.checkpoints import CheckpointError, load_pretrained
+from offenc_bench.contracts import (
+    CLIP_FRAMES,
+    CURVATURE_LOOKAHEAD,
+    STATE_GAP_CAP,
+    STATE_KEYS,
+    TAP_RANKS,
+    FeatureTaps,
+    PretrainScheme,
+)
+from offenc_bench.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
+from offenc_bench.pretrain import ema_copy, ema_update
+from offenc_bench.rl.seeding import env_seed, seed_everything
+from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
+from offenc_bench.routes import Route, RouteFileError, from_carla_frame, load_routes, packaged_route_file, select_routes
+
+__all__ = [
+    "CLIP_FRAMES",
+    "CURVATURE_LOOKAHEAD",
+    "OBS_GROUP",
+    "PIPELINES",
+    "STATE_GAP_CAP",
+    "STATE_KEYS",
+    "TAP_RANKS",
+    "CheckpointError",
+    "EncodedVecEnv",
+    "FeatureTaps",
+    "OnnxRuntimeEncoder",
+    "PretrainScheme",
+    "Route",
+    "RouteFileError",
+    "ema_copy",
+    "ema_update",
+    "env_seed",
+    "export_encoder",
+    "from_carla_frame",
+    "load_onnx_encoder",
+    "load_pretrained",
+    "load_routes",
+    "overlap_obstacles",
+    "packaged_route_file",
+    "seed_everything",
+    "select_routes",
+]
