@@ -260,7 +260,8 @@ class TrainJob:
         budget: when to stop.
         options: algorithm options (the algorithm's defaults overlaid with the suite's).
         log_dir: a directory the algorithm may write logs into (TensorBoard, checkpoints).
-        on_episode: called once per finished episode, in order; drives progress bars and result files.
+        on_episode: called once per finished episode, in order; drives progress bars (the result file's
+            episodes are the ones :class:`TrainResult` returns).
         device: torch device string.
     """
 

@@ -492,12 +492,6 @@ def execute_run(
         env = handed_out.pop("probe", None) if index == 0 else None
         return env if env is not None else factory(index)
 
-    episodes: list[EpisodeRecord] = []
-
-    def record(episode: EpisodeRecord) -> None:
-        episodes.append(episode)
-        on_episode(episode)
-
     job = TrainJob(
         make_env=make_env,
         num_envs=spec.num_envs,
@@ -508,10 +502,11 @@ def execute_run(
         budget=spec.budget,
         options={**spec.algorithm_options, **({"env_workers": spec.env_workers} if spec.env_workers else {})},
         log_dir=directory / "tensorboard",
-        on_episode=record,
+        on_episode=on_episode,  # progress only: the episodes are the ones the algorithm returns
         device=device,
     )
     outcome = algorithm.train(job)
+    episodes = list(outcome.episodes)  # one owner: TrainResult.episodes
     records, evaluation = [], None
     if outcome.policy is not None:
         records, evaluation = evaluate_policy(spec, registry, outcome.policy, encoder, head,
