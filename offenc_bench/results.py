@@ -39,11 +39,11 @@ from typing import Any
 from pydantic import ValidationError
 
 from offenc_bench.contracts import EpisodeRecord
-from offenc_bench.result_schema import READABLE_VERSIONS, SCHEMA_VERSION, ResultDocument, canonical_digest
+from offenc_bench.result_schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, ResultDocument, canonical_digest
 from offenc_bench.runs import CURVES_FILE, RESULT_FILE, write_atomic, write_json_atomic
 from offenc_bench.stats import LAST_WINDOW, last_window_means, run_window
 
-CURVE_FIELDS = ("episode", "route_id", "reward", "steps", "lane_invasions", "collisions")
+CURVE_FIELDS = tuple(Episode.model_fields)  # curves.csv columns: the schema's episode fields, in order
 _PACKAGES = ("offenc-bench", "torch", "rsl-rl-lib", "gymnasium", "highway-env", "pybullet", "numpy", "onnxruntime")
 
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from offenc_bench.result_schema import READABLE_VERSIONS, SCHEMA_VERSION
+from offenc_bench.result_schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, Scores
 from offenc_bench.results import check_document
 from offenc_bench.runs import CURVES_FILE, RESULT_FILE
 from offenc_bench.stats import METRICS, last_window_means, run_window
@@ -32,7 +32,8 @@ from offenc_bench.stats import METRICS, last_window_means, run_window
 #: The ``result.json`` schema versions this report reads (those :mod:`offenc_bench.result_schema` reads).
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset(READABLE_VERSIONS)
 
-#: Top-level fields each schema version must have, with their JSON types.
+#: Top-level fields each schema version must have, with their JSON types (version 1 has no model: it is
+#: the format before result_schema; version 2 files are also validated against ResultDocument).
 REQUIRED_FIELDS: dict[int, dict[str, type | tuple[type, ...]]] = {
     1: {
         "run_id": str,
@@ -48,15 +49,13 @@ REQUIRED_FIELDS: dict[int, dict[str, type | tuple[type, ...]]] = {
 }
 REQUIRED_FIELDS[2] = {**REQUIRED_FIELDS[1], "records": list}
 
+#: The JSON types a schema field of each Python type may hold (a float field may be written as 3).
+_JSON_TYPES: dict[Any, type | tuple[type, ...]] = {int: int, str: str, float: (int, float)}
+#: Each episode's fields and JSON types, from the schema model (:class:`~offenc_bench.result_schema.Episode`).
 EPISODE_FIELDS: dict[str, type | tuple[type, ...]] = {
-    "episode": int,
-    "route_id": str,
-    "reward": (int, float),
-    "steps": int,
-    "lane_invasions": int,
-    "collisions": int,
+    name: _JSON_TYPES[info.annotation] for name, info in Episode.model_fields.items()
 }
-SCORE_FIELDS = ("score_route", "score_penalty", "score_composed")
+SCORE_FIELDS = tuple(Scores.model_fields)
 #: Config fields that are not part of "which experiment": the matrix axes and where it ran.
 _ENTRY_FIELDS = ("encoder", "head", "seed")
 _MACHINE_OPTIONS = ("device", "tensorboard")
