@@ -35,6 +35,8 @@ if TYPE_CHECKING:  # keep `import offenc_bench` light: torch and gymnasium load 
     import gymnasium
     import torch
 
+    from offenc_bench.recording import CorpusRecorder
+
 
 #: The feature taps an encoder returns: ``{"fmap": (B,C,T',H',W')}`` plus ``"proj": (B,D)`` when it has a
 #: learned projection (see the module docstring); a state encoder returns ``{"state": (B,D)}``.
@@ -202,12 +204,14 @@ class EnvSpec:
     ``env.options`` (for example ``image_size``). The env is seeded through ``reset(seed=...)``. Its
     ``metadata["render_fps"]`` is its steps per second (``1 / dt``): the harness stacks consecutive steps'
     frames, so that is the frame interval pretraining and probe clips are sampled at
-    (:mod:`offenc_bench.data.frame_rate`).
+    (:mod:`offenc_bench.data.frame_rate`). ``recorder``: a :class:`~offenc_bench.recording.CorpusRecorder`
+    when the env can render a labelled pretraining corpus (``make-videos --env NAME``), else None.
     """
 
     name: str
     make: Callable[..., gymnasium.Env]
     description: str = ""
+    recorder: CorpusRecorder | None = None
 
 
 @dataclass(frozen=True)

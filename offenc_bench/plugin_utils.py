@@ -18,6 +18,8 @@ RL:
 Routes:
     ``Route``, ``RouteFileError``, ``load_routes``, ``packaged_route_file``, ``select_routes``,
     ``from_carla_frame`` (CARLA leaderboard route files).
+Corpus recorders (an env's ``EnvSpec.recorder``, what ``make-videos`` renders):
+    ``CorpusRecorder``, ``VideoPlan``, ``FrameRecord``, ``Recorder``, ``PROBE_LABELS``, ``GAP_CAP``.
 """
 
 from offenc_bench.checkpoints import CheckpointError, load_pretrained
@@ -32,25 +34,39 @@ from offenc_bench.contracts import (
 )
 from offenc_bench.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
 from offenc_bench.pretrain import ema_copy, ema_update
+from offenc_bench.recording import GAP_CAP, PROBE_LABELS, CorpusRecorder, FrameRecord, Recorder, VideoPlan
 from offenc_bench.rl.seeding import env_seed, seed_everything
 from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
-from offenc_bench.routes import Route, RouteFileError, from_carla_frame, load_routes, packaged_route_file, select_routes
+from offenc_bench.routes import (
+    Route,
+    RouteFileError,
+    from_carla_frame,
+    load_routes,
+    packaged_route_file,
+    select_routes,
+)
 
 __all__ = [
     "CLIP_FRAMES",
     "CURVATURE_LOOKAHEAD",
+    "GAP_CAP",
     "OBS_GROUP",
     "PIPELINES",
+    "PROBE_LABELS",
     "STATE_GAP_CAP",
     "STATE_KEYS",
     "TAP_RANKS",
     "CheckpointError",
+    "CorpusRecorder",
     "EncodedVecEnv",
     "FeatureTaps",
+    "FrameRecord",
     "OnnxRuntimeEncoder",
     "PretrainScheme",
+    "Recorder",
     "Route",
     "RouteFileError",
+    "VideoPlan",
     "ema_copy",
     "ema_update",
     "env_seed",

@@ -1,7 +1,6 @@
-"""The ``bullet`` recorder of the video corpus: first-person frames with the ``highway`` recorder's labels.
-
-``record_bullet`` is not yet in ``RECORDERS`` (see its note there), so these tests add it for their
-duration. One tiny corpus (two 6 s videos at 48 px) serves all of them.
+"""The ``bullet`` env's corpus recorder (its ``EnvSpec.recorder``, through the plugin registry):
+first-person frames with the ``highway`` recorder's labels. One tiny corpus (two 6 s videos at 48 px)
+serves all of them.
 """
 
 from __future__ import annotations
@@ -11,11 +10,12 @@ import json
 import av
 import numpy as np
 import pytest
-
-from offenc_bench.data import corpus as corpus_module
-from offenc_bench.data.corpus import GAP_CAP, VideoPlan, make_videos, record_bullet
-from offenc_bench.data.sources import open_source
 from offenc_bench_plugins.envs.bullet_look import Appearance
+from offenc_bench_plugins.envs.bullet_recorder import RECORDER, record_bullet
+
+from offenc_bench.data.corpus import make_videos, recorders
+from offenc_bench.data.sources import open_source
+from offenc_bench.plugin_utils import GAP_CAP, VideoPlan
 
 FPS = 10
 
@@ -23,18 +23,9 @@ FPS = 10
 @pytest.fixture(scope="module")
 def bullet_corpus(tmp_path_factory):
     root = tmp_path_factory.mktemp("bullet-corpus")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setitem(corpus_module.RECORDERS, "bullet", record_bullet)
-        summary = make_videos(
-            root,
-            hours=12 / 3600,
-            image_size=48,
-            fps=FPS,
-            seed=5,
-            env="bullet",
-            video_seconds=6,
-            progress=False,
-        )
+    assert recorders()["bullet"] is RECORDER  # offered by the env plugin's spec, found through the registry
+    summary = make_videos(root, hours=12 / 3600, image_size=48, fps=FPS, seed=5, env="bullet", video_seconds=6,
+                          progress=False)
     assert summary.videos == 2 and summary.frames == 120
     return root
 
@@ -94,3 +85,18 @@ def test_a_video_is_a_function_of_its_random_stream():
     assert all(np.array_equal(x.frame, y.frame) and x.truth == y.truth for x, y in zip(a, b, strict=True))
     assert plan_c.meta["appearance"] != plan_a.meta["appearance"]
     assert a[0].frame.shape == (32, 32, 3) and a[0].drivable.shape == (32, 32)
+
+
+def test_the_corpus_records_the_bullet_envs_own_look_for_comparison(bullet_corpus):
+    info = json.loads((bullet_corpus / "corpus.json").read_text())
+    # the first-person RL look (JSON turns its tuples into lists), not the top-down one
+    assert info["rl_appearance"] == json.loads(json.dumps(Appearance().as_dict()))
+    assert "camera mount" in info["appearance_note"]
+
+
+def test_make_videos_names_the_envs_with_recorders_and_exits_2(tmp_path, capsys):
+    from offenc_bench.cli import main
+
+    assert main(["make-videos", "--out", str(tmp_path / "c"), "--hours", "0.001", "--env", "carla"]) == 2
+    err = capsys.readouterr().err
+    assert "env 'carla' offers no corpus recorder" in err and "bullet, highway" in err and "Traceback" not in err

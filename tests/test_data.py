@@ -17,10 +17,11 @@ import av
 import numpy as np
 import pytest
 import torch
+from offenc_bench_plugins.envs.highway_recorder import GAP_CAP_FRACTION
 
 from offenc_bench.data import AugmentConfig, UnreadableVideoWarning, make_loader, open_source
 from offenc_bench.data.augment import ClipAugment, apply_colour, centre_box, crop_boxes, crop_mask, draw
-from offenc_bench.data.corpus import CORPUS_VERSION, GAP_CAP, GAP_CAP_FRACTION, PROBE_LABELS, make_videos
+from offenc_bench.data.corpus import CORPUS_VERSION, GAP_CAP, PROBE_LABELS, make_videos
 from offenc_bench.data.sources import Box, FrameReader
 
 FPS = 10
@@ -538,7 +539,8 @@ def test_make_videos_is_deterministic_and_refuses_to_overwrite(corpus, tmp_path)
     assert all(np.array_equal(first[k], second[k]) for k in first.files)
     with pytest.raises(FileExistsError, match="already holds a corpus"):
         make_videos(again, hours=0.001, image_size=32, progress=False)
-    with pytest.raises(ValueError, match="unknown env 'carla' for make-videos; available: bullet, highway"):
+    with pytest.raises(ValueError, match="env 'carla' offers no corpus recorder for make-videos; envs that do: "
+                                         "bullet, highway"):
         make_videos(tmp_path / "x", hours=0.001, env="carla")
     with pytest.raises(ValueError, match="image_size must be an even integer"):
         make_videos(tmp_path / "x", hours=0.001, image_size=33)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import ast
+import inspect
 from pathlib import Path
 
 import offenc_bench
@@ -46,7 +47,7 @@ def test_the_scan_sees_a_private_import(tmp_path):
 def test_every_public_name_exists_and_is_documented():
     for name in plugin_utils.__all__:
         value = getattr(plugin_utils, name)
-        if callable(value):
+        if inspect.isfunction(value) or inspect.isclass(value):  # not constants and type aliases
             assert (value.__doc__ or "").strip(), f"offenc_bench.plugin_utils.{name} has no docstring"
         assert name in plugin_utils.__doc__, f"{name} is not described in plugin_utils' docstring"
     for name in offenc_bench.__all__:

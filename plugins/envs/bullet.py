@@ -446,11 +446,14 @@ def make_env(
 
 @hookimpl
 def register_envs(register) -> None:
+    from offenc_bench_plugins.envs import bullet_recorder
+
     register(
         EnvSpec(
             name="bullet",
             make=make_env,
             description="pybullet first-person camera on CARLA routes, lanes, traffic, scenery; steering only",
+            recorder=bullet_recorder.RECORDER,
         )
     )
 

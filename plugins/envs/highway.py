@@ -595,11 +595,14 @@ def make_env(
 
 @hookimpl
 def register_envs(register) -> None:
+    from offenc_bench_plugins.envs import highway_recorder
+
     register(
         EnvSpec(
             name="highway",
             make=make_env,
             description="highway-env traffic on CARLA routes, ego-rotated top-down RGB view, steering only",
+            recorder=highway_recorder.RECORDER,
         )
     )
 
