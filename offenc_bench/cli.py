@@ -95,6 +95,13 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--gpu-tflops", type=float, default=None,
                       help="effective TFLOP/s of one GPU (default: offenc_bench.plan.GPU_TFLOPS, an assumption)")
 
+    check = commands.add_parser("check-plugin", help="run the conformance checks on an installed plugin",
+                                description="Check that the plugin(s) registered under NAME keep the "
+                                            "contracts (offenc_bench.testing): what fails, and how to fix it.")
+    check.add_argument("name", help="an encoder, head, env or algorithm name (offenc-bench plugins lists them)")
+    check.add_argument("--set", dest="options", action="append", default=[], metavar="KEY=VALUE",
+                       help="a build/make/train option (YAML value; repeatable), e.g. --set width=8")
+
     validate = commands.add_parser("validate", help="check a suite without running it",
                                    description="Validate a suite: schema, routes, plugin names, and one "
                                                "build of the env, every encoder and every head.")
@@ -236,6 +243,8 @@ def _main(argv: Sequence[str] | None) -> int:
             return _routes(args)
         if args.command == "validate":
             return _validate(registry, args)
+        if args.command == "check-plugin":
+            return _check_plugin(registry, args)
         if args.command == "plan":
             from offenc_bench.plan_cli import plan_command
 
@@ -506,6 +515,39 @@ def _submit(args) -> int:
         raise UsageError(str(err)) from None
     print(f"merged into {target}; report rebuilt in {args.leaderboard} (index.html, leaderboard.md)")
     return 0
+
+
+def _check_plugin(registry, args) -> int:
+    import yaml
+
+    from offenc_bench import testing
+
+    kinds = [kind for kind in ("encoder", "head", "env", "algorithm") if args.name in registry.entries[kind]]
+    if not kinds:
+        raise UsageError(unknown_name_message("plugin", args.name, sorted(
+            {n for kind in ("encoder", "head", "env", "algorithm") for n in registry.names(kind)})))
+    options = {}
+    for item in args.options:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--set {item!r}: write KEY=VALUE, e.g. --set width=8")
+        options[key.strip()] = yaml.safe_load(value)
+    checks = {"encoder": lambda spec: testing.check_encoder(spec, options or None),
+              "head": testing.check_head,
+              "env": lambda spec: testing.check_env(spec, options or None),
+              "algorithm": lambda spec: testing.check_algorithm(spec, options or None)}
+    failed = 0
+    for kind in kinds:
+        spec = registry.get(kind, args.name)
+        problems = checks[kind](spec)
+        failed += len(problems)
+        if problems:
+            console.print(f"[red]FAIL[/] {kind} {args.name}: {len(problems)} problem(s)", highlight=False)
+            for problem in problems:
+                console.print(f"  - {escape(problem.what)}\n    fix: {escape(problem.fix)}", highlight=False)
+        else:
+            console.print(f"[green]PASS[/] {kind} {args.name}: keeps the {kind} contract", highlight=False)
+    return 1 if failed else 0
 
 
 def _run(registry, args) -> int:
