@@ -123,9 +123,10 @@ def test_check_plugin_cli_passes_ours_and_names_unknown_plugins(capsys):
 
 
 def test_check_plugin_cli_fails_with_the_fix(capsys, monkeypatch):
-    broken = dataclasses.replace(REGISTRY.get("head", "avg1d_s"), build=_build_tanh_last)
-    monkeypatch.setitem(REGISTRY.entries["head"], "avg1d_s",
-                        dataclasses.replace(REGISTRY.entries["head"]["avg1d_s"], spec=broken))
+    registry = get_registry()  # the one the CLI will use (another test may have refreshed it)
+    broken = dataclasses.replace(registry.get("head", "avg1d_s"), build=_build_tanh_last)
+    monkeypatch.setitem(registry.entries["head"], "avg1d_s",
+                        dataclasses.replace(registry.entries["head"]["avg1d_s"], spec=broken))
     assert main(["check-plugin", "avg1d_s"]) == 1
     err = capsys.readouterr().err
     assert "FAIL head avg1d_s" in err and "fix: end with nn.Linear" in err

@@ -76,7 +76,6 @@ option                     default  meaning
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,17 +89,14 @@ from offenc_bench_plugins.envs.bullet_scene import RouteScene, SceneBuilder
 from offenc_bench_plugins.envs.bullet_traffic import Car, EgoCar, collides, path_gaps, step_all
 from offenc_bench_plugins.envs.common import (
     Option,
-    check_episode_args,
-    resolve_routes,
-    state_vector,
     validate_table,
 )
 from offenc_bench_plugins.envs.highway import SPAWN_GAP, TRAFFIC_SPEED_RANGE
-from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry
-from offenc_bench_plugins.envs.topdown_render import SceneLabels
+from offenc_bench_plugins.envs.road import RouteGeometry
+from offenc_bench_plugins.envs.route_env import RouteDrivingEnv
 
 from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
-from offenc_bench.plugin_utils import CURVATURE_LOOKAHEAD, Route
+from offenc_bench.plugin_utils import Route
 
 ENV_ID = "offenc_bench/Bullet-v0"
 
@@ -139,7 +135,7 @@ class _RouteAssets:
     scene: RouteScene
 
 
-class BulletDrivingEnv(gymnasium.Env):
+class BulletDrivingEnv(RouteDrivingEnv):
     """First-person steering-only driving along CARLA routes in pybullet; see the module docstring.
 
     Args:
@@ -152,9 +148,10 @@ class BulletDrivingEnv(gymnasium.Env):
         appearance: the look when ``randomize_appearance`` is 0; default ``Appearance()``.
         labels: also compute each frame's :class:`SceneLabels` into ``self.labels`` (costs a little).
         **options: see the module docstring.
-    """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    The episode, its bookkeeping and its ``info`` are :class:`RouteDrivingEnv`'s; this class supplies
+    the kinematic traffic, the pybullet scene and the first-person camera.
+    """
 
     def __init__(
         self,
@@ -168,68 +165,30 @@ class BulletDrivingEnv(gymnasium.Env):
         labels: bool = False,
         **options: Any,
     ) -> None:
-        self.options = validate_options(options)
-        self.routes = resolve_routes(routes, route_file, route_ids)
-        self.max_steps, self.reward_coefficients = check_episode_args(
-            max_steps, reward, render_mode, self.metadata["render_modes"]
-        )
+        options = validate_options(options)
         if appearance is not None and not isinstance(appearance, Appearance):
             raise ValueError(f"appearance must be a bullet_look.Appearance, got {appearance!r}")
-        self.render_mode = render_mode
-        o = self.options
-        self.layout = RoadLayout(lanes=o["lanes"], lane_width=o["lane_width"], shoulder=o["shoulder"])
+        super().__init__(routes, route_file, route_ids, max_steps, reward, render_mode, labels, options)
         self.base_appearance = appearance or Appearance()
         self.appearance = self.base_appearance
-        self.with_labels = bool(labels)
-        self.labels: SceneLabels | None = None
-        # steps per second, exactly: the frame interval every clip of the study shares (data/frame_rate.py)
-        self.metadata = {**self.metadata, "render_fps": 1 / o["dt"]}
-        size = o["image_size"]
-        self.observation_space = gymnasium.spaces.Box(0, 255, (size, size, 3), dtype=np.uint8)
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
-        self._assets: dict[int, _RouteAssets] = {}
         self._renderer: BulletRenderer | None = None  # the pybullet client starts at the first reset
         self.cars: list[Car] = []
-        self.ego: EgoCar | None = None
-        self._active: _RouteAssets | None = None
-        self._frame: np.ndarray | None = None
 
-    # -- episode -------------------------------------------------------------------------------------------
+    @property
+    def vehicles(self) -> list[Any]:
+        return self.cars
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        options = dict(options or {})
-        route_id = options.pop("route_id", None)
-        spawn_s = options.pop("spawn_s", None)
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: route_id, spawn_s")
-        if route_id is None:
-            index = int(self.np_random.integers(len(self.routes)))
-        else:
-            ids = [r.route_id for r in self.routes]
-            if str(route_id) not in ids:
-                raise ValueError(f"route_id {route_id!r} is not one of {ids}")
-            index = ids.index(str(route_id))
-        assets = self._route_assets(index)
-        length = assets.geometry.length
-        if spawn_s is not None and not (
-            isinstance(spawn_s, (int, float)) and not isinstance(spawn_s, bool) and 0 <= spawn_s < length
-        ):  # checked before any state changes, so a bad call leaves the env as it was
-            raise ValueError(
-                f"spawn_s must be a distance along the route in [0, {length:.0f}) m, got {spawn_s!r}"
-            )
-        self._active = assets
-        o, rng = self.options, self.np_random
-        geometry = assets.geometry
+    @vehicles.setter
+    def vehicles(self, value: list[Any]) -> None:
+        self.cars = value
 
-        s0 = self._spawn_s(geometry.length) if spawn_s is None else float(spawn_s)
-        lane = int(rng.integers(self.layout.lanes))
-        jitter = o["spawn_jitter"]
-        d0 = float(self.layout.lane_offsets[lane] + rng.uniform(-jitter, jitter))
-        heading = geometry.heading_at(s0) + float(rng.uniform(-0.1 * jitter, 0.1 * jitter))
-        self.ego = EgoCar(geometry, self.layout, s0, d0, heading, o["speed"], o["max_steer"])
+    def _place_ego(self, assets: _RouteAssets, s0: float, d0: float, heading: float) -> None:
+        o = self.options
+        self.ego = EgoCar(assets.geometry, self.layout, s0, d0, heading, o["speed"], o["max_steer"])
         self.cars = [self.ego]
-        self._spawn_traffic(s0, lane)
+
+    def _after_spawn(self, index: int, assets: _RouteAssets) -> None:
+        o, rng = self.options, self.np_random
         # The look is drawn from its own stream, so switching randomisation on leaves the spawn alone.
         look_seed = int(rng.integers(2**31))
         if o["randomize_appearance"]:
@@ -247,56 +206,14 @@ class BulletDrivingEnv(gymnasium.Env):
             )
         self._renderer.set_scene(index, assets.scene, self.appearance)
 
-        self._steps = 0
-        self._s_spawn = self._s_best = self.ego.s
-        self._odometer = 0.0
-        self._outside_lanes = 0.0
-        self._collision_with: str | None = None
-        self._spanned = self._markings_spanned()
-        self._frame = self._render_frame()
-        return self._frame, self._info(0, 0)
-
-    def step(self, action: Any):
-        if self.ego is None:
-            raise RuntimeError("call reset() before step()")
-        command = np.asarray(action, dtype=np.float64).reshape(-1)
-        if command.size != 1 or not np.isfinite(command[0]):
-            raise ValueError(f"action must be one finite steering value in [-1, 1], got {action!r}")
-        ego, geometry = self.ego, self._active.geometry
-        ego.steer(float(np.clip(command[0], -1.0, 1.0)))
-        before = ego.position.copy()
+    def _advance(self) -> None:
         step_all(self.cars, self.options["dt"])
-        self._steps += 1
-        moved = float(np.hypot(*(ego.position - before)))
-        self._odometer += moved
-        if max(-ego.footprint_d[0], ego.footprint_d[1]) > self.layout.half_width:  # over an edge line
-            self._outside_lanes += moved
-        self._s_best = max(self._s_best, ego.s)
-        # Traffic past the end of the route has left the scene.
-        end = geometry.length + 10.0
-        self.cars = [c for c in self.cars if c is ego or c.s < end]
 
-        spanned = self._markings_spanned()
-        invasions = int(np.count_nonzero(spanned & ~self._spanned))
-        self._spanned = spanned
-        beyond_barrier = max(-ego.footprint_d[0], ego.footprint_d[1]) >= self.layout.barrier_offset
-        hit_vehicle = collides(ego, self.cars)
-        collision = int(hit_vehicle or beyond_barrier)
-        self._collision_with = "vehicle" if hit_vehicle else "layout" if beyond_barrier else None
-        c = self.reward_coefficients
-        reward = float(c.lane_invasion * invasions + c.collision * collision)
-        terminated = bool(collision)
-        at_end = ego.s >= geometry.length - ego.LENGTH / 2
-        truncated = not terminated and (self._steps >= self.max_steps or at_end)
-        self._frame = self._render_frame()
-        return self._frame, reward, terminated, truncated, self._info(invasions, collision)
+    def _hit_vehicle(self) -> bool:
+        return bool(collides(self.ego, self.cars))
 
-    def render(self) -> np.ndarray | None:
-        """The last observation (``render_mode="rgb_array"``); None without a render mode."""
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() without render_mode; construct with render_mode='rgb_array'")
-            return None
-        return None if self._frame is None else self._frame.copy()
+    def _path_gaps(self, vehicles: list[Any]) -> np.ndarray:
+        return path_gaps(vehicles)
 
     def close(self) -> None:
         """Disconnect the pybullet client (a later ``reset()`` starts a new one)."""
@@ -305,40 +222,6 @@ class BulletDrivingEnv(gymnasium.Env):
             self._renderer = None
 
     # -- ground truth --------------------------------------------------------------------------------------
-
-    @property
-    def geometry(self) -> RouteGeometry:
-        """The current route's geometry (Frenet projection and poses); call ``reset()`` first."""
-        if self._active is None:
-            raise RuntimeError("call reset() before asking for the route geometry")
-        return self._active.geometry
-
-    def driving_state(self) -> dict[str, float]:
-        """The ego's situation now, from the simulator (not the pixels).
-
-        Keys: ``lateral_offset`` (m from the centre of the lane it is in, positive to the left),
-        ``heading_error`` (rad, body heading minus road heading, positive = turned left),
-        ``curvature_ahead`` (1/m over the next ``CURVATURE_LOOKAHEAD`` m, positive left), ``gap_ahead`` (m,
-        bumper to bumper to the nearest vehicle in its path; inf when none), ``lane`` (0 = rightmost),
-        ``s`` and ``d`` (Frenet position, m), ``speed`` (m/s), ``steering`` (the command in [-1, 1]).
-        """
-        ego, geometry, layout = self.ego, self.geometry, self.layout
-        lane = layout.lane_at(ego.d)
-        gaps = path_gaps(self.cars)[self.cars.index(ego)]
-        j = int(gaps.argmin())
-        gap = float(gaps[j]) - (ego.LENGTH + self.cars[j].LENGTH) / 2 if gaps[j] < math.inf else math.inf
-        heading_error = (ego.heading - geometry.heading_at(ego.s) + math.pi) % (2 * math.pi) - math.pi
-        return {
-            "lateral_offset": float(ego.d - layout.lane_offsets[lane]),
-            "heading_error": float(heading_error),
-            "curvature_ahead": float(geometry.curvature_ahead(ego.s, CURVATURE_LOOKAHEAD)),
-            "gap_ahead": max(gap, 0.0),
-            "lane": lane,
-            "s": float(ego.s),
-            "d": float(ego.d),
-            "speed": float(ego.speed),
-            "steering": float(ego.steering / ego.max_steer),
-        }
 
     # -- helpers -------------------------------------------------------------------------------------------
 
@@ -354,13 +237,6 @@ class BulletDrivingEnv(gymnasium.Env):
             assets = _RouteAssets(route, geometry, builder.build())
             self._assets[index] = assets
         return assets
-
-    def _spawn_s(self, length: float) -> float:
-        """A random start ``s`` that leaves room for ``max_steps`` at the target speed, if the route does."""
-        travel = self.options["speed"] * self.options["dt"] * self.max_steps
-        lo = min(20.0, 0.25 * length)
-        hi = max(lo, length - travel - 10.0)
-        return float(self.np_random.uniform(lo, hi))
 
     def _spawn_traffic(self, s0: float, ego_lane: int) -> None:
         """Traffic along the stretch the episode can reach, plus the optional stopped car ahead of the ego.
@@ -394,12 +270,6 @@ class BulletDrivingEnv(gymnasium.Env):
             offset = float(self.layout.lane_offsets[ego_lane])
             self.cars.append(Car(geometry, stopped_at, offset, 0.0, "stopped", 1))
 
-    def _markings_spanned(self) -> np.ndarray:
-        """Which markings (edges included) lie strictly inside the ego footprint's lateral extent."""
-        lo, hi = self.ego.footprint_d
-        marks = self.layout.marking_offsets
-        return (lo < marks) & (marks < hi)
-
     def _render_frame(self) -> np.ndarray:
         ego, palette = self.ego, self.appearance.cars
         cars = [
@@ -414,20 +284,6 @@ class BulletDrivingEnv(gymnasium.Env):
         )
         self.labels = labels
         return frame
-
-    def _info(self, invasions: int, collision: int) -> dict[str, Any]:
-        length = self._active.geometry.length
-        return {
-            "lane_invasion": invasions,
-            "collision": collision,
-            "route_id": self._active.route.route_id,
-            "route_completion": float(np.clip((self._s_best - self._s_spawn) / length, 0.0, 1.0)),
-            "distance_m": self._odometer,
-            "speed": float(self.ego.speed),
-            "collision_with": self._collision_with,
-            "outside_lanes_m": self._outside_lanes,
-            "driving_state": state_vector(self.driving_state()),
-        }
 
 
 def make_env(

@@ -75,22 +75,18 @@ from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 from offenc_bench_plugins.envs.common import (  # noqa: E402
     Option,
-    check_episode_args,
-    resolve_routes,
-    state_vector,
     validate_table,
 )
-from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry, RouteNetwork  # noqa: E402
+from offenc_bench_plugins.envs.road import RouteGeometry, RouteNetwork  # noqa: E402
+from offenc_bench_plugins.envs.route_env import RouteDrivingEnv  # noqa: E402
 from offenc_bench_plugins.envs.topdown_render import (  # noqa: E402
     Appearance,
     Car,
     EgoViewRenderer,
-    SceneLabels,
 )
 
 from offenc_bench import EnvSpec, RewardCoefficients, hookimpl  # noqa: E402
 from offenc_bench.plugin_utils import (
-    CURVATURE_LOOKAHEAD,  # noqa: E402
     Route,  # noqa: E402
 )
 
@@ -321,7 +317,7 @@ class _RouteAssets:
     network: RouteNetwork
 
 
-class HighwayDrivingEnv(gymnasium.Env):
+class HighwayDrivingEnv(RouteDrivingEnv):
     """Steering-only driving along CARLA routes with traffic; see the module docstring for the details.
 
     Args:
@@ -334,9 +330,10 @@ class HighwayDrivingEnv(gymnasium.Env):
         appearance: how the camera paints the scene; default the RL look (the video corpus uses others).
         labels: also compute each frame's :class:`SceneLabels` into ``self.labels`` (costs a little).
         **options: see the module docstring.
-    """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    The episode, its bookkeeping and its ``info`` are :class:`RouteDrivingEnv`'s; this class supplies
+    highway-env's road and IDM traffic and the top-down camera.
+    """
 
     def __init__(
         self,
@@ -350,152 +347,37 @@ class HighwayDrivingEnv(gymnasium.Env):
         labels: bool = False,
         **options: Any,
     ) -> None:
-        self.options = validate_options(options)
-        self.routes = resolve_routes(routes, route_file, route_ids)
-        self.max_steps, self.reward_coefficients = check_episode_args(
-            max_steps, reward, render_mode, self.metadata["render_modes"]
-        )
-        self.render_mode = render_mode
+        super().__init__(routes, route_file, route_ids, max_steps, reward, render_mode, labels,
+                         validate_options(options))
         o = self.options
-        self.layout = RoadLayout(lanes=o["lanes"], lane_width=o["lane_width"], shoulder=o["shoulder"])
         self.renderer = EgoViewRenderer(
             self.layout, o["image_size"], o["view_ahead"], o["view_behind"], appearance=appearance
         )
-        self.with_labels = bool(labels)
-        self.labels: SceneLabels | None = None
-        # steps per second, exactly: the frame interval every clip of the study shares (data/frame_rate.py)
-        self.metadata = {**self.metadata, "render_fps": 1 / o["dt"]}
-        size = o["image_size"]
-        self.observation_space = gymnasium.spaces.Box(0, 255, (size, size, 3), dtype=np.uint8)
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
-        self._assets: dict[int, _RouteAssets] = {}
         self.road: RouteRoad | None = None
-        self.ego: EgoVehicle | None = None
-        self._active: _RouteAssets | None = None
-        self._frame: np.ndarray | None = None
-
-    # -- episode -------------------------------------------------------------------------------------------
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        options = dict(options or {})
-        route_id = options.pop("route_id", None)
-        spawn_s = options.pop("spawn_s", None)
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: route_id, spawn_s")
-        if route_id is None:
-            index = int(self.np_random.integers(len(self.routes)))
-        else:
-            ids = [r.route_id for r in self.routes]
-            if str(route_id) not in ids:
-                raise ValueError(f"route_id {route_id!r} is not one of {ids}")
-            index = ids.index(str(route_id))
-        assets = self._route_assets(index)
-        length = assets.geometry.length
-        if spawn_s is not None and not (
-            isinstance(spawn_s, (int, float)) and not isinstance(spawn_s, bool) and 0 <= spawn_s < length
-        ):  # checked before any state changes, so a bad call leaves the env as it was
-            raise ValueError(f"spawn_s must be a distance along the route in [0, {length:.0f}) m, got {spawn_s!r}")
-        self._active = assets
-        o, rng = self.options, self.np_random
-        self.road = RouteRoad(network=assets.network, np_random=rng)
-
-        s0 = self._spawn_s(assets.geometry.length) if spawn_s is None else float(spawn_s)
-        lane = int(rng.integers(self.layout.lanes))
-        jitter = o["spawn_jitter"]
-        d0 = float(self.layout.lane_offsets[lane] + rng.uniform(-jitter, jitter))
-        heading = assets.geometry.heading_at(s0) + float(rng.uniform(-0.1 * jitter, 0.1 * jitter))
-        self.ego = EgoVehicle(self.road, s0, d0, heading, o["speed"], o["max_steer"])
-        self.road.vehicles.append(self.ego)
-        self._spawn_traffic(s0, lane)
-
-        self._steps = 0
-        self._s_spawn = self._s_best = self.ego.s
-        self._odometer = 0.0
-        self._outside_lanes = 0.0
-        self._spanned = self._markings_spanned()
-        self._collision_with = None
-        self._frame = self._render_frame()
-        return self._frame, self._info(0, 0)
-
-    def step(self, action: Any):
-        if self.ego is None:
-            raise RuntimeError("call reset() before step()")
-        command = np.asarray(action, dtype=np.float64).reshape(-1)
-        if command.size != 1 or not np.isfinite(command[0]):
-            raise ValueError(f"action must be one finite steering value in [-1, 1], got {action!r}")
-        ego, geometry = self.ego, self._active.geometry
-        ego.steer(float(np.clip(command[0], -1.0, 1.0)))
-        before = ego.position.copy()
-        self.road.act()
-        self.road.step(self.options["dt"])
-        self._steps += 1
-        moved = float(np.hypot(*(ego.position - before)))
-        self._odometer += moved
-        if max(-ego.footprint_d[0], ego.footprint_d[1]) > self.layout.half_width:  # over an edge line
-            self._outside_lanes += moved
-        self._s_best = max(self._s_best, ego.s)
-        # Traffic past the end of the route has left the scene.
-        end = geometry.length + 10.0
-        self.road.vehicles = [v for v in self.road.vehicles if v is ego or v.s < end]
-
-        spanned = self._markings_spanned()
-        invasions = int(np.count_nonzero(spanned & ~self._spanned))
-        self._spanned = spanned
-        beyond_barrier = max(-ego.footprint_d[0], ego.footprint_d[1]) >= self.layout.barrier_offset
-        collision = int(ego.crashed or beyond_barrier)
-        self._collision_with = "vehicle" if ego.crashed else "layout" if beyond_barrier else None
-        c = self.reward_coefficients
-        reward = float(c.lane_invasion * invasions + c.collision * collision)
-        terminated = bool(collision)
-        at_end = ego.s >= geometry.length - ego.LENGTH / 2
-        truncated = not terminated and (self._steps >= self.max_steps or at_end)
-        self._frame = self._render_frame()
-        return self._frame, reward, terminated, truncated, self._info(invasions, collision)
-
-    def render(self) -> np.ndarray | None:
-        """The last observation (``render_mode="rgb_array"``); None without a render mode."""
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() without render_mode; construct with render_mode='rgb_array'")
-            return None
-        return None if self._frame is None else self._frame.copy()
-
-    # -- ground truth --------------------------------------------------------------------------------------
 
     @property
-    def geometry(self) -> RouteGeometry:
-        """The current route's geometry (Frenet projection and poses); call ``reset()`` first."""
-        if self._active is None:
-            raise RuntimeError("call reset() before asking for the route geometry")
-        return self._active.geometry
+    def vehicles(self) -> list[Any]:
+        return self.road.vehicles
 
-    def driving_state(self) -> dict[str, float]:
-        """The ego's situation now, from the simulator (not the pixels).
+    @vehicles.setter
+    def vehicles(self, value: list[Any]) -> None:
+        self.road.vehicles = value
 
-        Keys: ``lateral_offset`` (m from the centre of the lane it is in, positive to the left),
-        ``heading_error`` (rad, body heading minus road heading, positive = turned left),
-        ``curvature_ahead`` (1/m over the next ``CURVATURE_LOOKAHEAD`` m, positive left), ``gap_ahead`` (m,
-        bumper to bumper to the nearest vehicle in its path; inf when none), ``lane`` (0 = rightmost),
-        ``s`` and ``d`` (Frenet position, m), ``speed`` (m/s), ``steering`` (the command in [-1, 1]).
-        """
-        ego, geometry, layout = self.ego, self.geometry, self.layout
-        lane = layout.lane_at(ego.d)
-        vehicles = self.road.vehicles
-        gaps = path_gaps(vehicles)[vehicles.index(ego)]
-        j = int(gaps.argmin())
-        gap = float(gaps[j]) - (ego.LENGTH + vehicles[j].LENGTH) / 2 if gaps[j] < math.inf else math.inf
-        heading_error = (ego.heading - geometry.heading_at(ego.s) + math.pi) % (2 * math.pi) - math.pi
-        return {
-            "lateral_offset": float(ego.d - layout.lane_offsets[lane]),
-            "heading_error": float(heading_error),
-            "curvature_ahead": float(geometry.curvature_ahead(ego.s, CURVATURE_LOOKAHEAD)),
-            "gap_ahead": max(gap, 0.0),
-            "lane": lane,
-            "s": float(ego.s),
-            "d": float(ego.d),
-            "speed": float(ego.speed),
-            "steering": float(ego.steering / ego.max_steer),
-        }
+    def _place_ego(self, assets: _RouteAssets, s0: float, d0: float, heading: float) -> None:
+        o = self.options
+        self.road = RouteRoad(network=assets.network, np_random=self.np_random)
+        self.ego = EgoVehicle(self.road, s0, d0, heading, o["speed"], o["max_steer"])
+        self.road.vehicles.append(self.ego)
+
+    def _advance(self) -> None:
+        self.road.act()
+        self.road.step(self.options["dt"])
+
+    def _hit_vehicle(self) -> bool:
+        return bool(self.ego.crashed)
+
+    def _path_gaps(self, vehicles: list[Any]) -> np.ndarray:
+        return path_gaps(vehicles)
 
     # -- helpers -------------------------------------------------------------------------------------------
 
@@ -507,13 +389,6 @@ class HighwayDrivingEnv(gymnasium.Env):
             assets = _RouteAssets(route, geometry, RouteNetwork(geometry, self.layout))
             self._assets[index] = assets
         return assets
-
-    def _spawn_s(self, length: float) -> float:
-        """A random start ``s`` that leaves room for ``max_steps`` at the target speed, if the route does."""
-        travel = self.options["speed"] * self.options["dt"] * self.max_steps
-        lo = min(20.0, 0.25 * length)
-        hi = max(lo, length - travel - 10.0)
-        return float(self.np_random.uniform(lo, hi))
 
     def _spawn_traffic(self, s0: float, ego_lane: int) -> None:
         """Traffic along the stretch the episode can reach, plus the optional stopped car ahead of the ego.
@@ -544,12 +419,6 @@ class HighwayDrivingEnv(gymnasium.Env):
         if stopped_at is not None:
             road.vehicles.append(StoppedVehicle(road, ego_lane, stopped_at, 0.0, palette[1 % len(palette)]))
 
-    def _markings_spanned(self) -> np.ndarray:
-        """Which markings (edges included) lie strictly inside the ego footprint's lateral extent."""
-        lo, hi = self.ego.footprint_d
-        marks = self.layout.marking_offsets
-        return (lo < marks) & (marks < hi)
-
     def _render_frame(self) -> np.ndarray:
         ego = self.ego
         cars = [
@@ -563,20 +432,6 @@ class HighwayDrivingEnv(gymnasium.Env):
             frame, self.labels = self.renderer.render_labelled(*pose)
             return frame
         return self.renderer.render(*pose)
-
-    def _info(self, invasions: int, collision: int) -> dict[str, Any]:
-        length = self._active.geometry.length
-        return {
-            "lane_invasion": invasions,
-            "collision": collision,
-            "route_id": self._active.route.route_id,
-            "route_completion": float(np.clip((self._s_best - self._s_spawn) / length, 0.0, 1.0)),
-            "distance_m": self._odometer,
-            "speed": float(self.ego.speed),
-            "collision_with": self._collision_with,
-            "outside_lanes_m": self._outside_lanes,
-            "driving_state": state_vector(self.driving_state()),
-        }
 
 
 def make_env(
