@@ -10,7 +10,7 @@ The ONNX encoder contract (what :func:`export_encoder` writes and :func:`load_on
 * normalisation (mean/std) happens inside the graph, so the file is self-contained.
 
 :func:`export_encoder` uses torch's TorchScript-based exporter (``dynamo=False``): it gives opset 17 and
-a dynamic batch axis (DESIGN facts). Files carry ``metadata_props`` saying where they came from.
+a dynamic batch axis (measured: README, Benchmarks). Files carry ``metadata_props`` saying where they came from.
 """
 
 from __future__ import annotations

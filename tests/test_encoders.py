@@ -32,7 +32,7 @@ def registry():
         ({"width": 8}, 48, (64, 1, 3, 3)),
         ({"width": 8}, (32, 64), (64, 1, 2, 4)),
         ({"width": 16}, 64, (128, 1, 4, 4)),
-        ({"width": 16}, 128, (128, 1, 8, 8)),  # the DESIGN fact for width 16 at 128 px
+        ({"width": 16}, 128, (128, 1, 8, 8)),  # width 16 at 128 px: (128, 1, 8, 8), as README's encoder table says
         ({"width": 12, "maxpool": True}, 64, (96, 1, 2, 2)),
         ({"width": 8, "out_channels": 32}, 64, (32, 1, 4, 4)),
         ({"width": 8, "norm": "group"}, 64, (64, 1, 4, 4)),

@@ -8,7 +8,7 @@ The corpus is rendered once (two minutes of ``make-videos`` footage at 128 px, 1
 draws batches of 32 ``"pair"`` samples (two 4-frame clips, stride 2, the default SSL augmentation, as
 MoCo and BYOL train) from a warm loader: workers started and one batch taken before the clock runs. A
 pair is two clips through the encoder, so the loader keeps up with training when pairs/s x 2 exceeds
-the training clips/s (DESIGN.md: width 16 at 64 px trains ~132 clips/s on this CPU, width 32 ~42).
+the training clips/s (measured before on the 2-core CPU: width 16 at 64 px trains ~132 clips/s, width 32 ~42).
 Numbers land in ``extra_info`` and are printed.
 """
 

@@ -7,7 +7,7 @@ Skipped by default (``--benchmark-skip`` in pyproject); run with::
 The encoder is the CPU size the quick suites use (width 16, 64 px, T=4), frozen as the harness runs it
 (eval mode, ``torch.inference_mode()``), at torch's default thread count (recorded in ``extra_info``).
 ``test_batching_speedup`` times both ways interleaved in one process, so machine noise hits both alike,
-and records clips/s and the ratio; DESIGN.md measured batching 10 envs to be worth about 3-4x.
+and records clips/s and the ratio; batching 10 envs was measured to be worth about 3-4x (README, Benchmarks).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Frozen inference: onnxruntime vs torch on the same encoder at batch 10 (one batched env step).
 
 Skipped by default; run with ``.venv/bin/python -m pytest tests/benchmarks/test_bench_onnx.py --benchmark-only -s``.
-The faster backend is the default of the frozen path (torch on CPU: DESIGN facts measured 0.4-0.9x for
+The faster backend is the default of the frozen path (torch on CPU: measured on the 2-core machine at 0.4-0.9x for
 onnxruntime); this benchmark is what that choice rests on, so rerun it on new hardware.
 """
 
