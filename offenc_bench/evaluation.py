@@ -116,12 +116,12 @@ def run_evaluation(
             while any(e is None for e in episodes):
                 seen = len(venv.episodes)
                 obs, _, _, _ = venv.step(policy(obs))
+                infos = venv.step_infos()
                 for i in range(len(jobs)):
                     if episodes[i] is None:
                         steps[i] += 1
-                        events[i].extend(_event_log(steps[i], venv.last_infos[i]))
-                for record, info, i in zip(venv.episodes[seen:], venv.final_infos[seen:],
-                                           venv.episode_envs[seen:], strict=True):
+                        events[i].extend(_event_log(steps[i], infos[i]))
+                for record, info, i in venv.finished_since(seen):
                     if episodes[i] is not None:
                         continue
                     route_id, repetition = jobs[i]

@@ -293,3 +293,20 @@ def test_real_random_encoder_and_heads_from_the_registry():
         vec = EncodedVecEnv([LaneToyEnv(size=64) for _ in range(2)], encoder, head, seeds=[0, 1])
         obs, *_ = vec.step(torch.zeros(2, 1))
         assert obs["policy"].dim() == 1 + ndim and obs["policy"].shape[0] == 2
+
+
+def test_finished_since_pairs_each_new_episode_with_its_final_info_and_env():
+    envs = [LaneToyEnv(max_steps=5, noise=0.0) for _ in range(3)]
+    vec = EncodedVecEnv(envs, TinyConvEncoder(), FLAT_HEAD, seeds=[0, 1, 2])
+    try:
+        assert vec.finished_since(0) == []
+        seen = 0
+        for _ in range(5):
+            seen = len(vec.episodes)
+            vec.step(torch.zeros(3, 1))
+        finished = vec.finished_since(seen)
+        assert [i for _, _, i in finished] == [0, 1, 2]  # all three truncate at step 5
+        assert all(record.steps == 5 and info == vec.step_infos()[i] for record, info, i in finished)
+        assert vec.finished_since(len(vec.episodes)) == []
+    finally:
+        vec.close()

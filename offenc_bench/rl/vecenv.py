@@ -212,6 +212,15 @@ class EncodedVecEnv(VecEnv):
         self._obs = self._observe(self._stack)
         return self._account(*outcome)
 
+    def finished_since(self, count: int) -> list[tuple[EpisodeRecord, dict[str, Any], int]]:
+        """``(record, the env's final info, env index)`` of every episode finished after the first
+        ``count`` (``len(self.episodes)`` before a step gives the episodes that step finished)."""
+        return list(zip(self.episodes[count:], self.final_infos[count:], self.episode_envs[count:], strict=True))
+
+    def step_infos(self) -> list[dict[str, Any]]:
+        """Each env's ``info`` of the latest step (before any auto-reset), in env order."""
+        return list(self.last_infos)
+
     def close(self) -> None:
         """Close every env (and end the worker processes of the overlapped pipeline or ``env_workers``)."""
         if self._env_workers:
