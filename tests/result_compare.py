@@ -9,11 +9,15 @@ from typing import Any
 
 #: Fields that say when, how fast and by which process a run was made, not what it computed.
 TIMING_AND_PROVENANCE = {"wall_time_s", "digest", "steps_per_s", "provenance"}
+#: Dotted paths that say where the inputs were on the machine that ran it (the Ray executor hands workers
+#: absolute paths; the local executor keeps the suite's relative ones).
+MACHINE_PATHS = {".probe.data"}
 
 
 def _differences(a: Any, b: Any, where: str = "") -> list[str]:
     if isinstance(a, dict) and isinstance(b, dict):
-        return [d for key in sorted(set(a) | set(b)) if key not in TIMING_AND_PROVENANCE
+        return [d for key in sorted(set(a) | set(b))
+                if key not in TIMING_AND_PROVENANCE and f"{where}.{key}" not in MACHINE_PATHS
                 for d in _differences(a.get(key), b.get(key), f"{where}.{key}")]
     return [] if a == b else [f"{where}: {str(a)[:60]} vs {str(b)[:60]}"]
 
