@@ -65,7 +65,8 @@ def test_plan_measures_each_cell_and_predicts_from_its_parts(tmp_path):
     # the GPU share sets the encoder's time: twice the TFLOP/s, half the time
     faster = plan_suite(suite, get_registry(), Machine(gpus=1, cpus=4, gpu_tflops=100.0))
     assert faster.runs[2].cost.encoder_s == pytest.approx(random.cost.encoder_s / 2, rel=1e-6)
-    assert faster.seconds < on_gpu.seconds
+    # (not the total: each plan times the env anew, and a busy machine moves that)
+    assert sum(r.parts["encoder"] for r in faster.runs) < sum(r.parts["encoder"] for r in on_gpu.runs)
     # on a CPU-only machine the runs use the CPU, at the rate measured here
     on_cpu = plan_suite(suite, get_registry(), Machine(gpus=0, cpus=4))
     assert on_cpu.slots == 4 and on_cpu.runs[2].cost.encoder_s > random.cost.encoder_s
