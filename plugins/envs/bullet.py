@@ -138,15 +138,9 @@ class _RouteAssets:
 class BulletDrivingEnv(RouteDrivingEnv):
     """First-person steering-only driving along CARLA routes in pybullet; see the module docstring.
 
-    Args:
-        routes: routes to spawn on; default: ``route_ids`` of ``route_file``.
-        route_file: a CARLA route XML path or packaged name; default ``routes_training.xml``.
-        route_ids: ids to use from ``route_file``; default ``31, 35, 46``.
-        max_steps: steps after which an episode is truncated.
-        reward: reward per event; default the paper's (-2 per lane invasion, -30 per collision).
-        render_mode: None or ``"rgb_array"`` (``render()`` returns the last observation).
+    Args: those of :class:`RouteDrivingEnv` (``routes``, ``route_file``, ``route_ids``, ``max_steps``,
+    ``reward``, ``render_mode``, ``labels``), and
         appearance: the look when ``randomize_appearance`` is 0; default ``Appearance()``.
-        labels: also compute each frame's :class:`SceneLabels` into ``self.labels`` (costs a little).
         **options: see the module docstring.
 
     The episode, its bookkeeping and its ``info`` are :class:`RouteDrivingEnv`'s; this class supplies
