@@ -43,6 +43,9 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     if resources is not None:
         out.print(f"{len(plan.runs)} runs, each {resources.cpus:g} CPU(s) and {resources.gpus:g} GPU(s): "
                   f"{plan.slots} at once", highlight=False)
+        if plan.slots > 1:
+            out.print("(with --executor ray or shards; `run` alone does one at a time: plan it with "
+                      "--cpus-per-run and --cpus equal)", highlight=False)
     for name, seconds, basis in plan.pretrainings:
         out.print(f"pretraining {name}: {hours(seconds)} ({basis})", highlight=False)
 
