@@ -38,6 +38,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
+from offenc_bench.atomic import atomic_open
 from offenc_bench.harness import PendingPretraining, resolve_checkpoints
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.pretrain import PretrainPlan
@@ -202,11 +203,9 @@ class ProgressBoard:
 
 # -------------------------------------------------------------------------------------------- driver
 def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename (no partial file ever exists)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)
+    """Write ``data`` to ``path`` atomically (:func:`offenc_bench.atomic.atomic_open`): no partial file."""
+    with atomic_open(path, "wb") as handle:
+        handle.write(data)
 
 
 def _import_ray() -> Any:
