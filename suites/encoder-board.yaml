@@ -1,5 +1,5 @@
 # The CPU encoder board (leaderboard/encoders/): every encoder on the paper's best head family (avg2d_s),
-# 3 seeds, the state control beside them. Its structure is suites/paper.yaml's; what it changes, so every
+# 5 seeds, the state control beside them. Its structure is suites/paper.yaml's; what it changes, so every
 # table says what it measured:
 # - env `bullet` (the paper's first-person view, our pybullet camera on the same routes) at 48 px instead of
 #   128 px; steering lock 0.35 rad instead of 0.785, initial policy std 0.3 instead of 1.0 and PPO learning
@@ -27,9 +27,11 @@
 # - as in suites/paper.yaml (see its header): PPO with RLlib's semantics, clips one env step (0.1 s) apart
 #   in pretraining, probe and RL, MoCo without same-video negatives, the final policy driving each whole
 #   route once from its start for the CARLA route records.
-# Compute: about 4 CPU-hours on 2 cores (pretraining ~1 h; frozen runs ~5 min, e2e runs ~30 min each).
+# Seeds: 5, the issue's "3 seeds (5 if the CIs need it)": with 3 the VAE's AUC interval spans -0.01 to 0.53
+#   (leaderboard/README.md), so 3 cannot place it; seeds 0-2 were run first and keep their run ids.
+# Compute: about 7 CPU-hours on 2 cores (pretraining ~1 h; frozen runs ~5-8 min, e2e runs ~30 min each).
 suite: encoder-board
-description: CPU encoder board - 7 encoders (width 8) x avg2d_s x 3 seeds + state control, bullet 48 px, 100k env steps per run
+description: CPU encoder board - 7 encoders (width 8) x avg2d_s x 5 seeds + state control, bullet 48 px, 100k env steps per run
 routes:
   file: routes_training.xml
   ids: ["31", "35", "46"]
@@ -60,7 +62,7 @@ algorithm:
     learning_rate: 1.0e-3
     init_noise_std: 0.3
     tensorboard: false
-seeds: [0, 1, 2]
+seeds: [0, 1, 2, 3, 4]
 num_envs: 10
 budget:
   env_steps: 100000
