@@ -114,10 +114,21 @@ def _timed(fn, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-def env_seconds_per_step(registry: PluginRegistry, spec: RunSpec, steps: int = ENV_STEPS) -> float:
-    """Seconds per step of one env of ``spec``'s run, timed here with random steering, resets included."""
+@dataclasses.dataclass(frozen=True)
+class EnvTiming:
+    """One env configuration timed here: seconds per step, its frame shape and its step interval (s)."""
+
+    seconds: float
+    frame_shape: tuple[int, ...]
+    interval: float
+
+
+def time_env(registry: PluginRegistry, spec: RunSpec, steps: int = ENV_STEPS) -> EnvTiming:
+    """One env of ``spec``'s run timed here with random steering, resets included, with what it shows."""
     env = make_env_factory(registry, spec)(0)
     try:
+        frame_shape = tuple(env.observation_space.shape)
+        interval = env_frame_interval(env.metadata) or 0.1
         env.reset(seed=0)
         rng = torch.Generator().manual_seed(0)
         start = time.perf_counter()
@@ -126,7 +137,7 @@ def env_seconds_per_step(registry: PluginRegistry, spec: RunSpec, steps: int = E
             _, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
                 env.reset()
-        return (time.perf_counter() - start) / steps
+        return EnvTiming((time.perf_counter() - start) / steps, frame_shape, interval)
     finally:
         env.close()
 
@@ -146,19 +157,19 @@ class Measurer:
 
     def __init__(self, registry: PluginRegistry, console: Any = None) -> None:
         self.registry, self.console = registry, console
-        self.env_cache: dict[str, float] = {}
-        self.encoder_cache: dict[str, tuple[float, float, tuple[int, ...], dict, bool]] = {}
+        self.env_cache: dict[str, EnvTiming] = {}
+        self.encoder_cache: dict[str, tuple[float, float, dict, bool]] = {}
         self.cpu_flops: list[float] = []
 
     def _say(self, text: str) -> None:
         if self.console is not None:
             self.console.print(text, highlight=False)
 
-    def env(self, spec: RunSpec) -> float:
+    def env(self, spec: RunSpec) -> EnvTiming:
         key = repr((spec.env.model_dump(), spec.episode.model_dump()))
         if key not in self.env_cache:
             self._say(f"timing {ENV_STEPS} steps of env {spec.env.name} {spec.env.options} ...")
-            self.env_cache[key] = env_seconds_per_step(self.registry, spec)
+            self.env_cache[key] = time_env(self.registry, spec)
         return self.env_cache[key]
 
     def encoder(self, spec: RunSpec, frame_shape: tuple[int, ...]) -> tuple[float, float, dict, bool]:
@@ -179,9 +190,8 @@ class Measurer:
                 seconds = _timed(lambda: encoder(clips), repeats=2) / spec.num_envs
             if gflop > 0.01:
                 self.cpu_flops.append(gflop * 1e9 / seconds)
-            self.encoder_cache[key] = (gflop, seconds, tuple(frame_shape), shapes, encoder_spec.trainable)
-        gflop, seconds, _, shapes, trainable = self.encoder_cache[key]
-        return gflop, seconds, shapes, trainable
+            self.encoder_cache[key] = (gflop, seconds, shapes, encoder_spec.trainable)
+        return self.encoder_cache[key]
 
     def cpu_rate(self) -> float:
         """The FLOP/s this machine's encoders reached (all threads), the CPU's rate for every part."""
@@ -228,16 +238,12 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
     measured = []  # measure everything first: the CPU's rate is the fastest encoder's, known only then
     head_cache: dict[str, float] = {}
     for spec in chosen:
-        env_s = measurer.env(spec)
-        probe_env = make_env_factory(registry, spec)(0)
-        frame_shape = tuple(probe_env.observation_space.shape)
-        interval = env_frame_interval(probe_env.metadata) or 0.1
-        probe_env.close()
-        gflop, seconds_here, shapes, trainable = measurer.encoder(spec, frame_shape)
-        head_key = repr((spec.head.name, spec.encoder.name, sorted(spec.encoder.options.items()), frame_shape))
+        env = measurer.env(spec)  # one env built and timed per env configuration, not per run
+        gflop, seconds_here, shapes, trainable = measurer.encoder(spec, env.frame_shape)
+        head_key = repr((spec.head.name, spec.encoder.name, sorted(spec.encoder.options.items()), env.frame_shape))
         if head_key not in head_cache:
             head_cache[head_key] = _head_gflop(registry, spec, shapes)
-        measured.append((spec, env_s, gflop, seconds_here, head_cache[head_key], trainable, interval))
+        measured.append((spec, env.seconds, gflop, seconds_here, head_cache[head_key], trainable, env.interval))
     cpu_rate = measurer.cpu_rate() * max(1.0, resources.cpus) / max(1, threads_here)
     plans = []
     for spec, env_s, gflop, seconds_here, head_gflop, trainable, interval in measured:
