@@ -31,3 +31,9 @@ def atomic_open(path: Path, mode: str = "w") -> Iterator[IO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through :func:`atomic_open`: no partial file ever exists."""
+    with atomic_open(path, "wb") as handle:
+        handle.write(data)

@@ -368,7 +368,6 @@ class PendingPretraining:
     """One checkpoint a suite's ``pretrain`` block asks for: its plan, its cache file and the runs it feeds
     (their indices in the suite's run order)."""
 
-    key: str
     plan: PretrainPlan
     path: Path
     runs: tuple[int, ...]
@@ -416,7 +415,7 @@ def resolve_checkpoints(
         path, ident = weights.get(_entry_key(run.encoder), (None, None))
         runs.append(dataclasses.replace(run, checkpoint=path, checkpoint_id=ident))
     jobs = [
-        PendingPretraining(key, plan, path, tuple(i for i, r in enumerate(runs) if _entry_key(r.encoder) == key))
+        PendingPretraining(plan, path, tuple(i for i, r in enumerate(runs) if _entry_key(r.encoder) == key))
         for key, (plan, path) in pending.items()
     ]
     return runs, jobs

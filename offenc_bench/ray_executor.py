@@ -38,13 +38,13 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
-from offenc_bench.atomic import atomic_open
+from offenc_bench.atomic import write_bytes_atomic
 from offenc_bench.harness import PendingPretraining, resolve_checkpoints
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.pretrain import PretrainPlan
 from offenc_bench.resources import run_resources, torch_threads
 from offenc_bench.results import load_result, process_commit
-from offenc_bench.runs import is_finished, run_dir, run_id, write_atomic
+from offenc_bench.runs import RESULT_FILE, is_finished, run_dir, run_id
 from offenc_bench.suite import ResourcesConfig, RunSpec, Suite
 
 #: How often (seconds) a worker posts its progress and the driver redraws.
@@ -202,12 +202,6 @@ class ProgressBoard:
 
 
 # -------------------------------------------------------------------------------------------- driver
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (:func:`offenc_bench.atomic.atomic_open`): no partial file."""
-    with atomic_open(path, "wb") as handle:
-        handle.write(data)
-
-
 def _import_ray() -> Any:
     try:
         import ray
@@ -421,9 +415,5 @@ def _collect_side(ray: Any, ref: Any, label: str, folder: Path, mode: str, conso
 
 def _write_run_files(directory: Path, files: Mapping[str, bytes]) -> None:
     """A driver-mode run's files into its folder; ``result.json`` last, so a folder with one is complete."""
-    for name in sorted(files, key=lambda n: n == "result.json"):
-        target = directory / name
-        if name == "result.json":
-            write_atomic(target, files[name].decode())
-        else:
-            write_bytes_atomic(target, files[name])
+    for name in sorted(files, key=lambda n: n == RESULT_FILE):
+        write_bytes_atomic(directory / name, files[name])
