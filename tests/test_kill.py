@@ -8,14 +8,14 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.result_compare import run_folders, same_results
+from tests.cli_process import cli_command, cli_env
+from tests.result_compare import same_results
 
 pytestmark = pytest.mark.slow
 
@@ -35,9 +35,7 @@ SUITE = textwrap.dedent("""\
 
 
 def _run(tmp_path: Path, out: str) -> subprocess.Popen:
-    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen", "GIT_PYTHON_REFRESH": "quiet", "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-m", "offenc_bench", "run", "suite.yaml", "--out", out],
-                            cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    return subprocess.Popen(cli_command("run", "suite.yaml", "--out", out), cwd=tmp_path, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
 
 

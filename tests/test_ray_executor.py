@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.cli_process import cli_command, cli_env
 from tests.result_compare import run_folders, same_results
 
 pytest.importorskip("ray")
@@ -57,8 +58,7 @@ LONG = textwrap.dedent("""\
 
 
 def _cli(*args: str, cwd: Path) -> subprocess.Popen:
-    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen", "GIT_PYTHON_REFRESH": "quiet", "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-m", "offenc_bench", *args], cwd=cwd, env=env, text=True,
+    return subprocess.Popen(cli_command(*args), cwd=cwd, env=cli_env(), text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
 
 
@@ -147,8 +147,7 @@ def test_address_connects_to_a_running_cluster(tmp_path):
     """``--address`` joins a cluster started apart from the run (a one-machine head, stopped by ending its
     own process group: ``ray stop`` would end every Ray on the machine)."""
     ray_cli = Path(sys.executable).with_name("ray")
-    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen", "GIT_PYTHON_REFRESH": "quiet", "OMP_NUM_THREADS": "1",
-           "RAY_USAGE_STATS_ENABLED": "0"}
+    env = cli_env(RAY_USAGE_STATS_ENABLED="0")
     head = subprocess.Popen([str(ray_cli), "start", "--head", "--block", "--num-cpus", "2", "--include-dashboard",
                              "false", "--port", "6391", "--temp-dir", tempfile.mkdtemp(prefix="ray", dir="/tmp")],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,

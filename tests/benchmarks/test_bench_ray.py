@@ -10,15 +10,15 @@ Skipped by default (``--benchmark-skip`` in pyproject); run with::
 from __future__ import annotations
 
 import json
-import os
 import statistics
 import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
 
 import pytest
+
+from tests.cli_process import cli_command, cli_env
 
 pytest.importorskip("ray")
 
@@ -37,10 +37,9 @@ SUITE = textwrap.dedent("""\
 
 
 def _timed_run(folder: Path, out: str, *extra: str) -> tuple[float, list[float]]:
-    env = {**os.environ, "SDL_VIDEODRIVER": "offscreen", "GIT_PYTHON_REFRESH": "quiet", "OMP_NUM_THREADS": "1"}
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "offenc_bench", "run", "suite.yaml", "--out", out, *extra], cwd=folder,
-                   env=env, check=True, capture_output=True)
+    subprocess.run(cli_command("run", "suite.yaml", "--out", out, *extra), cwd=folder, env=cli_env(), check=True,
+                   capture_output=True)
     wall = time.perf_counter() - start
     rates = [json.loads(f.read_text())["extra"]["steps_per_s"] for f in (folder / out).glob("*/*/result.json")]
     return wall, rates
