@@ -125,7 +125,7 @@ def check_encoder(spec: EncoderSpec, options: Mapping[str, Any] | None = None,
     return problems
 
 
-def _taps_for(head: HeadSpec) -> dict[str, torch.Tensor]:
+def _taps_for() -> dict[str, torch.Tensor]:
     """A batch of 3 of every tap; fmap 4x4, as large as avg2d's two 2x2 convs need."""
     generator = torch.Generator().manual_seed(0)
     return {"fmap": torch.rand(3, 16, 1, 4, 4, generator=generator), "proj": torch.rand(3, 8, generator=generator),
@@ -136,7 +136,7 @@ def check_head(spec: HeadSpec) -> list[Problem]:
     """The head contract: ``reduce`` on its tap, ``build`` for the actor (2 outputs) and the critic (1)."""
     who = f"head {spec.name}"
     problems = _pickles("head", spec)
-    taps = _taps_for(spec)
+    taps = _taps_for()
     try:
         reduced = spec.reduce({spec.tap: taps[spec.tap]})  # only its own tap: it must not read the others
     except KeyError as err:
