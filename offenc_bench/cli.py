@@ -27,11 +27,13 @@ from rich.console import Console  # noqa: E402
 from rich.markup import escape  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from offenc_bench.checkpoints import CheckpointError  # noqa: E402
-from offenc_bench.plugins import PluginError, get_registry, unknown_name_message  # noqa: E402
-from offenc_bench.suite import SuiteError, apply_overrides, load_suite, parse_overrides  # noqa: E402
+from offenc_bench.plugins import PluginError, build_registry, get_registry, unknown_name_message  # noqa: E402
+from offenc_bench.pretrain.checkpoints import CheckpointError  # noqa: E402
+from offenc_bench.results.atomic import OutputError, check_output_file, check_output_folder  # noqa: E402
+from offenc_bench.suite.config import SuiteError, apply_overrides, load_suite, parse_overrides  # noqa: E402
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for Ctrl-C
 console = Console(stderr=True, soft_wrap=True)  # errors stay one line: greppable, copyable
 
 
@@ -93,7 +95,7 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--gpus-per-run", type=float, default=None, metavar="G",
                       help="overrides the suite's resources.gpus")
     plan.add_argument("--gpu-tflops", type=float, default=None,
-                      help="effective TFLOP/s of one GPU (default: offenc_bench.plan.GPU_TFLOPS, an assumption)")
+                      help="effective TFLOP/s of one GPU (default: offenc_bench.run.plan.GPU_TFLOPS, an assumption)")
 
     check = commands.add_parser("check-plugin", help="run the conformance checks on an installed plugin",
                                 description="Check that the plugin(s) registered under NAME keep the "
@@ -211,32 +213,41 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The console script. Our own warnings (a probe at the edge of its grid, an unreadable video, ...)
-    print as one readable line each; other libraries' warnings go to the hook in place before."""
-    previous = warnings.showwarning
+    """The console script. Every warning prints as one readable line (ours: the message; another
+    library's: its category, message and where it was raised), never with Python's source-line dump.
+    Ctrl-C ends with one line and exit 130: finished runs are kept, and the same command resumes."""
 
     def show(message, category, filename, lineno, file=None, line=None) -> None:
-        if issubclass(category, UserWarning) and "offenc_bench" in str(filename):
-            console.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False)
-        else:
-            previous(message, category, filename, lineno, file, line)
+        text = " ".join(str(message).split())
+        if not (issubclass(category, UserWarning) and "offenc_bench" in str(filename)):
+            text = f"{category.__name__}: {text} ({Path(str(filename)).name}:{lineno})"
+        console.print(f"[yellow]warning:[/] {escape(text)}", highlight=False)
 
     with warnings.catch_warnings():  # restores the previous hook on return
         warnings.showwarning = show
-        return _main(argv)
+        try:
+            return _main(argv)
+        except KeyboardInterrupt:
+            console.print("[red]interrupted[/]; rerun the same command to resume (finished work is kept)",
+                          highlight=False)
+            return EXIT_INTERRUPTED
 
 
 def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "plugins":  # the one command that must work when plugins clash: it diagnoses them
+        return _plugins(build_registry(strict=False), args.json)
     try:
         registry = get_registry()
     except PluginError as err:
-        console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
+        console.print(f"[red]error:[/] {escape(str(err))} (`offenc-bench plugins` lists what is installed)",
+                      highlight=False)
         return EXIT_USAGE
     for failure in registry.failures:
         console.print(f"[yellow]warning:[/] plugin {failure.plugin!r} from {failure.distribution} "
                       f"failed to load: {escape(str(failure.error))}", highlight=False)
     try:
+        _check_outputs(args)  # before any work: a run must not train for an hour, then fail to save
         if args.command == "plugins":
             return _plugins(registry, args.json)
         if args.command == "routes":
@@ -246,7 +257,7 @@ def _main(argv: Sequence[str] | None) -> int:
         if args.command == "check-plugin":
             return _check_plugin(registry, args)
         if args.command == "plan":
-            from offenc_bench.plan_cli import plan_command
+            from offenc_bench.run.plan_cli import plan_command
 
             return plan_command(registry, args, console)
         if args.command == "pretrain":
@@ -264,14 +275,31 @@ def _main(argv: Sequence[str] | None) -> int:
         if args.command == "verify":
             return _verify(registry, args)
         return _run(registry, args)
-    except (SuiteError, UsageError, CheckpointError) as err:
+    except (SuiteError, UsageError, CheckpointError, OutputError) as err:
         console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return EXIT_USAGE
 
 
+#: the output each command writes: a folder, or a file
+_OUTPUT_FOLDERS = {"run": "out", "verify": "out", "report": "out", "make-videos": "out", "submit": "leaderboard"}
+_OUTPUT_FILES = {"pretrain": "out", "export-onnx": "out"}
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Raise :class:`OutputError` when the command's output location cannot be written."""
+    if getattr(args, "check_only", False):
+        return
+    folder = _OUTPUT_FOLDERS.get(args.command)
+    if folder and getattr(args, folder, None) is not None:
+        check_output_folder(getattr(args, folder), f"--{folder}")
+    file = _OUTPUT_FILES.get(args.command)
+    if file and getattr(args, file, None) is not None:
+        check_output_file(getattr(args, file), f"--{file}")
+
+
 def _export_onnx(registry, args) -> int:
-    from offenc_bench.checkpoints import read_encoder_checkpoint
-    from offenc_bench.onnx_io import export_encoder, load_onnx_encoder
+    from offenc_bench.pretrain.checkpoints import read_encoder_checkpoint
+    from offenc_bench.pretrain.onnx_io import export_encoder, load_onnx_encoder
 
     meta = read_encoder_checkpoint(args.checkpoint)
     scheme = meta["scheme"]
@@ -298,8 +326,8 @@ def _export_onnx(registry, args) -> int:
 
 
 def _routes(args) -> int:
-    from offenc_bench.route_listing import list_routes
-    from offenc_bench.routes import RouteFileError, load_routes, resolve_route_file
+    from offenc_bench.suite.route_listing import list_routes
+    from offenc_bench.suite.routes import RouteFileError, load_routes, resolve_route_file
 
     try:
         path = resolve_route_file(args.file)
@@ -322,24 +350,35 @@ def _routes(args) -> int:
 
 
 def _plugins(registry, as_json: bool) -> int:
+    """What is installed, what failed to load and which names clash; exit 1 when anything is broken (a
+    clash stops every other command, so this one names both sides)."""
     entries = registry.all()
     if as_json:
-        print(json.dumps([{"name": e.name, "kind": e.kind, "distribution": e.distribution,
-                           "version": e.version, "plugin": e.plugin, "description": e.spec.description}
-                          for e in entries], indent=2))
-        return 0
+        print(json.dumps({
+            "plugins": [{"name": e.name, "kind": e.kind, "distribution": e.distribution, "version": e.version,
+                         "plugin": e.plugin, "description": e.spec.description} for e in entries],
+            "failed": [{"plugin": f.plugin, "distribution": f.distribution, "error": f.error}
+                       for f in registry.failures],
+            "conflicts": list(registry.conflicts),
+        }, indent=2))
+        return 1 if registry.failures or registry.conflicts else 0
     table = Table(title="offenc-bench plugins")
     for column in ("kind", "name", "description", "distribution", "version"):
         table.add_column(column)
     for e in entries:
         table.add_row(e.kind, e.name, e.spec.description, e.distribution, e.version)
     Console().print(table)
-    return 0
+    for failure in registry.failures:
+        console.print(f"[red]failed:[/] plugin {failure.plugin!r} from {failure.distribution}: "
+                      f"{escape(failure.error)}", highlight=False)
+    for conflict in registry.conflicts:
+        console.print(f"[red]conflict:[/] {escape(conflict)}", highlight=False)
+    return 1 if registry.failures or registry.conflicts else 0
 
 
 def _validate(registry, args) -> int:
-    from offenc_bench.harness import check_suite
-    from offenc_bench.suite_corpus import corpus_dir, corpus_is_rendered
+    from offenc_bench.run.single_run import check_suite
+    from offenc_bench.suite.corpus import corpus_dir, corpus_is_rendered
 
     suite = load_suite(args.suite, args.overrides, registry)
     found = check_suite(suite, registry)
@@ -373,7 +412,7 @@ def _pretrain_inputs(spec, overrides: list[str], steps: int | None) -> tuple[dic
     Loop and scheme names go to the settings; ``encoder.KEY`` and every other name to the encoder,
     whose ``build`` rejects what it does not know.
     """
-    from offenc_bench.pretrain import LOOP_FIELDS
+    from offenc_bench.pretrain.loop import LOOP_FIELDS
 
     values = apply_overrides({}, parse_overrides(overrides))
     encoder = values.pop("encoder", {})
@@ -390,7 +429,7 @@ def _pretrain_inputs(spec, overrides: list[str], steps: int | None) -> tuple[dic
 def _pretrain(registry, args) -> int:
     import torch
 
-    from offenc_bench.pretrain import LOOP_FIELDS, OptionError, plan_pretraining, run_plan
+    from offenc_bench.pretrain.loop import LOOP_FIELDS, OptionError, plan_pretraining, run_plan
 
     schemes = [n for n in registry.names("encoder") if registry.get("encoder", n).pretrain is not None]
     if args.scheme not in schemes:
@@ -433,10 +472,10 @@ def _pretrain(registry, args) -> int:
 
 def _verify(registry, args) -> int:
     from offenc_bench.report.load import ReportError
-    from offenc_bench.results import process_commit
-    from offenc_bench.runner import run_suite
-    from offenc_bench.runs import write_atomic
-    from offenc_bench.verify import (
+    from offenc_bench.results.document import process_commit
+    from offenc_bench.run.identity import write_atomic
+    from offenc_bench.run.suite_runner import run_suite
+    from offenc_bench.run.verify import (
         SUITE_RESOURCE,
         compare,
         format_checks,
@@ -476,7 +515,7 @@ def _verify(registry, args) -> int:
 
 
 def _report(args) -> int:
-    from offenc_bench.report import ReportError, Settings, build_report
+    from offenc_bench.report.build import ReportError, Settings, build_report
 
     if args.resamples < 100:
         raise UsageError(f"--resamples {args.resamples}: use at least 100 bootstrap resamples (default 2000)")
@@ -500,8 +539,8 @@ def _report(args) -> int:
 
 
 def _submit(args) -> int:
-    from offenc_bench.report import ReportError
-    from offenc_bench.submission import SubmissionError, check_submission, merge_submission
+    from offenc_bench.report.build import ReportError
+    from offenc_bench.report.submit import SubmissionError, check_submission, merge_submission
 
     try:
         submission = check_submission(args.results, args.leaderboard, args.name, args.replace)
@@ -553,15 +592,15 @@ def _check_plugin(registry, args) -> int:
 def _run(registry, args) -> int:
     import torch
 
-    from offenc_bench.ray_executor import RayClusterError, RayUnavailableError
-    from offenc_bench.runner import RunsFailedError, run_suite
-    from offenc_bench.shards import parse_shard
+    from offenc_bench.run.ray_executor import RayClusterError, RayUnavailableError
+    from offenc_bench.run.shards import parse_shard
+    from offenc_bench.run.suite_runner import RunsFailedError, run_suite
 
     try:
         shard = parse_shard(args.shard) if args.shard is not None else None
     except ValueError as err:
         raise UsageError(str(err)) from None
-    from offenc_bench.pretrain import OptionError, resolve_device
+    from offenc_bench.pretrain.loop import OptionError, resolve_device
 
     try:
         device = str(resolve_device(args.device))
@@ -572,7 +611,7 @@ def _run(registry, args) -> int:
     suite = load_suite(args.suite, args.overrides, registry)
     ray = None
     if args.executor == "ray":
-        from offenc_bench.ray_executor import RayOptions
+        from offenc_bench.run.ray_executor import RayOptions
 
         if args.max_parallel is not None and args.max_parallel < 1:
             raise UsageError(f"--max-parallel {args.max_parallel}: must be at least 1")

@@ -7,7 +7,7 @@ Everything a plugin author needs to know about the shapes of data is written her
   ``fmap`` ``(B, C, T', H', W')`` (the last conv stage) and, when the encoder has a *learned* projection
   layer, ``proj`` ``(B, D)`` (that layer's output, e.g. MoCo's or BYOL's projector before BYOL's
   predictor). An encoder without one returns no ``proj``: a pooling of ``fmap`` is not a projection (it
-  would make a ``proj`` head a copy of an ``fmap`` head), and :func:`offenc_bench.taps.check_taps`
+  would make a ``proj`` head a copy of an ``fmap`` head), and :func:`offenc_bench.run.taps.check_taps`
   refuses it. Normalisation (mean/std) belongs inside the encoder so an exported file is self-contained.
 * A **head** reads one tap (:attr:`HeadSpec.tap`), reduces it, parameter-free, once per env step
   (``reduce``), and builds the trainable actor and critic networks for the reduced shape (``build``). A
@@ -35,7 +35,7 @@ if TYPE_CHECKING:  # keep `import offenc_bench` light: torch and gymnasium load 
     import gymnasium
     import torch
 
-    from offenc_bench.recording import CorpusRecorder
+    from offenc_bench.data.recording import CorpusRecorder
 
 
 #: The feature taps an encoder returns: ``{"fmap": (B,C,T',H',W')}`` plus ``"proj": (B,D)`` when it has a
@@ -100,7 +100,7 @@ class PretrainObjective(Protocol):
 class PretrainScheme:
     """An offline learning scheme; an :class:`EncoderSpec` that has one can be pretrained.
 
-    The shared loop (:mod:`offenc_bench.pretrain`) owns the optimizer, schedule, mixed precision,
+    The shared loop (:mod:`offenc_bench.pretrain.loop`) owns the optimizer, schedule, mixed precision,
     checkpoints, resume, loss curves and progress bar; the scheme only says how to draw samples and what
     the loss is.
 
@@ -199,12 +199,12 @@ class EnvSpec:
     """A driving environment that a suite can name.
 
     ``make(routes=..., max_steps=..., reward=..., **options) -> gymnasium.Env`` where ``routes`` is a
-    non-empty sequence of :class:`offenc_bench.routes.Route` to spawn on, ``max_steps`` truncates an
+    non-empty sequence of :class:`offenc_bench.suite.routes.Route` to spawn on, ``max_steps`` truncates an
     episode, ``reward`` is a :class:`RewardCoefficients`, and ``options`` come from the suite's
     ``env.options`` (for example ``image_size``). The env is seeded through ``reset(seed=...)``. Its
     ``metadata["render_fps"]`` is its steps per second (``1 / dt``): the harness stacks consecutive steps'
     frames, so that is the frame interval pretraining and probe clips are sampled at
-    (:mod:`offenc_bench.data.frame_rate`). ``recorder``: a :class:`~offenc_bench.recording.CorpusRecorder`
+    (:mod:`offenc_bench.data.frame_rate`). ``recorder``: a :class:`~offenc_bench.data.recording.CorpusRecorder`
     when the env can render a labelled pretraining corpus (``make-videos --env NAME``), else None.
     """
 

@@ -18,11 +18,13 @@ RL:
 Routes:
     ``Route``, ``RouteFileError``, ``load_routes``, ``packaged_route_file``, ``select_routes``,
     ``from_carla_frame`` (CARLA leaderboard route files).
+Options (:mod:`offenc_bench.options`, one validator and one error wording for every plugin):
+    ``Option``, ``int_option``, ``number_option``, ``flag_option``, ``choice_option``, ``text_option``,
+    ``validate_options``, ``check_value``, ``unknown_option``.
 Corpus recorders (an env's ``EnvSpec.recorder``, what ``make-videos`` renders):
     ``CorpusRecorder``, ``VideoPlan``, ``FrameRecord``, ``Recorder``, ``PROBE_LABELS``, ``GAP_CAP``.
 """
 
-from offenc_bench.checkpoints import CheckpointError, load_pretrained
 from offenc_bench.contracts import (
     CLIP_FRAMES,
     CURVATURE_LOOKAHEAD,
@@ -32,12 +34,31 @@ from offenc_bench.contracts import (
     FeatureTaps,
     PretrainScheme,
 )
-from offenc_bench.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
-from offenc_bench.pretrain import ema_copy, ema_update
-from offenc_bench.recording import GAP_CAP, PROBE_LABELS, CorpusRecorder, FrameRecord, Recorder, VideoPlan
+from offenc_bench.data.recording import (
+    GAP_CAP,
+    PROBE_LABELS,
+    CorpusRecorder,
+    FrameRecord,
+    Recorder,
+    VideoPlan,
+)
+from offenc_bench.options import (
+    Option,
+    check_value,
+    choice_option,
+    flag_option,
+    int_option,
+    number_option,
+    text_option,
+    unknown_option,
+    validate_options,
+)
+from offenc_bench.pretrain.checkpoints import CheckpointError, load_pretrained
+from offenc_bench.pretrain.loop import ema_copy, ema_update
+from offenc_bench.pretrain.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
 from offenc_bench.rl.seeding import env_seed, seed_everything
 from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
-from offenc_bench.routes import (
+from offenc_bench.suite.routes import (
     Route,
     RouteFileError,
     from_carla_frame,
@@ -62,11 +83,20 @@ __all__ = [
     "FeatureTaps",
     "FrameRecord",
     "OnnxRuntimeEncoder",
+    "Option",
     "PretrainScheme",
     "Recorder",
     "Route",
     "RouteFileError",
     "VideoPlan",
+    "check_value",
+    "choice_option",
+    "flag_option",
+    "int_option",
+    "number_option",
+    "text_option",
+    "unknown_option",
+    "validate_options",
     "ema_copy",
     "ema_update",
     "env_seed",

@@ -10,7 +10,7 @@ Each check returns a list of :class:`Problem` (what is wrong and how to fix it) 
 first, and never needs a GPU or a simulator server. What they check:
 
 - ``check_encoder``: ``build(**options)`` gives an ``nn.Module``; on random clips (or state vectors) it
-  returns the feature taps of the contract (:func:`offenc_bench.taps.check_taps`); frozen (eval mode, no
+  returns the feature taps of the contract (:func:`offenc_bench.run.taps.check_taps`); frozen (eval mode, no
   gradients) it is deterministic, and a clip's features do not depend on the other clips of its batch; the
   spec pickles (the Ray executor sends specs to workers).
 - ``check_head``: ``reduce`` reads only its tap and gives one feature vector or map per clip; ``build``
@@ -47,7 +47,7 @@ from offenc_bench.contracts import (
     RewardCoefficients,
     TrainJob,
 )
-from offenc_bench.taps import check_taps
+from offenc_bench.run.taps import check_taps
 
 #: The info keys every env step (and reset) must carry (see :mod:`offenc_bench.contracts`).
 STEP_INFO = ("lane_invasion", "collision", "route_id", "route_completion", "driving_state")
@@ -172,7 +172,7 @@ def check_head(spec: HeadSpec) -> list[Problem]:
 
 
 def _route():
-    from offenc_bench.routes import load_routes, packaged_route_file
+    from offenc_bench.suite.routes import load_routes, packaged_route_file
 
     return load_routes(packaged_route_file())["31"]
 

@@ -1,4 +1,4 @@
-"""Synthetic run results for report tests, written by the real writer (``offenc_bench.results``).
+"""Synthetic run results for report tests, written by the real writer (``offenc_bench.results.document``).
 
 Schema 2 (what ``offenc-bench run`` writes now) goes through ``write_result`` with evaluation records;
 schema 1 is the same document without records, evaluation and digest, as the previous version wrote it.
@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.contracts import EpisodeRecord
-from offenc_bench.results import build_result, write_curves, write_result
-from offenc_bench.runs import RESULT_FILE, write_json_atomic
+from offenc_bench.report.load import V2_ONLY_FIELDS
+from offenc_bench.results.document import build_result, write_curves, write_result
+from offenc_bench.run.identity import RESULT_FILE, write_json_atomic
 
 ROUTES = ("31", "35", "46")
 SKILL = {"e2e": 0.55, "random": 0.25, "moco": 0.8, "byol": 0.7, "state": 1.0}
@@ -106,7 +107,7 @@ def records(skill: float, seed: int) -> list[dict[str, Any]]:
 
 
 def probe(skill: float) -> dict[str, Any]:
-    """A ``probe`` entry shaped like :func:`offenc_bench.probe.run_probe` writes it."""
+    """A ``probe`` entry shaped like :func:`offenc_bench.run.probe.run_probe` writes it."""
     return {
         "rule": "synthetic",
         "data": "synthetic",
@@ -166,9 +167,9 @@ def write_run(
     )
     if schema == 2:
         write_result(directory, result, history)
-    else:  # a result as version 1 wrote it: no records, evaluation or digest
-        for key in ("digest", "records", "evaluation", "control"):
-            result.pop(key)
+    else:  # a result as version 1 wrote it: none of the fields version 2 added (records, digest, ...)
+        for key in V2_ONLY_FIELDS:
+            result.pop(key, None)
         result["schema_version"] = 1
         write_curves(directory, history)
         write_json_atomic(directory / RESULT_FILE, result)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from offenc_bench.atomic import atomic_open
+from offenc_bench.results.atomic import atomic_open
 
 
 def test_success_replaces_and_failure_keeps_the_old_file(tmp_path):

@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from offenc_bench.carla_scores import global_record, route_record
-from offenc_bench.evaluation import EvaluationEpisode
-from offenc_bench.routes import load_routes, select_routes
+from offenc_bench.run.carla_scores import global_record, route_record
+from offenc_bench.run.evaluation import EvaluationEpisode
+from offenc_bench.suite.routes import load_routes, select_routes
 
 
 def episode(completion=0.5, terminated=False, events=(), distance=500.0, outside=None, steps=400, route="31"):

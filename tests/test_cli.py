@@ -106,7 +106,9 @@ def test_manifest_and_report_cover_the_suite_as_last_run(finished, tmp_path):
 
 def test_plugins_json_lists_every_builtin(capsys):
     assert main(["plugins", "--json"]) == 0
-    entries = json.loads(capsys.readouterr().out)
+    listing = json.loads(capsys.readouterr().out)
+    assert listing["failed"] == [] and listing["conflicts"] == []
+    entries = listing["plugins"]
     assert all({"name", "kind", "distribution", "version"} <= set(e) for e in entries)
     names = {(e["kind"], e["name"]) for e in entries}
     assert {("encoder", "random"), ("encoder", "e2e"), ("head", "avg2d_xl"), ("env", "highway"),
@@ -122,7 +124,7 @@ def test_help_everywhere(capsys):
 
 
 def test_results_are_readable_back(finished):
-    from offenc_bench.results import find_results, load_result
+    from offenc_bench.results.document import find_results, load_result
 
     _, out = finished
     paths = find_results(out)
@@ -138,7 +140,7 @@ def test_results_are_readable_back(finished):
 
 
 def test_results_name_the_commit_the_process_started_with(monkeypatch):
-    from offenc_bench import results
+    from offenc_bench.results import document as results
 
     commits = iter(["aaa", "bbb"])
     monkeypatch.setattr(results, "git_commit", lambda: next(commits))
@@ -154,7 +156,7 @@ def test_our_warnings_print_as_one_line_and_the_hook_is_restored(monkeypatch, ca
     import warnings
 
     import offenc_bench.cli as cli
-    import offenc_bench.probe as probe
+    import offenc_bench.run.probe as probe
 
     def fake_main(argv):
         warnings.warn_explicit("probe of encoder x: ridge at the edge", probe.ProbeWarning, probe.__file__, 1)

@@ -26,7 +26,7 @@ def test_built_in_encoders_conform(name):
 
 
 def test_the_onnx_encoder_conforms_on_an_exported_file(tmp_path):
-    from offenc_bench.onnx_io import export_encoder
+    from offenc_bench.pretrain.onnx_io import export_encoder
 
     path = export_encoder(REGISTRY.get("encoder", "random").build(width=4).eval(), tmp_path / "e.onnx", 32)
     assert check_encoder(REGISTRY.get("encoder", "onnx"), {"path": str(path)}) == []

@@ -8,15 +8,14 @@ import math
 
 import pytest
 import torch
-
-from offenc_bench.checkpoints import CheckpointError
-from offenc_bench.plugins import build_registry
-from offenc_bench.pretrain import pretrain
-from offenc_bench.taps import check_taps
 from offenc_bench_plugins.encoders import dpc
 from offenc_bench_plugins.encoders.convgru import ConvGRU
 from offenc_bench_plugins.encoders.resnet3d import feature_shapes
 
+from offenc_bench.plugins import build_registry
+from offenc_bench.pretrain.checkpoints import CheckpointError
+from offenc_bench.pretrain.loop import pretrain
+from offenc_bench.run.taps import check_taps
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -175,7 +174,7 @@ def test_bad_options_name_the_field():
     encoder = dpc.build(width=8)
     with pytest.raises(ValueError, match="'blocks'.*'pred_steps'"):
         dpc.build_objective(encoder, {"blocks": 3, "pred_steps": 3})
-    with pytest.raises(ValueError, match="unknown dpc pretraining option 'horizon'"):
+    with pytest.raises(ValueError, match="unknown dpc option 'horizon'"):
         dpc.build_objective(encoder, {"horizon": 3})
     with pytest.raises(ValueError, match="'temperature'"):
         dpc.build_objective(encoder, {"temperature": 0})

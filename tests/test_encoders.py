@@ -6,9 +6,6 @@ import math
 
 import pytest
 import torch
-from torch import nn
-
-from offenc_bench.plugins import build_registry
 from offenc_bench_plugins.encoders import e2e, random
 from offenc_bench_plugins.encoders.resnet3d import (
     KINETICS_MEAN,
@@ -18,6 +15,9 @@ from offenc_bench_plugins.encoders.resnet3d import (
     group_count,
     resolve_options,
 )
+from torch import nn
+
+from offenc_bench.plugins import build_registry
 
 
 @pytest.fixture(scope="module")
@@ -96,15 +96,15 @@ def test_rejects_uint8_and_wrong_layout():
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"widht": 8}, r"unknown encoder option 'widht' \(allowed: preset, width, maxpool"),
+        ({"widht": 8}, r"unknown encoder option 'widht'; did you mean 'width'\? \(allowed: preset, width, maxpool"),
         ({"width": 0}, "'width' must be a positive integer, got 0"),
         ({"width": "16"}, "'width' must be a positive integer"),
         ({"width": True}, "'width' must be a positive integer"),
         ({"maxpool": "yes"}, "'maxpool' must be true or false"),
         ({"out_channels": 0}, "'out_channels' must be a positive integer or null"),
         ({"proj_dim": -1}, "'proj_dim' must be a positive integer"),
-        ({"norm": "layer"}, r"'norm' must be one of \['batch', 'group'\]"),
-        ({"preset": "huge"}, r"'preset' must be one of \['paper'\]"),
+        ({"norm": "layer"}, r"encoder option 'norm' must be one of 'batch', 'group', got 'layer'"),
+        ({"preset": "huge"}, r"encoder option 'preset' must be one of 'paper' or null, got 'huge'"),
         ({"seed": 1.5}, "'seed' must be an integer or null"),
     ],
 )

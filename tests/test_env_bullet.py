@@ -11,20 +11,16 @@ from __future__ import annotations
 import math
 import re
 
-import gymnasium
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
-from offenc_bench import RewardCoefficients
-from offenc_bench.plugins import build_registry, get_registry
-from offenc_bench.routes import Route
-from offenc_bench_plugins.envs import bullet
-from offenc_bench_plugins.envs.bullet import ENV_ID, OPTIONS, BulletDrivingEnv, make_env
+from offenc_bench_plugins.envs.bullet import BulletDrivingEnv, make_env
 from offenc_bench_plugins.envs.bullet_look import Appearance, paint_atlas, sample_appearance
 from offenc_bench_plugins.envs.bullet_scene import SceneBuilder
 from offenc_bench_plugins.envs.bullet_sheet import pure_pursuit
 from offenc_bench_plugins.envs.bullet_traffic import Car
+
+from offenc_bench import RewardCoefficients
+from offenc_bench.suite.routes import Route
 
 QUIET = {"traffic": 0.0, "spawn_jitter": 0.0}
 BARE = {**QUIET, "parked": 0.0, "roadside": 0.0}
@@ -90,57 +86,10 @@ def reset_in_lane(env: BulletDrivingEnv, lane: int) -> None:
 # -- spaces, gymnasium, plugin -----------------------------------------------------------------------------
 
 
-def test_spaces_observation_info_and_driving_state():
-    env = BulletDrivingEnv(image_size=32)
-    assert env.action_space == gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
-    assert env.observation_space.shape == (32, 32, 3) and env.observation_space.dtype == np.uint8
-    obs, info = env.reset(seed=0)
-    assert obs.shape == (32, 32, 3) and obs.dtype == np.uint8 and obs in env.observation_space
-    assert INFO_KEYS <= set(info) and info["route_id"] in {"31", "35", "46"}
-    obs, reward, _, _, info = env.step(np.zeros(1, np.float32))
-    assert obs in env.observation_space and isinstance(reward, float)
-    assert isinstance(info["lane_invasion"], int) and info["collision"] in (0, 1)
-    assert 0.0 <= info["route_completion"] <= 1.0 and info["distance_m"] > 0
-    state = env.driving_state()
-    assert set(state) == STATE_KEYS and abs(state["lateral_offset"]) < env.layout.lane_width / 2
-    env.close()
-
-
-def test_env_checker_passes():
-    env = gymnasium.make(ENV_ID, image_size=24, render_mode="rgb_array")  # with a spec, render is checked too
-    check_env(env.unwrapped, skip_render_check=False)
-    env.close()
-
-
-def test_gymnasium_make():
-    bullet.register_gymnasium_env()  # registering again (a second import) is harmless
-    env = gymnasium.make(ENV_ID, image_size=16, max_steps=5, traffic=0.5)
-    assert env.spec.id == ENV_ID
-    env.reset(seed=3)
-    for step in range(1, 6):
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated:
-            break
-    assert terminated or (truncated and step == 5)
-    env.close()
-
-
-def test_registered_through_the_plugin_hook():
-    registry = build_registry([(bullet, "bullet", "offenc-bench", "0.1.0")])
-    spec = registry.get("env", "bullet")
-    env = spec.make(
-        routes=[straight_route()], max_steps=3, reward=RewardCoefficients(), image_size=16, **QUIET
-    )
-    assert isinstance(env, BulletDrivingEnv) and env.max_steps == 3
-    env.reset(seed=0)
-    # The installed entry point (pyproject) finds the same plugin.
-    assert get_registry(refresh=True).get("env", "bullet").make is bullet.make_env
-
-
 # -- driving semantics on a straight road ------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("seed", "policy"), [(0, no_steering), (1, no_steering), (2, keep_lane)])
+@pytest.mark.parametrize(("seed", "policy"), [(2, keep_lane)])  # no steering: tests/test_route_envs.py
 def test_driving_the_lane_centre_is_clean_for_400_steps(seed, policy):
     env = BulletDrivingEnv(routes=[straight_route()], max_steps=400, image_size=16, **QUIET)
     env.reset(seed=seed)
@@ -161,40 +110,6 @@ def test_keeping_the_lane_with_spawn_noise_is_clean():
     rewards, _, terminated, truncated = run(env, keep_lane, 200)
     assert truncated and not terminated and sum(rewards) == 0.0
     assert abs(env.driving_state()["lateral_offset"]) < 0.1
-
-
-@pytest.mark.parametrize("steer", [1.0, -1.0])
-@pytest.mark.parametrize("coefficients", [RewardCoefficients(), RewardCoefficients(-0.5, -7.0)])
-def test_hard_steer_invades_lanes_then_hits_the_barrier(steer, coefficients):
-    env = BulletDrivingEnv(routes=[straight_route()], reward=coefficients, image_size=16, **QUIET)
-    env.reset(seed=4)
-    rewards, infos, terminated, truncated = run(env, lambda e: np.array([steer], np.float32), 200)
-    invasions = sum(i["lane_invasion"] for i in infos)
-    assert terminated and not truncated
-    assert [i["collision"] for i in infos] == [0] * (len(infos) - 1) + [1]
-    assert invasions >= 1
-    # Rising edges: each marking or edge line is counted once however long the footprint overlaps it.
-    assert invasions <= len(env.layout.marking_offsets)
-    assert sum(rewards) == pytest.approx(coefficients.lane_invasion * invasions + coefficients.collision)
-    # The collision is the barrier: the footprint reached it, shoulder metres beyond the edge line.
-    lo, hi = env.ego.footprint_d
-    assert max(-lo, hi) >= env.layout.barrier_offset
-    assert infos[-1]["collision_with"] == "layout" and infos[-1]["outside_lanes_m"] > 0
-    assert all(i["collision_with"] is None for i in infos[:-1])
-
-
-def test_a_lane_change_is_one_invasion():
-    env = BulletDrivingEnv(routes=[straight_route()], image_size=16, lanes=2, **QUIET)
-    for seed in (0, 2):
-        env.reset(seed=seed)
-        target = env.layout.lane_offsets[1 - env.layout.lane_at(env.ego.d)]
-
-        def change_lane(e: BulletDrivingEnv, target: float = target) -> np.ndarray:
-            return np.array([np.clip(0.08 * (target - e.ego.d) - 0.8 * e.ego.heading, -1, 1)], np.float32)
-
-        rewards, infos, terminated, _ = run(env, change_lane, 120)
-        assert not terminated and sum(i["lane_invasion"] for i in infos) == 1
-        assert sum(rewards) == -2.0 and env.ego.d == pytest.approx(target, abs=0.05)
 
 
 @pytest.mark.parametrize("speed", [8.0, 15.0])
@@ -227,15 +142,6 @@ def test_driving_into_a_car_is_a_collision():
     rewards, infos, terminated, _ = run(env, no_steering, 5)
     assert terminated and len(infos) == 1 and infos[-1]["collision"] == 1 and rewards[-1] == -30.0
     assert infos[-1]["collision_with"] == "vehicle"
-
-
-def test_reaching_the_route_end_truncates():
-    env = BulletDrivingEnv(routes=[straight_route(80.0)], max_steps=400, image_size=16, **QUIET)
-    env.reset(seed=0)
-    spawn = env.ego.s
-    rewards, infos, terminated, truncated = run(env, no_steering, 400)
-    assert truncated and not terminated and len(rewards) < 100
-    assert infos[-1]["route_completion"] == pytest.approx((env.ego.s - spawn) / 80.0, abs=1e-6)
 
 
 # -- the picture ---------------------------------------------------------------------------------------------
@@ -391,22 +297,22 @@ def test_reset_can_pick_the_route_and_the_start():
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"image_size": 8}, "image_size must be an integer in [16, 512], got 8"),
-        ({"image_size": 32.5}, "image_size must be an integer in [16, 512], got 32.5"),
-        ({"fov": 150}, "fov must be a number in [30, 120], got 150"),
-        ({"camera_height": 0.1}, "camera_height must be a number in [0.5, 5], got 0.1"),
-        ({"camera_pitch": -30}, "camera_pitch must be a number in [-10, 45], got -30"),
-        ({"view_distance": 5}, "view_distance must be a number in [20, 500], got 5"),
-        ({"lanes": 0}, "lanes must be an integer in [1, 6], got 0"),
-        ({"traffic": -1}, "traffic must be a number in [0, 8], got -1"),
-        ({"parked": 30}, "parked must be a number in [0, 20], got 30"),
-        ({"roadside": "many"}, "roadside must be a number in [0, 4], got 'many'"),
-        ({"speed": "fast"}, "speed must be a number in [1, 30], got 'fast'"),
-        ({"dt": float("nan")}, "dt must be a number in [0.02, 0.5], got nan"),
-        ({"max_steer": True}, "max_steer must be a number in [0.05, 1.047], got True"),
-        ({"spawn_jitter": 3}, "spawn_jitter must be a number in [0, 2], got 3"),
-        ({"randomize_appearance": 0.5}, "randomize_appearance must be an integer in [0, 1], got 0.5"),
-        ({"imagesize": 64}, "unknown option 'imagesize' for env 'bullet'; did you mean 'image_size'?"),
+        ({"image_size": 8}, "bullet option 'image_size' must be an integer in [16, 512], got 8"),
+        ({"image_size": 32.5}, "bullet option 'image_size' must be an integer in [16, 512], got 32.5"),
+        ({"fov": 150}, "bullet option 'fov' must be a number in [30, 120], got 150"),
+        ({"camera_height": 0.1}, "bullet option 'camera_height' must be a number in [0.5, 5], got 0.1"),
+        ({"camera_pitch": -30}, "bullet option 'camera_pitch' must be a number in [-10, 45], got -30"),
+        ({"view_distance": 5}, "bullet option 'view_distance' must be a number in [20, 500], got 5"),
+        ({"lanes": 0}, "bullet option 'lanes' must be an integer in [1, 6], got 0"),
+        ({"traffic": -1}, "bullet option 'traffic' must be a number in [0, 8], got -1"),
+        ({"parked": 30}, "bullet option 'parked' must be a number in [0, 20], got 30"),
+        ({"roadside": "many"}, "bullet option 'roadside' must be a number in [0, 4], got 'many'"),
+        ({"speed": "fast"}, "bullet option 'speed' must be a number in [1, 30], got 'fast'"),
+        ({"dt": float("nan")}, "bullet option 'dt' must be a number in [0.02, 0.5], got nan"),
+        ({"max_steer": True}, "bullet option 'max_steer' must be a number in [0.05, 1.047], got True"),
+        ({"spawn_jitter": 3}, "bullet option 'spawn_jitter' must be a number in [0, 2], got 3"),
+        ({"randomize_appearance": 0.5}, "bullet option 'randomize_appearance' must be an integer in [0, 1], got 0.5"),
+        ({"imagesize": 64}, "unknown bullet option 'imagesize'; did you mean 'image_size'?"),
     ],
 )
 def test_bad_options_name_the_option_and_range(options, message):
@@ -418,28 +324,11 @@ def test_bad_options_name_the_option_and_range(options, message):
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
-    [
-        ({"max_steps": 0}, "max_steps must be an integer >= 1"),
-        ({"routes": []}, "routes must be a non-empty sequence"),
-        ({"reward": (-2, -30)}, "reward must be a RewardCoefficients"),
-        ({"route_ids": ["999"]}, "route ids ['999'] not in the file"),
-        ({"render_mode": "human"}, "render_mode must be None or 'rgb_array'"),
-        ({"appearance": "sunny"}, "appearance must be a bullet_look.Appearance"),
-    ],
+    [({"appearance": "sunny"}, "appearance must be a bullet_look.Appearance")],  # the shared ones: test_route_envs
 )
 def test_bad_arguments(kwargs, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         BulletDrivingEnv(**kwargs)
-
-
-def test_bad_actions_are_refused_and_step_needs_reset():
-    env = BulletDrivingEnv(routes=[straight_route()], image_size=16)
-    with pytest.raises(RuntimeError, match="call reset"):
-        env.step(np.zeros(1, np.float32))
-    env.reset(seed=0)
-    for action in ([np.nan], [0.1, 0.2]):
-        with pytest.raises(ValueError, match="action must be one finite steering value"):
-            env.step(action)
 
 
 def test_close_and_reset_again():
@@ -450,11 +339,3 @@ def test_close_and_reset_again():
     again, _ = env.reset(seed=0)  # a new pybullet client
     assert np.array_equal(first, again)
 
-
-def test_module_docstring_documents_every_option_with_its_default():
-    table = {}
-    for line in bullet.__doc__.splitlines():
-        match = re.match(r"``(\w+)``\s+(\S+)\s", line)
-        if match:
-            table[match[1]] = float(match[2])
-    assert table == {name: float(option.default) for name, option in OPTIONS.items()}

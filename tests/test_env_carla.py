@@ -11,9 +11,6 @@ import types
 
 import numpy as np
 import pytest
-
-from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS, RewardCoefficients
-from offenc_bench.routes import load_routes, packaged_route_file
 from offenc_bench_plugins.envs import carla as carla_env
 from offenc_bench_plugins.envs.carla import (
     MIN_GAP,
@@ -27,10 +24,13 @@ from offenc_bench_plugins.envs.carla import (
     gap_ahead,
     map_name_matches,
     release_server,
+    resolve_options,
     resolve_routes,
     spawn_transform,
-    validate_options,
 )
+
+from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS, RewardCoefficients
+from offenc_bench.suite.routes import load_routes, packaged_route_file
 
 ROUTES = load_routes(packaged_route_file())
 
@@ -280,37 +280,37 @@ def _closed_port() -> int:
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"prot": 2000}, "unknown option 'prot' for env 'carla'; did you mean 'port'?"),
-        ({"port": 70000}, "port must be an integer in [1, 65532], got 70000"),
-        ({"port": 2000.5}, "port must be an integer"),
-        ({"timeout": 0}, "timeout must be a number in [0.1, 300], got 0"),
-        ({"image_size": 8}, "image_size must be an integer in [16, 1024], got 8"),
-        ({"image_size": True}, "image_size must be an integer"),
-        ({"fov": 180}, "fov must be a number in [10, 170], got 180"),
-        ({"speed": 0.5}, "speed must be a number in [1, 30]"),
-        ({"dt": 1.0}, "dt must be a number in [0.01, 0.5]"),
-        ({"traffic": -1}, "traffic must be an integer in [0, 300]"),
-        ({"servers": 0}, "servers must be an integer in [1, 64]"),
-        ({"host": "my host"}, "host must be a host name or IP address"),
-        ({"host": 2000}, "host must be a host name or IP address"),
-        ({"vehicle": "tesla"}, "vehicle must be a CARLA vehicle blueprint id"),
+        ({"prot": 2000}, "unknown carla option 'prot'; did you mean 'port'?"),
+        ({"port": 70000}, "carla option 'port' must be an integer in [1, 65532], got 70000"),
+        ({"port": 2000.5}, "carla option 'port' must be an integer"),
+        ({"timeout": 0}, "carla option 'timeout' must be a number in [0.1, 300], got 0"),
+        ({"image_size": 8}, "carla option 'image_size' must be an integer in [16, 1024], got 8"),
+        ({"image_size": True}, "carla option 'image_size' must be an integer"),
+        ({"fov": 180}, "carla option 'fov' must be a number in [10, 170], got 180"),
+        ({"speed": 0.5}, "carla option 'speed' must be a number in [1, 30]"),
+        ({"dt": 1.0}, "carla option 'dt' must be a number in [0.01, 0.5]"),
+        ({"traffic": -1}, "carla option 'traffic' must be an integer in [0, 300]"),
+        ({"servers": 0}, "carla option 'servers' must be an integer in [1, 64]"),
+        ({"host": "my host"}, "carla option 'host' must be a host name or IP address"),
+        ({"host": 2000}, "carla option 'host' must be a string, got 2000"),
+        ({"vehicle": "tesla"}, "carla option 'vehicle' must be a CARLA vehicle blueprint id"),
     ],
 )
 def test_bad_options_name_the_option_and_the_range(options, message):
     with pytest.raises(ValueError) as err:
-        validate_options(options)
+        resolve_options(options)
     assert message in str(err.value)
 
 
 def test_defaults_are_filled_in():
-    values = validate_options({"image_size": 96})
+    values = resolve_options({"image_size": 96})
     assert values["image_size"] == 96 and values["host"] == "localhost" and values["port"] == 2000
     assert values["timeout"] == 10.0 and values["fov"] == 90.0 and values["vehicle"] == "vehicle.tesla.model3"
 
 
 def test_options_are_checked_before_the_package_is_needed(monkeypatch):
     monkeypatch.setitem(sys.modules, "carla", None)  # importing it raises ImportError
-    with pytest.raises(ValueError, match="fov must be"):
+    with pytest.raises(ValueError, match="carla option 'fov' must be"):
         CarlaDrivingEnv(fov=1)
 
 
@@ -358,9 +358,9 @@ def test_a_suite_on_carla_without_the_package_fails_validation_with_exit_2(tmp_p
     assert main(["validate", str(suite)]) == 2
     err = capsys.readouterr().err
     assert "carla.yaml:3: env.options: env 'carla' needs the CARLA client package" in err
-    from offenc_bench.harness import check_suite
     from offenc_bench.plugins import get_registry
-    from offenc_bench.suite import SuiteError, load_suite
+    from offenc_bench.run.single_run import check_suite
+    from offenc_bench.suite.config import SuiteError, load_suite
 
     registry = get_registry()
     with pytest.raises(SuiteError, match=r"carla\.yaml:3: env\.options: .*pip install 'offenc-bench\[carla\]'"):

@@ -10,18 +10,14 @@ from __future__ import annotations
 import math
 import re
 
-import gymnasium
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
-from offenc_bench import RewardCoefficients
-from offenc_bench.plugins import build_registry, get_registry
-from offenc_bench.routes import Route, load_routes, packaged_route_file
-from offenc_bench_plugins.envs import highway
-from offenc_bench_plugins.envs.highway import ENV_ID, OPTIONS, HighwayDrivingEnv, StoppedVehicle, make_env
+from offenc_bench_plugins.envs.highway import HighwayDrivingEnv, StoppedVehicle, make_env
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry, RouteNetwork
 from offenc_bench_plugins.envs.topdown_render import EGO_COLOUR, GROUND, TRAFFIC_COLOURS
+
+from offenc_bench import RewardCoefficients
+from offenc_bench.suite.routes import Route, load_routes, packaged_route_file
 
 QUIET = {"traffic": 0.0, "spawn_jitter": 0.0}
 INFO_KEYS = {"lane_invasion", "collision", "route_id", "route_completion", "distance_m"}
@@ -78,90 +74,7 @@ def training_routes() -> dict[str, Route]:
 # -- spaces, gymnasium, plugin -----------------------------------------------------------------------------
 
 
-def test_spaces_observation_and_info():
-    env = HighwayDrivingEnv(image_size=32)
-    assert env.action_space == gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
-    assert env.observation_space.shape == (32, 32, 3) and env.observation_space.dtype == np.uint8
-    obs, info = env.reset(seed=0)
-    assert obs.shape == (32, 32, 3) and obs.dtype == np.uint8 and obs in env.observation_space
-    assert INFO_KEYS <= set(info) and info["route_id"] in {"31", "35", "46"}
-    obs, reward, terminated, truncated, info = env.step(np.zeros(1, np.float32))
-    assert obs in env.observation_space and isinstance(reward, float)
-    assert isinstance(info["lane_invasion"], int) and info["collision"] in (0, 1)
-    assert 0.0 <= info["route_completion"] <= 1.0 and info["distance_m"] > 0
-
-
-def test_env_checker_passes():
-    env = gymnasium.make(ENV_ID, image_size=32, render_mode="rgb_array")  # with a spec, render is checked too
-    check_env(env.unwrapped, skip_render_check=False)
-
-
-def test_gymnasium_make():
-    highway.register_gymnasium_env()  # registering again (a second import) is harmless
-    env = gymnasium.make(ENV_ID, image_size=16, max_steps=5, traffic=0.5)
-    assert env.spec.id == ENV_ID
-    env.reset(seed=3)
-    for step in range(1, 6):
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated:
-            break
-    assert terminated or (truncated and step == 5)
-
-
-def test_registered_through_the_plugin_hook():
-    registry = build_registry([(highway, "highway", "offenc-bench", "0.1.0")])
-    spec = registry.get("env", "highway")
-    reward = RewardCoefficients()
-    env = spec.make(routes=[straight_route()], max_steps=3, reward=reward, image_size=16, **QUIET)
-    assert isinstance(env, HighwayDrivingEnv) and env.max_steps == 3
-    env.reset(seed=0)
-    # The installed entry point (pyproject) finds the same plugin.
-    assert get_registry(refresh=True).get("env", "highway").make is highway.make_env
-
-
 # -- driving semantics on a straight road ------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_straight_road_with_no_steering_is_clean_for_400_steps(seed):
-    env = HighwayDrivingEnv(routes=[straight_route()], max_steps=400, image_size=16, **QUIET)
-    env.reset(seed=seed)
-    rewards, infos, terminated, truncated = run(env, lambda e: np.zeros(1, np.float32), 500)
-    assert len(rewards) == 400 and truncated and not terminated
-    assert sum(rewards) == 0.0
-    assert sum(i["lane_invasion"] for i in infos) == 0 and sum(i["collision"] for i in infos) == 0
-    assert infos[-1]["distance_m"] == pytest.approx(8.0 * 0.1 * 400, rel=1e-3)
-    assert infos[-1]["route_completion"] == pytest.approx(320.0 / 1000.0, rel=1e-2)
-
-
-@pytest.mark.parametrize("steer", [1.0, -1.0])
-@pytest.mark.parametrize("coefficients", [RewardCoefficients(), RewardCoefficients(-0.5, -7.0)])
-def test_hard_steer_invades_lanes_then_hits_the_barrier(steer, coefficients):
-    env = HighwayDrivingEnv(routes=[straight_route()], reward=coefficients, image_size=16, **QUIET)
-    env.reset(seed=4)
-    rewards, infos, terminated, truncated = run(env, lambda e: np.array([steer], np.float32), 200)
-    invasions = sum(i["lane_invasion"] for i in infos)
-    assert terminated and not truncated
-    assert [i["collision"] for i in infos] == [0] * (len(infos) - 1) + [1]
-    assert invasions >= 1
-    assert sum(rewards) == pytest.approx(coefficients.lane_invasion * invasions + coefficients.collision)
-    # The collision is the barrier: the footprint reached it, shoulder metres beyond the edge line.
-    lo, hi = env.ego.footprint_d
-    assert max(-lo, hi) >= env.layout.barrier_offset
-
-
-def test_a_lane_change_is_one_invasion():
-    env = HighwayDrivingEnv(routes=[straight_route()], image_size=16, lanes=2, **QUIET)
-    for seed in (0, 2):
-        env.reset(seed=seed)
-        target = env.layout.lane_offsets[1 - env.layout.lane_at(env.ego.d)]
-
-        def change_lane(e: HighwayDrivingEnv) -> np.ndarray:
-            return np.array([np.clip(0.08 * (target - e.ego.d) - 0.8 * e.ego.heading, -1, 1)], np.float32)
-
-        rewards, infos, terminated, _ = run(env, change_lane, 120)
-        assert not terminated and sum(i["lane_invasion"] for i in infos) == 1
-        assert sum(rewards) == -2.0 and env.ego.d == pytest.approx(target, abs=0.05)
 
 
 @pytest.mark.parametrize("speed", [8.0, 15.0])
@@ -182,16 +95,6 @@ def test_autopilot_stops_behind_a_stopped_vehicle(speed):
     assert infos[-1]["speed"] < 0.05
     bumper_gap = stopped.s - env.ego.s - (stopped.LENGTH + env.ego.LENGTH) / 2
     assert 1.0 < bumper_gap < 15.0
-
-
-def test_reaching_the_route_end_truncates():
-    env = HighwayDrivingEnv(routes=[straight_route(80.0)], max_steps=400, image_size=16, **QUIET)
-    env.reset(seed=0)
-    spawn = env.ego.s
-    rewards, infos, terminated, truncated = run(env, lambda e: np.zeros(1, np.float32), 400)
-    assert truncated and not terminated and len(rewards) < 100
-    assert env.ego.s >= 80.0 - env.ego.LENGTH / 2
-    assert infos[-1]["route_completion"] == pytest.approx((env.ego.s - spawn) / 80.0, abs=1e-6)
 
 
 # -- the picture ---------------------------------------------------------------------------------------------
@@ -306,15 +209,15 @@ def test_reset_can_pick_the_route():
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"image_size": 8}, "image_size must be an integer in [16, 512], got 8"),
-        ({"image_size": 32.5}, "image_size must be an integer in [16, 512], got 32.5"),
-        ({"lanes": 0}, "lanes must be an integer in [1, 6], got 0"),
-        ({"traffic": -1}, "traffic must be a number in [0, 8], got -1"),
-        ({"speed": "fast"}, "speed must be a number in [1, 30], got 'fast'"),
-        ({"dt": float("nan")}, "dt must be a number in [0.02, 0.5], got nan"),
-        ({"max_steer": True}, "max_steer must be a number in [0.05, 1.047], got True"),
-        ({"spawn_jitter": 3}, "spawn_jitter must be a number in [0, 2], got 3"),
-        ({"imagesize": 64}, "unknown option 'imagesize' for env 'highway'; did you mean 'image_size'?"),
+        ({"image_size": 8}, "highway option 'image_size' must be an integer in [16, 512], got 8"),
+        ({"image_size": 32.5}, "highway option 'image_size' must be an integer in [16, 512], got 32.5"),
+        ({"lanes": 0}, "highway option 'lanes' must be an integer in [1, 6], got 0"),
+        ({"traffic": -1}, "highway option 'traffic' must be a number in [0, 8], got -1"),
+        ({"speed": "fast"}, "highway option 'speed' must be a number in [1, 30], got 'fast'"),
+        ({"dt": float("nan")}, "highway option 'dt' must be a number in [0.02, 0.5], got nan"),
+        ({"max_steer": True}, "highway option 'max_steer' must be a number in [0.05, 1.047], got True"),
+        ({"spawn_jitter": 3}, "highway option 'spawn_jitter' must be a number in [0, 2], got 3"),
+        ({"imagesize": 64}, "unknown highway option 'imagesize'; did you mean 'image_size'?"),
     ],
 )
 def test_bad_options_name_the_option_and_range(options, message):
@@ -323,34 +226,3 @@ def test_bad_options_name_the_option_and_range(options, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         make_env(routes=[straight_route()], max_steps=10, reward=RewardCoefficients(), **options)
 
-
-@pytest.mark.parametrize(
-    ("kwargs", "message"),
-    [
-        ({"max_steps": 0}, "max_steps must be an integer >= 1"),
-        ({"routes": []}, "routes must be a non-empty sequence"),
-        ({"reward": (-2, -30)}, "reward must be a RewardCoefficients"),
-        ({"route_ids": ["999"]}, "route ids ['999'] not in the file"),
-        ({"render_mode": "human"}, "render_mode must be None or 'rgb_array'"),
-    ],
-)
-def test_bad_arguments(kwargs, message):
-    with pytest.raises(ValueError, match=re.escape(message)):
-        HighwayDrivingEnv(**kwargs)
-
-
-def test_bad_actions_are_refused():
-    env = HighwayDrivingEnv(routes=[straight_route()], image_size=16)
-    env.reset(seed=0)
-    for action in ([np.nan], [0.1, 0.2]):
-        with pytest.raises(ValueError, match="action must be one finite steering value"):
-            env.step(action)
-
-
-def test_module_docstring_documents_every_option_with_its_default():
-    table = {}
-    for line in highway.__doc__.splitlines():
-        match = re.match(r"``(\w+)``\s+(\S+)\s", line)
-        if match:
-            table[match[1]] = float(match[2])
-    assert table == {name: float(option.default) for name, option in OPTIONS.items()}

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from offenc_bench.contracts import RewardCoefficients
-from offenc_bench.evaluation import run_evaluation
 from offenc_bench.plugins import get_registry
-from offenc_bench.routes import load_routes, resolve_route_file
+from offenc_bench.run.evaluation import run_evaluation
+from offenc_bench.suite.routes import load_routes, resolve_route_file
 
 ROUTES = load_routes(resolve_route_file("routes_training.xml"))
 

@@ -10,9 +10,9 @@ import pytest
 from offenc_bench.contracts import RewardCoefficients
 from offenc_bench.data.frame_rate import clip_stride, env_frame_interval, frame_stride, source_fps
 from offenc_bench.data.sources import Video, VideoSource
-from offenc_bench.harness import check_suite, plan_suite_pretraining
 from offenc_bench.plugins import get_registry
-from offenc_bench.suite import SuiteError, load_suite
+from offenc_bench.run.single_run import check_suite, plan_suite_pretraining
+from offenc_bench.suite.config import SuiteError, load_suite
 
 
 def source(*rates: float | None) -> VideoSource:
@@ -51,7 +51,7 @@ def test_env_frame_interval_is_one_over_render_fps():
 
 def test_every_env_plugin_says_its_step():
     registry = get_registry()
-    from offenc_bench.routes import load_routes, packaged_route_file
+    from offenc_bench.suite.routes import load_routes, packaged_route_file
 
     route = load_routes(packaged_route_file("routes_training.xml"))["31"]
     for name, dt in (("highway", 0.05), ("bullet", 0.2)):

@@ -6,13 +6,13 @@ import math
 
 import pytest
 import torch
+from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
+from offenc_bench_plugins.heads import avg1d, avg2d, pro1d
+from offenc_bench_plugins.heads.common import HEAD_SIZES, OUTPUT_GAIN, build_conv_head, build_fc_head
 from torch import nn
 
 from offenc_bench.contracts import HeadSpec
 from offenc_bench.plugins import build_registry
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
-from offenc_bench_plugins.heads import avg1d, avg2d, pro1d
-from offenc_bench_plugins.heads.common import HEAD_SIZES, OUTPUT_GAIN, build_conv_head, build_fc_head
 
 HEADS = [f"{kind}_{size}" for kind in ("pro1d", "avg1d", "avg2d") for size in ("s", "xl")]
 
@@ -134,7 +134,7 @@ def test_shape_errors():
         build_fc_head((8, 4, 4), 1, size="s")
     with pytest.raises(ValueError, match=r"feature map \(C, H, W\)"):
         build_conv_head((8,), 1, size="s")
-    with pytest.raises(ValueError, match="head size must be one of"):
+    with pytest.raises(ValueError, match="head option 'size' must be one of 's', 'xl'"):
         build_fc_head((8,), 1, size="m")
     net = build_fc_head((8,), 1, size="s")
     with pytest.raises(ValueError, match=r"built for features \(8,\), got input \(2, 9\)"):

@@ -8,8 +8,8 @@ import pytest
 import torch
 from onnx import TensorProto, helper
 
-from offenc_bench.onnx_io import OnnxContractError, export_encoder, load_onnx_encoder
 from offenc_bench.plugins import get_registry
+from offenc_bench.pretrain.onnx_io import OnnxContractError, export_encoder, load_onnx_encoder
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def test_plugin_builds_from_a_path_and_rejects_bad_options(exported):
     assert not spec.trainable and not list(encoder.parameters())
     with pytest.raises(ValueError, match="needs options.path"):
         spec.build()
-    with pytest.raises(ValueError, match="unknown onnx encoder option"):
+    with pytest.raises(ValueError, match="unknown onnx option 'width' \\(allowed: path, threads\\)"):
         spec.build(path=str(path), width=3)
     with pytest.raises(ValueError, match=r"expects clips \(B, 3, 4, 32, 32\)"):
         encoder(torch.rand(1, 3, 4, 64, 64))
@@ -82,6 +82,52 @@ def test_a_hand_built_contract_file_runs(tmp_path):
     path = _save(tmp_path, "good", [_clips()], _outputs(), _pool_nodes())
     taps = load_onnx_encoder(path)(torch.full((2, 3, 4, 8, 8), 0.5))
     assert np.allclose(taps["proj"].numpy(), 0.5)
+
+
+def test_a_file_with_dynamic_height_and_width_runs_at_any_image_size(tmp_path):
+    dims = ("batch", 3, 4, "height", "width")
+    outputs = [helper.make_tensor_value_info("fmap", TensorProto.FLOAT, list(dims)),
+               helper.make_tensor_value_info("proj", TensorProto.FLOAT, ["batch", 3])]
+    encoder = load_onnx_encoder(_save(tmp_path, "dynamic", [_clips(dims=dims)], outputs, _pool_nodes()))
+    assert encoder.dynamic_spatial
+    for size in (8, 20):
+        clips = torch.rand(2, 3, 4, size, size + 4, generator=torch.Generator().manual_seed(size))
+        taps = encoder(clips)
+        assert taps["fmap"].shape == (2, 3, 4, size, size + 4)
+        assert torch.allclose(taps["proj"], clips.mean(dim=(2, 3, 4)), atol=1e-6)
+    with pytest.raises(ValueError, match=r"expects clips \(B, 3, 4, H, W\), got \(2, 3, 5, 8, 8\)"):
+        encoder(torch.rand(2, 3, 5, 8, 8))
+
+
+def test_an_exported_convolutional_encoder_with_dynamic_axes_matches_torch_at_two_sizes(tmp_path):
+    encoder = get_registry().get("encoder", "random").build(width=8).eval()
+    path = export_encoder(encoder, tmp_path / "dynamic.onnx", image_size=32, dynamic_spatial=True)
+    onnx_encoder = load_onnx_encoder(path)
+    shapes = {}
+    for size in (32, 64):
+        clips = torch.rand(3, 3, 4, size, size, generator=torch.Generator().manual_seed(size))
+        with torch.inference_mode():
+            expected = encoder(clips)
+        got = onnx_encoder(clips)
+        for name in ("fmap", "proj"):
+            assert got[name].shape == expected[name].shape
+            assert (got[name] - expected[name]).abs().max().item() < 1e-4
+        shapes[size] = tuple(got["fmap"].shape)
+    assert shapes[64][3:] == tuple(2 * d for d in shapes[32][3:])  # the map grows with the image
+
+
+def test_a_file_with_fixed_height_and_width_refuses_another_size(tmp_path):
+    encoder = load_onnx_encoder(_save(tmp_path, "fixed", [_clips()], _outputs(), _pool_nodes()))
+    assert not encoder.dynamic_spatial
+    with pytest.raises(ValueError, match=r"expects clips \(B, 3, 4, 8, 8\), got \(1, 3, 4, 16, 16\)"):
+        encoder(torch.rand(1, 3, 4, 16, 16))
+
+
+def test_a_dynamic_time_axis_is_rejected(tmp_path):
+    dims = ("batch", 3, "time", 8, 8)
+    path = _save(tmp_path, "dyntime", [_clips(dims=dims)], _outputs(), _pool_nodes())
+    with pytest.raises(OnnxContractError, match="with a fixed T"):
+        load_onnx_encoder(path)
 
 
 def test_wrong_input_name_is_rejected_with_the_contract(tmp_path):
@@ -157,3 +203,21 @@ def test_trainable_encoder_cannot_use_onnxruntime(tmp_path, capsys):
     suite.write_text(SUITE.replace("ENCODER", "{name: e2e, options: {width: 8}, backend: onnxruntime}"))
     assert main(["validate", str(suite)]) == 2
     assert "only frozen encoders can run on onnxruntime" in capsys.readouterr().err
+
+
+def test_a_suite_runs_a_dynamic_axes_onnx_file_at_its_own_image_size(tmp_path):
+    import json
+
+    from offenc_bench.cli import main
+
+    # exported at 16 px, run by a suite whose env renders 32 px: the shapes come from the probe pass at 32
+    encoder = get_registry().get("encoder", "random").build(width=8).eval()
+    path = export_encoder(encoder, tmp_path / "conv.onnx", image_size=16, dynamic_spatial=True)
+    suite = tmp_path / "dynamic.yaml"
+    suite.write_text(SUITE.replace("ENCODER", f"{{name: onnx, options: {{path: {path}}}}}"))
+    assert main(["run", str(suite), "--out", str(tmp_path / "out")]) == 0
+    [run] = (p for p in (tmp_path / "out" / "backend").iterdir() if p.is_dir())
+    shapes = json.loads((run / "result.json").read_text())["encoder_shapes"]
+    with torch.inference_mode():
+        expected = encoder(torch.rand(1, 3, 4, 32, 32))["fmap"].shape[1:]
+    assert shapes["fmap"] == list(expected)

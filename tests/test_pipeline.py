@@ -18,7 +18,7 @@ from offenc_bench import Budget, RewardCoefficients
 from offenc_bench.plugins import build_registry
 from offenc_bench.rl.env_worker import EnvWorkerError
 from offenc_bench.rl.vecenv import EncodedVecEnv
-from offenc_bench.routes import load_routes, packaged_route_file
+from offenc_bench.suite.routes import load_routes, packaged_route_file
 
 
 def toy_vec(pipeline: str, n: int = 5, envs=None, **kw) -> EncodedVecEnv:

@@ -8,9 +8,9 @@ import textwrap
 import pytest
 
 from offenc_bench.cli import main
-from offenc_bench.plan import Machine, Task, _slots, bottleneck, flops_of, plan_suite, schedule
 from offenc_bench.plugins import get_registry
-from offenc_bench.suite import ResourcesConfig, load_suite
+from offenc_bench.run.plan import Machine, Task, _slots, bottleneck, flops_of, plan_suite, schedule
+from offenc_bench.suite.config import ResourcesConfig, load_suite
 
 SUITE = textwrap.dedent("""\
     suite: plan-test

@@ -10,7 +10,7 @@ from pathlib import Path
 import offenc_bench
 import offenc_bench.plugin_utils as plugin_utils
 
-PLUGINS = Path(__file__).resolve().parents[1] / "plugins"
+PLUGINS = Path(__file__).resolve().parents[1] / "plugins" / "offenc_bench_plugins"
 PUBLIC = {"offenc_bench", "offenc_bench.plugin_utils"}
 
 
@@ -38,9 +38,9 @@ def test_built_in_plugins_import_only_the_public_surface():
 
 def test_the_scan_sees_a_private_import(tmp_path):
     sample = tmp_path / "plugin.py"
-    sample.write_text("from offenc_bench.pretrain import ema_copy\nimport offenc_bench.rl.vecenv\n"
+    sample.write_text("from offenc_bench.pretrain.loop import ema_copy\nimport offenc_bench.rl.vecenv\n"
                       "from offenc_bench.plugin_utils import Route\nfrom offenc_bench_plugins.envs import common\n")
-    assert core_imports(sample) == [(1, "offenc_bench.pretrain"), (2, "offenc_bench.rl.vecenv"),
+    assert core_imports(sample) == [(1, "offenc_bench.pretrain.loop"), (2, "offenc_bench.rl.vecenv"),
                                     (3, "offenc_bench.plugin_utils")]
 
 

@@ -130,8 +130,8 @@ def test_the_paper_rllib_choices_are_the_defaults_and_validated():
     d = ppo.DEFAULTS
     assert (d["value_clip_mode"], d["free_log_std"], d["critic_output_gain"]) == ("rllib", False, 1.0)
     assert (d["l1_coef"], d["l2_coef"]) == (1e-5, 1e-4)
-    assert ppo.resolve_options(LEGACY) == {**d, **LEGACY}
-    with pytest.raises(ValueError, match="'value_clip_mode' must be 'rllib' or 'ppo2', got 'clip'"):
+    assert ppo.resolve_options(LEGACY) == {**d, **LEGACY, "pipeline": None, "env_workers": None}  # runtime: unset
+    with pytest.raises(ValueError, match="ppo option 'value_clip_mode' must be one of 'rllib', 'ppo2', got 'clip'"):
         ppo.resolve_options({"value_clip_mode": "clip"})
     for name in ("l1_coef", "l2_coef"):
         with pytest.raises(ValueError, match=f"'{name}' must be a number >= 0"):
@@ -445,7 +445,7 @@ def test_learning_signal_on_the_highway_env(tmp_path):
     0-2 when written); the thresholds leave about half of that as margin for changes to the env.
     """
     from offenc_bench import RewardCoefficients
-    from offenc_bench.routes import load_routes, packaged_route_file
+    from offenc_bench.suite.routes import load_routes, packaged_route_file
 
     registry = build_registry()
     routes = load_routes(packaged_route_file())

@@ -15,8 +15,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from offenc_bench_plugins.encoders import moco, vae
+from synthetic_video import blob_batches, write_frame_folders
 
-from offenc_bench.checkpoints import (
+from offenc_bench.cli import main
+from offenc_bench.plugins import get_registry
+from offenc_bench.pretrain.checkpoints import (
     CheckpointError,
     identity,
     identity_key,
@@ -24,9 +28,7 @@ from offenc_bench.checkpoints import (
     resume_step,
     save_atomic,
 )
-from offenc_bench.cli import main
-from offenc_bench.plugins import get_registry
-from offenc_bench.pretrain import (
+from offenc_bench.pretrain.loop import (
     LOOP_FIELDS,
     LoopConfig,
     OptionError,
@@ -35,8 +37,6 @@ from offenc_bench.pretrain import (
     pretrain,
     split_settings,
 )
-from offenc_bench_plugins.encoders import moco, vae
-from synthetic_video import blob_batches, write_frame_folders
 
 TINY = {"width": 8}
 
@@ -415,7 +415,7 @@ def test_bad_pretrain_blocks_are_suite_errors_with_file_line_and_field(frames, c
 
 
 def test_entries_without_weights_keep_their_run_ids():
-    from offenc_bench.suite import EncoderRef, PluginRef
+    from offenc_bench.suite.config import EncoderRef, PluginRef
 
     ref = EncoderRef(name="random", options={"width": 16})
     assert ref.identity() == PluginRef(name="random", options={"width": 16}).model_dump()

@@ -5,8 +5,9 @@ reference rows."""
 import numpy as np
 import pytest
 import torch
+from probe_synthetic import synthetic_batches, synthetic_probe
 
-from offenc_bench.probe import (
+from offenc_bench.run.probe import (
     PROBE_TARGETS,
     RIDGES,
     ProbeWarning,
@@ -19,7 +20,6 @@ from offenc_bench.probe import (
     run_probe,
     score_taps,
 )
-from probe_synthetic import synthetic_batches, synthetic_probe
 
 
 def test_recovers_a_linear_target_on_held_out_data():
@@ -98,7 +98,7 @@ def test_a_random_resnet_reads_the_lateral_offset_better_than_the_training_mean(
 
 
 def test_the_supervised_reference_beats_random_features_and_raw_pixels(synthetic):
-    from offenc_bench.probe_references import reference_probes
+    from offenc_bench.run.probe_references import reference_probes
 
     references = reference_probes("synthetic", synthetic, width=8, image_size=32, steps=80,
                                   batches=synthetic_batches())
@@ -152,7 +152,7 @@ def test_a_target_the_suite_does_not_count_stays_in_the_table_but_out_of_the_sum
 
 
 def test_probe_targets_must_be_known_and_distinct():
-    from offenc_bench.suite import ProbeConfig
+    from offenc_bench.suite.config import ProbeConfig
 
     assert ProbeConfig(data="d", targets=["lateral_offset"]).targets == ["lateral_offset"]
     for bad in (["lateral"], ["heading_error", "heading_error"], []):

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from offenc_bench.cli import main
-from offenc_bench.results import find_results, load_result
-from offenc_bench.stats import first_window_means, last_window_means, run_window
+from offenc_bench.report.stats import first_window_means, last_window_means, run_window
+from offenc_bench.results.document import find_results, load_result
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -12,10 +12,10 @@ import pytest
 from report_synthetic import write_matrix, write_run
 
 from offenc_bench.cli import main
-from offenc_bench.report import ReportError, Settings, build_report
 from offenc_bench.report import load as load_module
-from offenc_bench.result_schema import canonical_digest
-from offenc_bench.stats import last_window_means, median_over, run_window
+from offenc_bench.report.build import ReportError, Settings, build_report
+from offenc_bench.report.stats import last_window_means, median_over, run_window
+from offenc_bench.results.schema import canonical_digest
 
 TINY_SUITE = """
 suite: tiny
@@ -97,7 +97,8 @@ def test_report_writes_every_file_and_the_tables_agree(matrix, tmp_path):
             assert csv_row[key] == ("" if value is None else str(value)), key
         cell = dict(zip(header, md_row, strict=True))
         assert "suite" not in cell  # one suite: named in the heading, not in every row
-        assert (cell["encoder"], cell["head"]) == (row["encoder"], row["head"])
+        # schema-1 runs (this matrix) carry no digest: the table says so beside the encoder
+        assert (cell["encoder"], cell["head"]) == (f"{row['encoder']} (unverified: 2 schema-1 runs)", row["head"])
         assert cell["reward"] == f"{row['reward']:.2f}"
         assert cell["reward IQM [95% CI]"] == (
             f"{row['reward_iqm']:.2f} [{row['reward_iqm_low']:.2f}, {row['reward_iqm_high']:.2f}]"
@@ -233,6 +234,30 @@ def test_mixed_schema_versions_are_refused_unless_allowed(tmp_path):
         build_report([tmp_path / "runs"], tmp_path / "out")
     report = build_report([tmp_path / "runs"], tmp_path / "out", allow_mixed=True, settings=FAST)
     assert report.entries[0].records == 3  # only the schema-2 run has records
+
+
+def test_a_version_2_file_set_back_to_version_1_is_refused(tmp_path):
+    # An edit that also deletes the digest and says "version 1" must not pass as an old, unverifiable file.
+    directory = write_run(tmp_path / "runs", "s", "random", "avg1d_s", 0, episodes=20, schema=2)
+    data = json.loads((directory / "result.json").read_text())
+    data["schema_version"] = 1
+    del data["digest"]
+    data["summary"]["reward"] = 0.0
+    (directory / "result.json").write_text(json.dumps(data))
+    with pytest.raises(ReportError, match=r"schema_version is 1, but the file holds version-2 fields "
+                                          r"\(records, evaluation, head_tap, exclude\): a version-2 result"):
+        build_report([tmp_path / "runs"], tmp_path / "out", allow_mixed=True, settings=FAST)
+
+
+def test_version_1_rows_are_marked_unverified_in_the_table_and_the_page(tmp_path):
+    write_run(tmp_path / "runs", "s", "random", "avg1d_s", 0, episodes=20, schema=1)
+    write_run(tmp_path / "runs", "s", "moco", "avg1d_s", 0, episodes=20, schema=2)
+    report = build_report([tmp_path / "runs"], tmp_path / "out", allow_mixed=True, settings=FAST)
+    assert {e.encoder: e.unverified for e in report.entries} == {"random": 1, "moco": 0}
+    markdown = (tmp_path / "out" / "leaderboard.md").read_text()
+    assert "| random (unverified: 1 schema-1 run) |" in markdown and "| moco |" in markdown
+    assert "Rows marked *unverified* hold schema-1 results" in markdown
+    assert "random (unverified: 1 schema-1 run)" in (tmp_path / "out" / "index.html").read_text()
 
 
 def test_duplicate_runs_are_named(tmp_path):

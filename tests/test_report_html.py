@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from report_synthetic import write_matrix
 
-from offenc_bench.report import Settings, build_report
+from offenc_bench.report.build import Settings, build_report
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from offenc_bench.stats import (
+from offenc_bench.report.stats import (
     _greater_fraction,
     best_smoothed,
     episodes_to_threshold,

@@ -7,8 +7,8 @@ import json
 import pytest
 
 from offenc_bench.contracts import EpisodeRecord
-from offenc_bench.result_schema import canonical_digest, json_schema, packaged_schema
-from offenc_bench.results import build_result, load_result, write_result
+from offenc_bench.results.document import build_result, load_result, write_result
+from offenc_bench.results.schema import canonical_digest, json_schema, packaged_schema
 
 
 def document(**overrides):
@@ -23,7 +23,7 @@ def document(**overrides):
 
 
 def test_the_packaged_json_schema_is_the_one_the_models_generate():
-    # regenerate with: python -m offenc_bench.result_schema > offenc_bench/schemas/result-v2.schema.json
+    # regenerate with: python -m offenc_bench.results.schema > offenc_bench/results/schemas/result-v2.schema.json
     assert packaged_schema() == json_schema()
 
 

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from offenc_bench.routes import RouteFileError, hermite_centerline, load_routes, packaged_route_file
+from offenc_bench.suite.routes import RouteFileError, hermite_centerline, load_routes, packaged_route_file
 
 
 def test_packaged_training_routes_parse():
@@ -71,7 +71,7 @@ def test_pose_at_interpolates_the_centerline_and_clips_to_the_route():
 
 
 def test_select_routes_keeps_the_order_and_names_missing_ids():
-    from offenc_bench.routes import select_routes
+    from offenc_bench.suite.routes import select_routes
 
     assert [r.route_id for r in select_routes("routes_training.xml", ["46", "31"])] == ["46", "31"]
     assert len(select_routes("routes_devtest.xml")) == 4

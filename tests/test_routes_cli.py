@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from offenc_bench.cli import main
-from offenc_bench.route_listing import summarise
-from offenc_bench.routes import load_routes, packaged_route_file
+from offenc_bench.suite.route_listing import summarise
+from offenc_bench.suite.routes import load_routes, packaged_route_file
 
 THIRD_PARTY = """<?xml version="1.0"?>
 <routes>
@@ -146,7 +146,7 @@ def test_format_errors_show_the_allowed_form(tmp_path, capsys, text, form):
 
 
 def test_loading_a_missing_path_names_it_and_the_form(tmp_path):
-    from offenc_bench.routes import RouteFileError
+    from offenc_bench.suite.routes import RouteFileError
 
     with pytest.raises(RouteFileError, match=r"gone\.xml: cannot read route file .*expected CARLA route XML"):
         load_routes(tmp_path / "gone.xml")

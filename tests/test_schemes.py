@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
-from offenc_bench.checkpoints import CheckpointError, read_encoder_checkpoint
-from offenc_bench.plugins import get_registry
-from offenc_bench.pretrain import OptionError, pretrain, resolve_scheme_options
 from offenc_bench_plugins.encoders import byol, moco, vae
 from synthetic_video import blob_batch, blob_batches
+
+from offenc_bench.plugins import get_registry
+from offenc_bench.pretrain.checkpoints import CheckpointError, read_encoder_checkpoint
+from offenc_bench.pretrain.loop import OptionError, pretrain, resolve_scheme_options
 
 SCHEMES = ("moco", "byol", "vae")
 TINY = {"width": 8}
@@ -244,7 +244,7 @@ def test_objectives_reject_bad_option_values(name, bad, message):
 
 
 def test_scheme_options_unknown_or_of_the_wrong_type_name_the_option():
-    with pytest.raises(OptionError, match="unknown moco scheme option 'temprature'.*temperature"):
+    with pytest.raises(OptionError, match="unknown moco option 'temprature'; did you mean 'temperature'"):
         resolve_scheme_options(spec_of("moco"), {"temprature": 0.2})
     with pytest.raises(OptionError, match="'symmetric' must be like its default True"):
         resolve_scheme_options(spec_of("byol"), {"symmetric": "yes"})

@@ -10,9 +10,9 @@ import textwrap
 import pytest
 
 from offenc_bench.cli import main
-from offenc_bench.report import build_report
+from offenc_bench.report.build import build_report
 from offenc_bench.report.load import ReportError
-from offenc_bench.shards import parse_shard, shard_slice
+from offenc_bench.run.shards import parse_shard, shard_slice
 
 SUITE = textwrap.dedent("""\
     suite: sharded

@@ -17,13 +17,13 @@ from test_vecenv import LaneToyEnv
 
 from offenc_bench import RewardCoefficients
 from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS
-from offenc_bench.harness import check_suite, probe_shapes, reduced_shape
 from offenc_bench.plugins import get_registry
-from offenc_bench.report import Settings, build_report
+from offenc_bench.report.build import Settings, build_report
 from offenc_bench.rl.vecenv import EncodedVecEnv
-from offenc_bench.routes import select_routes
-from offenc_bench.suite import SuiteError, load_suite
-from offenc_bench.taps import check_taps
+from offenc_bench.run.single_run import check_suite, probe_shapes, reduced_shape
+from offenc_bench.run.taps import check_taps
+from offenc_bench.suite.config import SuiteError, load_suite
+from offenc_bench.suite.routes import select_routes
 
 REGISTRY = get_registry()
 

@@ -3,7 +3,13 @@ median over seeds, its sorting and its option labels: tests/test_report.py, test
 
 import math
 
-from offenc_bench.stats import first_window_means, last_window_means, median_over, moving_average, run_window
+from offenc_bench.report.stats import (
+    first_window_means,
+    last_window_means,
+    median_over,
+    moving_average,
+    run_window,
+)
 
 
 def episodes(rewards):

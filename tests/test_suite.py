@@ -11,8 +11,8 @@ import pytest
 
 from offenc_bench.cli import main
 from offenc_bench.plugins import get_registry
-from offenc_bench.runs import run_id
-from offenc_bench.suite import SuiteError, apply_overrides, load_suite, parse_overrides
+from offenc_bench.run.identity import run_id
+from offenc_bench.suite.config import SuiteError, apply_overrides, load_suite, parse_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -6,20 +6,18 @@ from __future__ import annotations
 
 import json
 import textwrap
-from pathlib import Path
 
 import pytest
 import torch
-
-from offenc_bench.harness import check_suite
-from offenc_bench.plugins import get_registry
-from offenc_bench.report import build_report
-from offenc_bench.report.aggregate import probe_tap
-from offenc_bench.report import Settings
-from offenc_bench.runs import run_id
-from offenc_bench.suite import SuiteError, load_suite
-from offenc_bench.taps import check_taps, pooling_of_fmap
 from report_synthetic import write_run
+
+from offenc_bench.plugins import get_registry
+from offenc_bench.report.aggregate import probe_tap
+from offenc_bench.report.build import Settings, build_report
+from offenc_bench.run.identity import run_id
+from offenc_bench.run.single_run import check_suite
+from offenc_bench.run.taps import check_taps, pooling_of_fmap
+from offenc_bench.suite.config import SuiteError, load_suite
 
 #: Every built-in frozen/trainable encoder at CPU-test size, and whether it has a learned projection.
 ENCODERS = {"random": True, "e2e": True, "moco": True, "byol": True, "vae": True, "dpc": False, "yolopv2": False}
@@ -164,7 +162,7 @@ def test_report_flags_rows_with_identical_curves(tmp_path):
 
 
 def test_an_encoder_without_proj_exports_and_loads_as_fmap_only(tmp_path):
-    from offenc_bench.onnx_io import export_encoder, load_onnx_encoder
+    from offenc_bench.pretrain.onnx_io import export_encoder, load_onnx_encoder
 
     encoder = get_registry().get("encoder", "dpc").build(width=8).eval()
     loaded = load_onnx_encoder(export_encoder(encoder, tmp_path / "dpc.onnx", 32))

@@ -8,8 +8,7 @@ import json
 import pytest
 
 from offenc_bench.cli import main
-from offenc_bench.suite import load_suite
-from offenc_bench.verify import (
+from offenc_bench.run.verify import (
     REFERENCE_RESOURCE,
     SUITE_RESOURCE,
     TOLERANCES,
@@ -18,6 +17,7 @@ from offenc_bench.verify import (
     packaged,
     run_numbers,
 )
+from offenc_bench.suite.config import load_suite
 
 NUMBERS = {
     "episodes": 60,

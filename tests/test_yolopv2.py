@@ -7,16 +7,16 @@ import warnings
 
 import pytest
 import torch
-from torch import nn
-
-from offenc_bench.checkpoints import CheckpointError
-from offenc_bench.plugins import build_registry
-from offenc_bench.pretrain import pretrain
-from offenc_bench.taps import check_taps
 from offenc_bench_plugins.encoders import centernet, yolopv2
 from offenc_bench_plugins.encoders.multitask_heads import pyramid_features, segmentation_loss
 from offenc_bench_plugins.encoders.own_encoder import ContractError
 from offenc_bench_plugins.encoders.resnet3d import feature_shapes
+from torch import nn
+
+from offenc_bench.plugins import build_registry
+from offenc_bench.pretrain.checkpoints import CheckpointError
+from offenc_bench.pretrain.loop import pretrain
+from offenc_bench.run.taps import check_taps
 
 ROAD, LINE, GRASS = (0.45, 0.45, 0.45), (1.0, 1.0, 1.0), (0.15, 0.45, 0.15)
 COLOURS = ((0.9, 0.1, 0.1), (0.1, 0.2, 0.9))  # class 0 red, class 1 blue

@@ -41,7 +41,7 @@ Every 4th video (:data:`VAL_EVERY`; the last one of a corpus under four videos) 
 held out for probes. The whole corpus is a function of ``seed`` (and the package version).
 
 Which simulator records is an env plugin's choice (``--env``): a plugin whose ``EnvSpec`` carries a
-:class:`~offenc_bench.recording.CorpusRecorder` can render a corpus, and :func:`recorders` lists them;
+:class:`~offenc_bench.data.recording.CorpusRecorder` can render a corpus, and :func:`recorders` lists them;
 this module writes what the recorder yields and imports no env plugin. The built-in ones:
 ``highway`` (the top-down view described above) and
 ``bullet``, the first-person camera of the pybullet env, mounted differently from the RL env's camera
@@ -65,8 +65,8 @@ from typing import Any
 
 import numpy as np
 
+from offenc_bench.data.recording import GAP_CAP, PROBE_LABELS, CorpusRecorder, FrameRecord, VideoPlan
 from offenc_bench.data.sources import CORPUS_FORMAT
-from offenc_bench.recording import GAP_CAP, PROBE_LABELS, CorpusRecorder, FrameRecord, VideoPlan
 
 #: 2: the autopilot weaves, lapses, follows traffic and warms up; probe labels in image units; val 1 in 4.
 CORPUS_VERSION = 2
@@ -266,6 +266,8 @@ def make_videos(
                 name, min(per_video, total - done), image_size, fps, np.random.default_rng(video_seed)
             )
             plan.frames = max(plan.frames, min(min_frames, per_video))
+            if done + plan.frames > total:  # a last video kept at its minimum length: the bar grows with it
+                bar.update(task, total=done + plan.frames)
             writer = VideoWriter(out / "videos" / f"{name}.mp4", image_size, fps, codec)
             records: list[FrameRecord] = []
             for record in recorder.record(plan):
@@ -330,7 +332,7 @@ def make_videos(
             "lane": "int8 (N,) 0 = rightmost",
             **{key: f"float32 (N,) {text}" for key, (_, text) in recorder.probe_units.items()},
         },
-        # The unit of each probe target (offenc_bench.probe reads it into its results).
+        # The unit of each probe target (offenc_bench.run.probe reads it into its results).
         "probe_units": {key.removeprefix("probe_"): unit for key, (unit, _) in recorder.probe_units.items()},
         "appearance_note": recorder.appearance_note,
         "rl_appearance": recorder.rl_appearance() if recorder.rl_appearance else None,

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.report.load import SCORE_FIELDS, RunResult
-from offenc_bench.stats import (
+from offenc_bench.report.stats import (
     BOOTSTRAP_RESAMPLES,
     CONFIDENCE,
     LAST_WINDOW,
@@ -93,6 +93,7 @@ class Entry:
     improvement: Interval | None = None  # P(this > baseline with the same head)
     identical_to: list[str] = field(default_factory=list)  # entries whose curves equal this one's, seed by seed
     control: bool = False  # a control row (suite `controls:`): shown, never ranked
+    unverified: int = 0  # runs of schema version 1: no content digest, so edits cannot be detected
     auc_by_route: dict[str, list[float]] = field(default_factory=dict)  # per route, each run's reward AUC
     auc: Interval | None = None  # normalised AUC (random 0, state 1), IQM over runs x routes
 
@@ -220,6 +221,7 @@ def build_entry(suite: str, encoder: str, head: str, runs: Sequence[RunResult], 
         reward_iqm=_interval(dict(reward_by_route), settings),
         reward_by_route=dict(reward_by_route),
         control=any(r.control for r in runs),
+        unverified=sum(r.schema_version == 1 for r in runs),
     )
     auc_by_route: dict[str, list[float]] = defaultdict(list)
     for run in runs:
@@ -402,7 +404,7 @@ def baseline_for(
 
 def improvement(a: Entry, b: Entry, settings: Settings) -> Interval:
     """P(a > b) on per-route rewards, strata = routes (see
-    :func:`~offenc_bench.stats.probability_of_improvement`)."""
+    :func:`~offenc_bench.report.stats.probability_of_improvement`)."""
     p, low, high = probability_of_improvement(
         a.reward_by_route,
         b.reward_by_route,
@@ -482,7 +484,7 @@ def rules(settings: Settings) -> dict[str, str]:
             "stratified bootstrap interval."
         ),
         "probe": (
-            "Linear-probe R^2 (see offenc_bench.probe): per run and feature tap, the mean held-out R^2 "
+            "Linear-probe R^2 (see offenc_bench.run.probe): per run and feature tap, the mean held-out R^2 "
             "over the targets (lateral offset, heading error, gap ahead, road offset); each row: median "
             "over the "
             "runs that have a probe. The scatter sets the paper-view reward against the R^2 of the tap "

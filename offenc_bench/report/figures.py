@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import scipy.stats  # noqa: E402
 
 from offenc_bench.report.aggregate import END_TO_END, Entry, Settings  # noqa: E402
-from offenc_bench.stats import best_smoothed, median_curve, median_curve_over_steps, run_window  # noqa: E402
+from offenc_bench.report.stats import best_smoothed, median_curve, median_curve_over_steps, run_window  # noqa: E402
 
 #: Per-episode metrics the learning curves show, with their axis titles.
 CURVE_METRICS = (

@@ -2,7 +2,7 @@
 
 A report refuses input it cannot trust, naming the file: a result that is not valid JSON, lacks a
 required field, is of an unknown schema version, fails the schema model or its content digest (schema
-2, :func:`offenc_bench.results.check_document`), or whose parts disagree (its episodes against the
+2, :func:`offenc_bench.results.document.check_document`), or whose parts disagree (its episodes against the
 ``curves.csv`` beside it, its ``summary`` against the episodes recomputed). :data:`CHECKS` is the list
 of per-file checks; a new one (a content digest, say) is one more function appended to it.
 
@@ -24,12 +24,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from offenc_bench.result_schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, Scores
-from offenc_bench.results import check_document
-from offenc_bench.runs import CURVES_FILE, RESULT_FILE
-from offenc_bench.stats import METRICS, last_window_means, run_window
+from offenc_bench.report.stats import METRICS, last_window_means, run_window
+from offenc_bench.results.document import check_document
+from offenc_bench.results.schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, Scores
+from offenc_bench.run.identity import CURVES_FILE, RESULT_FILE
 
-#: The ``result.json`` schema versions this report reads (those :mod:`offenc_bench.result_schema` reads).
+#: The ``result.json`` schema versions this report reads (those :mod:`offenc_bench.results.schema` reads).
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset(READABLE_VERSIONS)
 
 #: Top-level fields each schema version must have, with their JSON types (version 1 has no model: it is
@@ -48,10 +48,13 @@ REQUIRED_FIELDS: dict[int, dict[str, type | tuple[type, ...]]] = {
     },
 }
 REQUIRED_FIELDS[2] = {**REQUIRED_FIELDS[1], "records": list}
+#: Fields that only version 2 writes: a version-1 file holding one is a version-2 file whose version was set
+#: back, which would skip its digest check (an edited file passing as an old, unverifiable one).
+V2_ONLY_FIELDS = ("digest", "records", "evaluation", "head_tap", "control", "exclude")
 
 #: The JSON types a schema field of each Python type may hold (a float field may be written as 3).
 _JSON_TYPES: dict[Any, type | tuple[type, ...]] = {int: int, str: str, float: (int, float)}
-#: Each episode's fields and JSON types, from the schema model (:class:`~offenc_bench.result_schema.Episode`).
+#: Each episode's fields and JSON types, from the schema model (:class:`~offenc_bench.results.schema.Episode`).
 EPISODE_FIELDS: dict[str, type | tuple[type, ...]] = {
     name: _JSON_TYPES[info.annotation] for name, info in Episode.model_fields.items()
 }
@@ -187,6 +190,12 @@ def check_schema(data: Any, file: Path) -> list[str]:
             f"upgrade offenc-bench or rerun the run"
         ]
     problems = []
+    if version == 1:
+        later = [name for name in V2_ONLY_FIELDS if name in data]
+        if later:
+            return [f"schema_version is 1, but the file holds version-2 fields ({', '.join(later)}): a version-2 "
+                    "result whose version was set back, which would skip its digest check; rerun the run, or "
+                    "restore the file as it was written"]
     for name, kind in REQUIRED_FIELDS[version].items():
         if name not in data:
             problems.append(f"missing field {name!r} (schema version {version} requires it)")
@@ -566,7 +575,7 @@ def find_inconsistencies(runs: Sequence[RunResult]) -> list[Issue]:
 def _excluded_cells(runs: Sequence[RunResult]) -> set[tuple[str, str]]:
     """The (encoder label, head label) cells the suite's ``exclude`` rules leave out (recorded in each
     result's ``exclude``), so the completeness check does not count them as missing."""
-    from offenc_bench.suite import ExcludeRule
+    from offenc_bench.suite.config import ExcludeRule
 
     rules = {json.dumps(rule, sort_keys=True) for r in runs for rule in r.data.get("exclude") or []}
     if not rules:
@@ -596,9 +605,9 @@ def load_runs(paths: Iterable[Path], allow_mixed: bool = False) -> LoadedRuns:
     With ``allow_mixed`` duplicate runs keep the first file (sorted by path) and every issue is returned,
     so the report's metadata can list what it mixed. Folders written by ``run --shard I/N`` are merged
     through their shard files: only the runs they list, and gaps or overlaps among the shards are issues
-    (:func:`offenc_bench.shards.check_shards`).
+    (:func:`offenc_bench.run.shards.check_shards`).
     """
-    from offenc_bench.shards import check_shards, shard_run_dirs
+    from offenc_bench.run.shards import check_shards, shard_run_dirs
 
     paths = list(paths)
     shard_dirs = shard_run_dirs(paths)  # shard folders: the runs their shard files list

@@ -61,6 +61,7 @@ def flat_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
             "encoder": e.encoder,
             "head": e.head,
             "control": e.control,
+            "unverified_runs": e.unverified,
             "seeds": len(e.seeds),
             "seed_list": " ".join(str(s) for s in e.seeds),
             "episodes": e.episodes,
@@ -126,6 +127,14 @@ def _plain(key: str, digits: int = 2) -> Column:
     return Column(key, lambda r: fmt(r[key], digits), lambda r: r[key])
 
 
+def _encoder_cell(row: dict[str, Any]) -> str:
+    """The encoder as a table shows it: a control says so, and so do runs no digest protects."""
+    text = f"{row['encoder']} (control)" if row.get("control") else row["encoder"]
+    if row.get("unverified_runs"):
+        text += f" (unverified: {row['unverified_runs']} schema-1 run{'s' if row['unverified_runs'] != 1 else ''})"
+    return text
+
+
 def display_columns(rows: Sequence[dict[str, Any]], settings: Settings) -> list[Column]:
     """The Markdown/HTML columns for these rows (records and probe columns only when present)."""
     pct = f"{settings.confidence:.0%}"
@@ -133,8 +142,7 @@ def display_columns(rows: Sequence[dict[str, Any]], settings: Settings) -> list[
     suite = [Column("suite", lambda r: r["suite"], lambda r: r["suite"], numeric=False)]
     columns = [
         *(suite if len({r["suite"] for r in rows}) > 1 else []),
-        Column("encoder", lambda r: f"{r['encoder']} (control)" if r.get("control") else r["encoder"],
-               lambda r: r["encoder"], numeric=False),
+        Column("encoder", _encoder_cell, lambda r: r["encoder"], numeric=False),
         Column("head", lambda r: r["head"], lambda r: r["head"], numeric=False),
         Column("seeds", lambda r: str(r["seeds"]), lambda r: r["seeds"]),
         Column("episodes", lambda r: str(r["episodes"]), lambda r: r["episodes"]),
@@ -315,6 +323,9 @@ def to_markdown(
     if meta["accepted_issues"]:
         lines += ["**Mixed input, accepted with --allow-mixed:**", ""]
         lines += [f"- {_md_escape(i['message'])}" for i in meta["accepted_issues"]] + [""]
+    if any(r.get("unverified_runs") for r in rows):
+        lines += ["Rows marked *unverified* hold schema-1 results, which carry no content digest: an edit to "
+                  "them cannot be detected. Rerun those runs to verify them.", ""]
     lines += markdown_table(rows, columns) + [""]
     lines += probe_markdown(meta.get("probe_table") or [], meta.get("probe_units"))
     lines += ["## Rules", ""]

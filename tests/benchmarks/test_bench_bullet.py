@@ -20,7 +20,6 @@ import time
 import gymnasium
 import numpy as np
 import pytest
-
 from offenc_bench_plugins.envs.bullet import BulletDrivingEnv
 from offenc_bench_plugins.envs.highway import HighwayDrivingEnv
 

@@ -17,7 +17,6 @@ import time
 
 import pytest
 import torch
-
 from offenc_bench_plugins.encoders.random import build
 
 NUM_ENVS = 10

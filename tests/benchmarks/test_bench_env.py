@@ -26,7 +26,6 @@ import gymnasium  # noqa: E402
 import highway_env  # noqa: E402, F401  (registers highway-v0, racetrack-v0)
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-
 from offenc_bench_plugins.envs.highway import HighwayDrivingEnv  # noqa: E402
 
 SIZES = (64, 128)

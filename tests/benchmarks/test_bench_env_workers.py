@@ -22,7 +22,7 @@ import torch
 from offenc_bench import RewardCoefficients
 from offenc_bench.plugins import build_registry
 from offenc_bench.rl.vecenv import EncodedVecEnv
-from offenc_bench.routes import load_routes, packaged_route_file
+from offenc_bench.suite.routes import load_routes, packaged_route_file
 
 NUM_ENVS, STEPS = 8, 48
 

@@ -12,8 +12,8 @@ import time
 import pytest
 import torch
 
-from offenc_bench.onnx_io import export_encoder, load_onnx_encoder
 from offenc_bench.plugins import get_registry
+from offenc_bench.pretrain.onnx_io import export_encoder, load_onnx_encoder
 
 SIZES = [(16, 64), (64, 128)]  # (width, px): the CPU suite size and the paper's backbone width
 

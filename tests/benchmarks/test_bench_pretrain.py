@@ -4,7 +4,7 @@ Skipped by default (``--benchmark-skip`` in pyproject); run with::
 
     .venv/bin/python -m pytest tests/benchmarks/test_bench_pretrain.py --benchmark-only -s
 
-Each case runs :func:`offenc_bench.pretrain.pretrain` itself (the real loop: autocast where the device has
+Each case runs :func:`offenc_bench.pretrain.loop.pretrain` itself (the real loop: autocast where the device has
 it, optimizer, EMA, queue, curves) on in-memory synthetic batches (blob videos for clips and pairs, moving
 squares for DPC's sequences, rendered scenes with masks and boxes for YOLOPv2), so data loading is not
 measured here (see ``test_bench_data.py`` for the loader). Clips/s counts every ``(3, T, H, W)`` clip a
@@ -25,7 +25,7 @@ import pytest
 import torch
 
 from offenc_bench.plugins import get_registry
-from offenc_bench.pretrain import pretrain
+from offenc_bench.pretrain.loop import pretrain
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from synthetic_video import blob_batches  # noqa: E402

@@ -37,7 +37,7 @@ from offenc_bench_plugins.algorithms import ppo
 from offenc_bench import Budget, RewardCoefficients
 from offenc_bench.plugins import build_registry
 from offenc_bench.rl.vecenv import EncodedVecEnv
-from offenc_bench.routes import load_routes, packaged_route_file
+from offenc_bench.suite.routes import load_routes, packaged_route_file
 
 NUM_ENVS, WIDTH, IMAGE, HEAD = 10, 16, 64, "avg1d_s"
 ROUTE_IDS = ("31", "35", "46")

@@ -1,0 +1,81 @@
+"""What an env plugin's corpus recorder gives ``make-videos``: labelled frames, one video at a time.
+
+An env plugin that can render a pretraining corpus puts a :class:`CorpusRecorder` on its
+:class:`~offenc_bench.contracts.EnvSpec` (``recorder=``). ``offenc-bench make-videos --env NAME`` (and a
+suite's ``corpus:`` block) then draws each video's random stream (:class:`VideoPlan`) and calls
+``recorder.record(plan)``, which yields up to ``plan.frames`` :class:`FrameRecord` s (the frame, its
+drivable-area and lane-paint masks, its boxes and the ground truth, the probe's targets included) and
+fills ``plan.meta`` (route, options, look: written into ``corpus.json``) and ``plan.ended``. The core
+writes the videos, labels and ``corpus.json``; it knows no simulator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+#: ``gap_ahead`` is capped here (m): about the farthest the camera sees ahead.
+GAP_CAP = 30.0
+
+#: The label arrays that hold the linear probe's targets (:mod:`offenc_bench.run.probe`), in the units the
+#: recorder's frame shows them in; every recorder writes them.
+PROBE_LABELS = ("probe_lateral_offset", "probe_heading_error", "probe_gap_ahead", "probe_road_offset")
+
+
+@dataclass
+class FrameRecord:
+    """One rendered frame and what it shows: ``frame`` uint8 (H, W, 3); ``drivable``, ``lanes`` bool
+    (H, W); ``boxes`` float32 (K, 5) (class, cx, cy, w, h in [0, 1]); ``truth``: the ground truth
+    (``lateral_offset``, ``heading_error``, ``gap_ahead``, ``speed``, ``steering``, ``s``, ``lane``) and the
+    probe's targets (:data:`PROBE_LABELS`)."""
+
+    frame: np.ndarray  # uint8 (H, W, 3)
+    drivable: np.ndarray  # bool (H, W)
+    lanes: np.ndarray  # bool (H, W)
+    boxes: np.ndarray  # float32 (K, 5)
+    truth: dict[str, float]
+
+
+@dataclass
+class VideoPlan:
+    """What one video records: the recorder fills ``meta`` (route, options, appearance) and ``ended``."""
+
+    name: str
+    frames: int
+    image_size: int
+    fps: int
+    rng: np.random.Generator
+    meta: dict[str, Any] = field(default_factory=dict)
+    ended: str = "length"
+
+
+#: A recorder yields up to ``plan.frames`` records for one video, filling ``plan.meta`` and ``plan.ended``.
+Recorder = Callable[[VideoPlan], Iterator[FrameRecord]]
+
+
+@dataclass(frozen=True)
+class CorpusRecorder:
+    """An env plugin's corpus recorder (``EnvSpec.recorder``).
+
+    Attributes:
+        record: ``record(plan) -> Iterator[FrameRecord]``, one video (see the module docstring).
+        probe_units: for each of :data:`PROBE_LABELS`, ``(unit, what it measures)`` in this recorder's
+            frame (written into ``corpus.json``: ``labels`` and ``probe_units``).
+        box_classes: the names of the box classes, by class index.
+        rl_appearance: the RL env's own look (``corpus.json`` keeps it for comparison), or None.
+        appearance_note: how the corpus' looks differ from the RL env's, in one sentence.
+    """
+
+    record: Recorder
+    probe_units: Mapping[str, tuple[str, str]]
+    box_classes: tuple[str, ...] = ("vehicle", "ego")
+    rl_appearance: Callable[[], dict[str, Any]] | None = None
+    appearance_note: str = ""
+
+    def __post_init__(self) -> None:
+        if set(self.probe_units) != set(PROBE_LABELS):
+            raise ValueError(f"a CorpusRecorder's probe_units must describe exactly {', '.join(PROBE_LABELS)}, "
+                             f"got {sorted(self.probe_units)}")

@@ -1,0 +1,137 @@
+"""``offenc-bench submit``: check a third party's results and merge them into a published leaderboard.
+
+A published leaderboard directory (``leaderboard/`` in this repository) holds its own runs under
+``runs/``, accepted submissions under ``submissions/<name>/``, and the report built from both (tables,
+figures, ``index.html``). A submission is a directory of run directories as ``offenc-bench run`` writes
+them (``result.json`` + ``curves.csv`` each; where the folder has ``run``'s ``runs.txt``, only the runs it
+lists, the suite as last run). It is accepted only when
+
+* every result passes the report's file checks (schema, content digest, curves and summary agreement);
+* it is schema version 2 (it has the CARLA route records) and its provenance names the offenc-bench
+  version and the suite file's SHA-256;
+* it ran the leaderboard's experiment: the same suite fingerprint (the config minus encoder, head and
+  seed: routes, env, episode, reward, algorithm, budget, evaluation, probe) as the published runs;
+* every submitted encoder x head has all the seeds the leaderboard's runs have;
+* none of its runs is already on the leaderboard (``--replace`` replaces a submission of the same name).
+
+Accepted runs are copied (``result.json`` and ``curves.csv`` only) into ``submissions/<name>/`` and the
+report is rebuilt over everything.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+from offenc_bench.report.load import (
+    ReportError,
+    RunResult,
+    fingerprint_diff,
+    read_results,
+    suite_fingerprint,
+)
+from offenc_bench.run.identity import CURVES_FILE, RESULT_FILE, current_run_dirs
+
+RUNS_DIR = "runs"
+SUBMISSIONS_DIR = "submissions"
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+class SubmissionError(ValueError):
+    """A submission the leaderboard refuses; the message lists every reason, with the files."""
+
+
+@dataclass
+class Submission:
+    """A checked submission: its runs, the leaderboard's, and where the accepted runs go."""
+
+    name: str
+    runs: list[RunResult]
+    published: list[RunResult]
+    target: Path
+
+
+def _published(leaderboard: Path, skip: Path | None) -> list[RunResult]:
+    """The leaderboard's runs and accepted submissions (without ``skip``, a submission being replaced)."""
+    places = [leaderboard / RUNS_DIR]
+    submissions = leaderboard / SUBMISSIONS_DIR
+    if submissions.is_dir():
+        places += [p for p in sorted(submissions.iterdir()) if p.is_dir() and p != skip]
+    places = [p for p in places if p.is_dir() and any(p.rglob(RESULT_FILE))]
+    return read_results(places) if places else []
+
+
+def check_submission(results: Path, leaderboard: Path, name: str | None = None,
+                     replace: bool = False) -> Submission:
+    """Check ``results`` against the leaderboard in ``leaderboard``; raise :class:`SubmissionError`
+    listing every problem (or :class:`~offenc_bench.report.load.ReportError` for a file it cannot trust)."""
+    results, leaderboard = Path(results), Path(leaderboard)
+    name = name or results.resolve().name
+    if not NAME_PATTERN.match(name):
+        raise SubmissionError(f"submission name {name!r}: use letters, digits, '.', '_' or '-' (at most 64), "
+                              "for example --name my-lab-encoder")
+    target = leaderboard / SUBMISSIONS_DIR / name
+    if target.exists() and not replace:
+        raise SubmissionError(f"{target} exists: a submission named {name!r} was accepted before; pass --replace "
+                              "to replace it, or choose another --name")
+    published = _published(leaderboard, skip=target)
+    if not published:
+        raise SubmissionError(f"{leaderboard}: no published runs under {RUNS_DIR}/ to check a submission against")
+    try:
+        runs = read_results(current_run_dirs(results))  # a rerun folder's manifest names the current runs
+    except (ReportError, FileNotFoundError) as err:
+        raise SubmissionError(str(err)) from None
+    problems: list[str] = []
+    reference = suite_fingerprint(published[0].data)
+    published_ids = {r.data["run_id"]: r.file for r in published}
+    for run in runs:
+        data, file = run.data, run.file
+        if data["schema_version"] != 2:
+            problems.append(f"{file}: schema version {data['schema_version']}; submissions need version 2 "
+                            "(with CARLA route records): rerun with this offenc-bench")
+            continue
+        prov = data["provenance"]
+        if not prov.get("versions", {}).get("offenc-bench") or not prov.get("suite_sha256"):
+            problems.append(f"{file}: provenance lacks the offenc-bench version or the suite's SHA-256")
+        diff = fingerprint_diff(reference, suite_fingerprint(data))
+        if diff:
+            problems.append(f"{file}: not the leaderboard's experiment (suite {published[0].data['suite']!r}): "
+                            + ", ".join(diff))
+        if data["run_id"] in published_ids:
+            problems.append(f"{file}: run {data['run_id']} is already on the leaderboard "
+                            f"({published_ids[data['run_id']]})")
+    seeds = sorted({r.seed for r in published})
+    entries: dict[tuple[str, str], set[int]] = defaultdict(set)
+    for run in runs:
+        entries[(run.data["encoder"], run.data["head"])].add(run.seed)
+    for (encoder, head), have in sorted(entries.items()):
+        missing = sorted(set(seeds) - have)
+        if missing:
+            problems.append(f"{encoder} x {head}: seeds {missing} missing (the leaderboard has seeds {seeds} "
+                            "for every entry); run them all")
+    if problems:
+        lines = "\n".join(f"  - {p}" for p in problems)
+        raise SubmissionError(f"submission {results} refused ({len(problems)} problem(s)):\n{lines}")
+    return Submission(name, runs, published, target)
+
+
+def merge_submission(submission: Submission, leaderboard: Path) -> Path:
+    """Copy the accepted runs into ``submissions/<name>/`` and rebuild the leaderboard's report."""
+    from offenc_bench.report.build import build_report
+
+    tmp = submission.target.with_name(submission.target.name + ".incoming")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for run in submission.runs:
+        destination = tmp / run.data["suite"] / run.data["run_id"]
+        destination.mkdir(parents=True)
+        shutil.copy2(run.file, destination / RESULT_FILE)
+        if run.file.with_name(CURVES_FILE).is_file():  # optional: result.json holds the episodes too
+            shutil.copy2(run.file.with_name(CURVES_FILE), destination / CURVES_FILE)
+    shutil.rmtree(submission.target, ignore_errors=True)
+    tmp.replace(submission.target)  # whole or not at all: a half-copied submission never shows
+    places = [Path(leaderboard) / RUNS_DIR, Path(leaderboard) / SUBMISSIONS_DIR]
+    build_report([p for p in places if p.is_dir()], Path(leaderboard))
+    return submission.target

@@ -1,0 +1,357 @@
+"""``offenc-bench plan SUITE``: the runs and pretrainings of a suite, their resources, and a predicted wall
+time on given resources, from throughput measured on this machine.
+
+The model (every number it uses is printed as its basis):
+
+- **env**: seconds per env step, timed here (a few hundred steps of one env, resets included). Env stepping
+  is CPU work on the run's own cores and is assumed to run at this machine's per-core speed elsewhere.
+- **encoder**: FLOPs per clip, counted by :class:`torch.utils.flop_counter.FlopCounterMode` on the suite's
+  encoder at the env's image size. On the CPU it runs at the FLOP rate timed here (a batch of ``num_envs``
+  clips on this machine's threads, scaled by the run's CPUs over them); on a GPU at ``gpu_tflops``
+  (an assumption, default :data:`GPU_TFLOPS`: "a few thousand paper-size clips/s on one modern GPU"),
+  shared by the runs on that GPU in proportion to their ``resources.gpus``.
+- **update**: PPO's epochs x (forward + backward, 3x a forward) of the head, plus of the encoder for
+  ``e2e``, per env step, at the same rate as the encoder.
+- **evaluation**: each route driven ``episodes_per_route`` times for at most ``max_steps`` (the route's
+  episode limit when unset): env + encoder per step.
+- **pretraining**: steps x batch x clips per sample x 4 forward passes (forward, backward, a momentum
+  encoder's forward) on the encoder's rate, one task per checkpoint, before the runs that need it.
+
+A run's env steps are its ``budget.env_steps`` or, for an episode budget, ``episodes x episode.max_steps``
+(an upper bound: collisions end episodes sooner). Parts of a step run one after another (the sequential
+bound; the overlapped pipeline or ``env_workers`` can only do better). :func:`schedule` then places the
+pretrainings and the runs, in suite order, onto the cluster's CPUs and GPUs as Ray would: each run as soon
+as its encoder's pretraining has ended and its resources are free.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import math
+import time
+from collections.abc import Iterable
+from typing import Any
+
+import torch
+
+from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS
+from offenc_bench.data.frame_rate import env_frame_interval
+from offenc_bench.plugins import PluginRegistry
+from offenc_bench.run.resources import run_resources
+from offenc_bench.run.single_run import build_encoder, make_env_factory, probe_shapes, reduced_shape
+from offenc_bench.suite.config import ResourcesConfig, RunSpec, Suite
+
+#: Assumed effective GPU throughput (TFLOP/s) where no GPU was measured: 50 TFLOP/s is ~1,800 paper-size
+#: clips/s (28 GFLOP each), the issue's "a few thousand clips/s on one modern GPU"; an H100's dense fp32
+#: (TF32) peak is ~10x that, so real numbers may be better.
+GPU_TFLOPS = 50.0
+#: Env steps timed per distinct env.
+ENV_STEPS = 200
+#: PPO epochs over each batch when the algorithm options do not say (the paper's RLlib config).
+EPOCHS = 3
+#: Forward-pass equivalents of one training step on one clip: forward, backward (2x), target forward.
+PRETRAIN_PASSES = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class Machine:
+    """What the suite is to run on."""
+
+    gpus: int = 0  #: per node
+    cpus: int = 1  #: per node
+    nodes: int = 1
+    gpu_tflops: float = GPU_TFLOPS
+
+
+@dataclasses.dataclass
+class CellCost:
+    """Seconds per env step of one run's parts, and the measurements behind them."""
+
+    env_s: float
+    encoder_s: float
+    update_s: float
+    encoder_gflop: float
+    basis: str
+
+
+@dataclasses.dataclass
+class RunPlan:
+    run_id: str
+    spec: RunSpec
+    steps: int
+    eval_steps: int
+    cost: CellCost
+    resources: ResourcesConfig
+
+    @property
+    def parts(self) -> dict[str, float]:
+        """Predicted seconds of each part of the run."""
+        c = self.cost
+        return {"env": self.steps * c.env_s, "encoder": self.steps * c.encoder_s, "update": self.steps * c.update_s,
+                "evaluation": self.eval_steps * (c.env_s + c.encoder_s)}
+
+    @property
+    def seconds(self) -> float:
+        return sum(self.parts.values())
+
+
+@dataclasses.dataclass
+class SuitePlan:
+    runs: list[RunPlan]
+    pretrainings: list[tuple[str, float, str]]  #: (name, seconds, basis)
+    machine: Machine
+    slots: int
+    seconds: float
+    measured_here: dict[str, str]
+
+
+def _timed(fn, repeats: int) -> float:
+    fn()  # warm-up: allocations, oneDNN's kernel choice
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - start) / repeats
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvTiming:
+    """One env configuration timed here: seconds per step, its frame shape and its step interval (s)."""
+
+    seconds: float
+    frame_shape: tuple[int, ...]
+    interval: float
+
+
+def time_env(registry: PluginRegistry, spec: RunSpec, steps: int = ENV_STEPS) -> EnvTiming:
+    """One env of ``spec``'s run timed here with random steering, resets included, with what it shows."""
+    env = make_env_factory(registry, spec)(0)
+    try:
+        frame_shape = tuple(env.observation_space.shape)
+        interval = env_frame_interval(env.metadata) or 0.1
+        env.reset(seed=0)
+        rng = torch.Generator().manual_seed(0)
+        start = time.perf_counter()
+        for _ in range(steps):
+            action = (torch.rand(env.action_space.shape, generator=rng) * 2 - 1).numpy() * 0.3
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        return EnvTiming((time.perf_counter() - start) / steps, frame_shape, interval)
+    finally:
+        env.close()
+
+
+def flops_of(module: torch.nn.Module, inputs: torch.Tensor) -> float:
+    """FLOPs of one forward pass (torch's counter: 2 per multiply-add of convolutions and matmuls)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter, torch.inference_mode():
+        module(inputs)
+    return float(counter.get_total_flops())
+
+
+class Measurer:
+    """Measures each distinct env and (encoder, head) once, caching by configuration."""
+
+    def __init__(self, registry: PluginRegistry, console: Any = None) -> None:
+        self.registry, self.console = registry, console
+        self.env_cache: dict[str, EnvTiming] = {}
+        self.encoder_cache: dict[str, tuple[float, float, dict, bool]] = {}
+        self.cpu_flops: list[float] = []
+
+    def _say(self, text: str) -> None:
+        if self.console is not None:
+            self.console.print(text, highlight=False)
+
+    def env(self, spec: RunSpec) -> EnvTiming:
+        key = repr((spec.env.model_dump(), spec.episode.model_dump()))
+        if key not in self.env_cache:
+            self._say(f"timing {ENV_STEPS} steps of env {spec.env.name} {spec.env.options} ...")
+            self.env_cache[key] = time_env(self.registry, spec)
+        return self.env_cache[key]
+
+    def encoder(self, spec: RunSpec, frame_shape: tuple[int, ...]) -> tuple[float, float, dict, bool]:
+        """(GFLOP per clip, seconds per clip here at batch num_envs, tap shapes, trainable)."""
+        key = repr((spec.encoder.name, sorted(spec.encoder.options.items()), frame_shape, spec.num_envs))
+        if key not in self.encoder_cache:
+            self._say(f"timing encoder {spec.encoder.name} {spec.encoder.options} at {frame_shape[0]} px ...")
+            encoder_spec, encoder = build_encoder(self.registry, spec.encoder, None)  # same shapes as trained
+            encoder.eval()
+            shapes = probe_shapes(encoder, frame_shape, encoder_spec.observation)
+            if encoder_spec.observation == "state":
+                clips = torch.rand(spec.num_envs, len(STATE_KEYS))
+            else:
+                height, width, channels = frame_shape
+                clips = torch.rand(spec.num_envs, channels, CLIP_FRAMES, height, width)
+            gflop = flops_of(encoder, clips[:1]) / 1e9
+            with torch.inference_mode():
+                seconds = _timed(lambda: encoder(clips), repeats=2) / spec.num_envs
+            if gflop > 0.01:
+                self.cpu_flops.append(gflop * 1e9 / seconds)
+            self.encoder_cache[key] = (gflop, seconds, shapes, encoder_spec.trainable)
+        return self.encoder_cache[key]
+
+    def cpu_rate(self) -> float:
+        """The FLOP/s this machine's encoders reached (all threads), the CPU's rate for every part."""
+        return max(self.cpu_flops) if self.cpu_flops else 5e10
+
+
+def _head_gflop(registry: PluginRegistry, spec: RunSpec, shapes: dict) -> float:
+    head = registry.get("head", spec.head.name)
+    feature_shape = reduced_shape(head, shapes)
+    actor, critic = head.build(feature_shape, 2), head.build(feature_shape, 1)
+    features = torch.zeros(1, *feature_shape)
+    return (flops_of(actor, features) + flops_of(critic, features)) / 1e9
+
+
+def _eval_steps(spec: RunSpec, interval: float) -> int:
+    """Evaluation env steps: ``max_steps`` per drive, or (unset) the route's length at the env's ``speed``
+    option (8 m/s unless set), capped like the evaluation itself."""
+    from offenc_bench.run.evaluation import UNLIMITED_STEPS
+
+    speed = float(spec.env.options.get("speed", 8.0))
+    per_route = [spec.evaluation.max_steps or min(UNLIMITED_STEPS, math.ceil(r.length / (speed * interval)))
+                 for r in spec.routes]
+    return spec.evaluation.episodes_per_route * sum(per_route)
+
+
+def _run_steps(spec: RunSpec) -> int:
+    if spec.budget.env_steps is not None:
+        return spec.budget.env_steps
+    return spec.budget.episodes * spec.episode.max_steps
+
+
+def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: Iterable[RunSpec] | None = None,
+               cpus: float | None = None, gpus: float | None = None, console: Any = None) -> SuitePlan:
+    """Predict ``suite``'s wall time on ``machine`` (see the module docstring for the model)."""
+    from offenc_bench.run.identity import run_id
+
+    resources = run_resources(suite, cpus, gpus)
+    if machine.gpus == 0 and resources.gpus > 0:
+        # a CPU-only machine runs them on the CPU
+        resources = resources.model_copy(update={"gpus": 0.0, "pretrain_gpus": 0.0})
+    measurer = Measurer(registry, console)
+    threads_here = torch.get_num_threads()
+    chosen = list(runs if runs is not None else suite.runs())
+    measured = []  # measure everything first: the CPU's rate is the fastest encoder's, known only then
+    head_cache: dict[str, float] = {}
+    for spec in chosen:
+        env = measurer.env(spec)  # one env built and timed per env configuration, not per run
+        gflop, seconds_here, shapes, trainable = measurer.encoder(spec, env.frame_shape)
+        head_key = repr((spec.head.name, spec.encoder.name, sorted(spec.encoder.options.items()), env.frame_shape))
+        if head_key not in head_cache:
+            head_cache[head_key] = _head_gflop(registry, spec, shapes)
+        measured.append((spec, env.seconds, gflop, seconds_here, head_cache[head_key], trainable, env.interval))
+    cpu_rate = measurer.cpu_rate() * max(1.0, resources.cpus) / max(1, threads_here)
+    plans = []
+    for spec, env_s, gflop, seconds_here, head_gflop, trainable, interval in measured:
+        epochs = int(spec.algorithm_options.get("num_learning_epochs", EPOCHS))
+        update_gflop = epochs * 3 * (head_gflop + (gflop if trainable else 0.0))
+        if resources.gpus > 0:
+            rate = machine.gpu_tflops * 1e12 * resources.gpus
+            where = f"a GPU share of {resources.gpus:g} x {machine.gpu_tflops:g} TFLOP/s"
+            encoder_s = gflop * 1e9 / rate
+        else:
+            # this encoder's own rate here, scaled to the run's cores
+            scale = max(1, threads_here) / max(1.0, resources.cpus)
+            encoder_s = seconds_here * scale if gflop > 0.01 else 0.0
+            rate = gflop * 1e9 / encoder_s if encoder_s > 0 else cpu_rate
+            where = f"{resources.cpus:g} CPU core(s) at this machine's speed"
+        cost = CellCost(env_s=env_s, encoder_s=encoder_s, update_s=update_gflop * 1e9 / rate, encoder_gflop=gflop,
+                        basis=where)
+        plans.append(RunPlan(run_id(spec), spec, _run_steps(spec), _eval_steps(spec, interval), cost, resources))
+
+    pretrainings = []
+    feeds: dict[int, Any] = {}  # pretraining index -> the encoder entry it trains
+    for ref in suite.config.encoders:
+        if ref.pretrain is None:
+            continue
+        owner = next((p for p in plans if p.spec.encoder == ref), None)
+        if owner is None:
+            continue
+        block = ref.pretrain.model_dump()
+        steps, batch = int(block.get("steps") or 0), int(block.get("batch_size") or 16)
+        scheme = registry.get("encoder", ref.name).pretrain
+        clips_per_sample = 2 if scheme is not None and scheme.sampling == "pair" else 1
+        flop = steps * batch * clips_per_sample * PRETRAIN_PASSES * owner.cost.encoder_gflop * 1e9
+        own = resources.for_pretraining()
+        rate = (machine.gpu_tflops * 1e12 * own.gpus if own.gpus > 0 and machine.gpus
+                else cpu_rate * max(1.0, own.cpus) / max(1.0, resources.cpus))
+        basis = (f"{steps} steps x {batch} x {clips_per_sample} clip(s) x {PRETRAIN_PASSES} passes x "
+                 f"{owner.cost.encoder_gflop:.2f} GFLOP; data decoding not counted")
+        pretrainings.append((ref.name, flop / rate, basis))
+        feeds[len(pretrainings) - 1] = ref
+
+    slots = _slots(machine, resources)
+    own = resources.for_pretraining()
+    tasks = [Task(seconds, own.cpus, own.gpus) for _, seconds, _ in pretrainings]
+    for run in plans:  # a run waits for the pretraining of its encoder entry, as under the Ray executor
+        needs = next((i for i, ref in feeds.items() if ref == run.spec.encoder), None)
+        tasks.append(Task(run.seconds, resources.cpus, resources.gpus, needs))
+    seconds = schedule(tasks, machine)
+    here = {"torch threads here": str(threads_here),
+            "CPU rate here": f"{measurer.cpu_rate() / 1e9:.1f} GFLOP/s (the fastest encoder forward)"}
+    return SuitePlan(plans, pretrainings, machine, slots, seconds, here)
+
+
+def _slots(machine: Machine, resources: ResourcesConfig) -> int:
+    """Runs at once: what the CPUs and (where runs take a GPU share) the GPUs of every node allow."""
+    per_node = math.floor(machine.cpus / resources.cpus + 1e-9)
+    if resources.gpus > 0:
+        per_node = min(per_node, math.floor(machine.gpus / resources.gpus + 1e-9))
+    return max(1, per_node) * machine.nodes
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """A pretraining or a run for :func:`schedule`: how long, what it holds, which task it waits for."""
+
+    seconds: float
+    cpus: float
+    gpus: float
+    after: int | None = None
+
+
+def schedule(tasks: list[Task], machine: Machine) -> float:
+    """When the last of ``tasks`` ends: each starts, in list order, as soon as the task it waits for has
+    ended and the cluster's free CPUs and GPUs (summed over nodes) hold it, as Ray places tasks."""
+    free_cpus, free_gpus = float(machine.cpus * machine.nodes), float(machine.gpus * machine.nodes)
+    for task in tasks:
+        if task.cpus > machine.cpus or task.gpus > max(machine.gpus, 0):
+            raise ValueError(f"a task needs {task.cpus:g} CPUs and {task.gpus:g} GPUs, more than one node has "
+                             f"({machine.cpus} CPUs, {machine.gpus} GPUs)")
+    ended: dict[int, float] = {}
+    running: list[tuple[float, int]] = []
+    waiting = list(range(len(tasks)))
+    now = 0.0
+    while waiting or running:
+        for i in list(waiting):
+            task = tasks[i]
+            ready = task.after is None or task.after in ended
+            if ready and task.cpus <= free_cpus + 1e-9 and task.gpus <= free_gpus + 1e-9:
+                free_cpus, free_gpus = free_cpus - task.cpus, free_gpus - task.gpus
+                heapq.heappush(running, (now + task.seconds, i))
+                waiting.remove(i)
+        if not running:
+            raise ValueError("a task waits for a task that never runs")
+        now, i = heapq.heappop(running)
+        ended[i] = now
+        free_cpus, free_gpus = free_cpus + tasks[i].cpus, free_gpus + tasks[i].gpus
+    return now
+
+
+def bottleneck(plan: SuitePlan) -> tuple[str, float]:
+    """The part (env, encoder, update, evaluation) with the largest share of all runs' time, and its share."""
+    totals: dict[str, float] = {}
+    for run in plan.runs:
+        for part, seconds in run.parts.items():
+            totals[part] = totals.get(part, 0.0) + seconds
+    whole = sum(totals.values()) or 1.0
+    part = max(totals, key=totals.get)
+    return part, totals[part] / whole
+
+
+def hours(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"

@@ -1,0 +1,419 @@
+"""The Ray executor: every pretraining and every run of a suite is a Ray task (``run --executor ray``).
+
+The driver (the ``offenc-bench run`` process) validates the suite, renders its corpus once, then submits
+one task per checkpoint still to pretrain and one per unfinished run; a run that needs a checkpoint
+takes the pretraining task's result as an argument, so Ray starts it only once that checkpoint exists.
+Each task asks for the suite's ``resources`` (CPUs, a share of a GPU) and sets its torch threads to its
+CPUs. A task whose worker dies (killed, out of memory, node lost) is retried up to ``max_retries``
+times; a task that raises is not retried (our errors are deterministic) and is reported with its error
+while the other runs finish.
+
+Where results go (``results``):
+
+- ``"shared"`` (default): ``--out`` is on storage every worker can reach (one machine, NFS, a cluster's
+  shared disk). Workers write checkpoints, probe caches and run folders there, with the same atomic
+  writes as the local executor, so a retried pretraining resumes from its last state.
+- ``"driver"``: ``--out`` exists only where the driver runs. Workers train into a scratch folder of
+  their own node and send the run folder's files (and each pretrained checkpoint) back as bytes; the
+  driver writes them into ``--out`` atomically. Checkpoints reach the runs through Ray's object store.
+
+Either way every node needs the same installation (offenc-bench and the plugins) and the suite's own
+inputs (route files, corpus, named checkpoints) at the same paths. Progress comes back through a small
+Ray actor that workers post to; ``ray`` is imported only here (the extra ``offenc-bench[ray]``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import os
+import tempfile
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+
+from offenc_bench.plugins import PluginRegistry
+from offenc_bench.pretrain.loop import PretrainPlan
+from offenc_bench.results.atomic import write_bytes_atomic
+from offenc_bench.results.document import load_result, process_commit
+from offenc_bench.run.identity import RESULT_FILE, is_finished, run_dir, run_id
+from offenc_bench.run.resources import run_resources, torch_threads
+from offenc_bench.run.single_run import PendingPretraining, resolve_checkpoints
+from offenc_bench.suite.config import ResourcesConfig, RunSpec, Suite
+
+#: How often (seconds) a worker posts its progress and the driver redraws.
+POST_EVERY_S = 1.0
+#: Environment every worker starts with (unless the driver's environment says otherwise): pygame renders
+#: offscreen, and rsl-rl's GitPython import stays quiet on nodes without git.
+WORKER_ENV = {"SDL_VIDEODRIVER": "offscreen", "GIT_PYTHON_REFRESH": "quiet"}
+
+
+class RayUnavailableError(RuntimeError):
+    """``--executor ray`` without the ``ray`` package."""
+
+
+class RayClusterError(RuntimeError):
+    """The Ray cluster (its raylet, GCS or connection) failed under a suite; finished runs are kept."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RayOptions:
+    """How ``run --executor ray`` uses Ray (the CLI's ``--address``, ``--max-parallel``, ...)."""
+
+    address: str | None = None  #: an existing cluster (``ray start --head`` prints it); None: start one here
+    max_parallel: int | None = None  #: at most this many runs at once (None: as many as resources allow)
+    cpus: float | None = None  #: override of the suite's ``resources.cpus``
+    gpus: float | None = None  #: override of the suite's ``resources.gpus``
+    results: Literal["shared", "driver"] = "shared"  #: see the module docstring
+    max_retries: int = 2  #: retries of a task whose worker died
+    num_cpus: int | None = None  #: CPUs of a Ray started here (None: Ray counts the machine's)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunFailure:
+    """A run (or the pretraining it needed) that failed under Ray, with the error to show."""
+
+    run_id: str
+    error: str
+
+
+# ------------------------------------------------------------------------------------------- workers
+def _worker_setup(commit: str | None, resources: ResourcesConfig) -> None:
+    import torch
+
+    from offenc_bench.results.document import pin_commit
+
+    pin_commit(commit)  # results name the driver's commit, as the local executor's do
+    torch.set_num_threads(torch_threads(resources))
+
+
+def _scratch(out: str, *parts: str) -> Path:
+    """A node-local folder for ``results="driver"``, the same for a retry of the same task on this node."""
+    tag = hashlib.sha256(str(Path(out).resolve()).encode()).hexdigest()[:12]
+    path = Path(tempfile.gettempdir(), "offenc-bench-ray", tag, *parts)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+class _Poster:
+    """Posts a task's progress to the board actor at most every :data:`POST_EVERY_S` seconds."""
+
+    def __init__(self, board: Any, key: str) -> None:
+        self.board, self.key, self.last = board, key, 0.0
+
+    def __call__(self, force: bool = False, **fields: Any) -> None:
+        now = time.monotonic()
+        if force or now - self.last >= POST_EVERY_S:
+            self.last = now
+            self.board.post.remote(self.key, fields)
+
+
+def pretrain_task(plan: PretrainPlan, path: str, out: str, mode: str, commit: str | None,
+                  resources: ResourcesConfig, board: Any) -> dict[str, bytes] | str:
+    """Train one checkpoint; returns its path (shared) or its files as bytes (driver)."""
+    from offenc_bench.pretrain.loop import run_plan
+
+    _worker_setup(commit, resources)
+    target = Path(path) if mode == "shared" else _scratch(out, "checkpoints") / Path(path).name
+    post = _Poster(board, f"pretrain {plan.spec.name}")
+
+    def on_step(done: int, total: int, loss: float, rate: float) -> None:
+        post(force=done == total, done=done, total=total, text=f"loss {loss:.4f}  {rate:.1f} clips/s")
+
+    run_plan(plan, target, console=Console(file=io.StringIO()), progress=False, on_step=on_step)
+    if mode == "shared":
+        return str(target)
+    # the checkpoint and its loss curve; not the resume state, which the driver's folder never needs
+    return {f.name: f.read_bytes() for f in target.parent.glob(f"{target.stem}*")
+            if not f.name.endswith(".state.pt")}
+
+
+def references_task(spec: RunSpec, out: str, mode: str, commit: str | None, resources: ResourcesConfig,
+                    board: Any) -> dict[str, bytes] | None:
+    """The probe's reference rows for ``spec``'s group of runs, once; in ``driver`` mode their cache files."""
+    from offenc_bench.plugins import get_registry
+    from offenc_bench.run.single_run import PROBE_DIR, prepare_probe_references
+
+    _worker_setup(commit, resources)
+    target = Path(out) if mode == "shared" else _scratch(out, "out")
+    _Poster(board, "probe references")(force=True, text="training the supervised reference row")
+    prepare_probe_references(spec, get_registry(), target)
+    if mode == "shared":
+        return None
+    return {f.name: f.read_bytes() for f in (target / PROBE_DIR).glob("references-*.json")}
+
+
+def run_task(spec: RunSpec, checkpoint: dict[str, bytes] | str | None, references: dict[str, bytes] | None,
+             out: str, device: str, mode: str, commit: str | None, resources: ResourcesConfig,
+             board: Any) -> dict[str, bytes] | None:
+    """Train one run; in ``driver`` mode return its run folder's files (relative path -> bytes)."""
+    from offenc_bench.plugins import get_registry
+    from offenc_bench.pretrain.loop import resolve_device
+    from offenc_bench.run.single_run import PROBE_DIR, execute_run
+
+    _worker_setup(commit, resources)
+    target = Path(out) if mode == "shared" else _scratch(out, "out")
+    for name, data in (references or {}).items():  # driver mode: the group's reference rows, computed once
+        if not (target / PROBE_DIR / name).exists():
+            write_bytes_atomic(target / PROBE_DIR / name, data)
+    if isinstance(checkpoint, dict):  # driver mode: the checkpoint came through the object store
+        local = _scratch(out, "checkpoints") / Path(spec.checkpoint or "checkpoint.pt").name
+        if not local.exists():
+            write_bytes_atomic(local, checkpoint[local.name])
+        spec = dataclasses.replace(spec, checkpoint=str(local))
+    key = run_id(spec)
+    post = _Poster(board, key)
+    total = spec.budget.env_steps or 0
+    started, steps, recent = time.perf_counter(), 0, []
+
+    def on_episode(episode: Any) -> None:
+        nonlocal steps
+        steps += episode.steps
+        recent.append(episode.reward)
+        del recent[:-10]
+        post(done=steps, total=total, text=f"reward (last 10) {sum(recent) / len(recent):.2f}  "
+                                           f"{steps / max(time.perf_counter() - started, 1e-9):.0f} env steps/s")
+
+    execute_run(spec, get_registry(), target, on_episode=on_episode, device=str(resolve_device(device)))
+    post(force=True, done=total, total=total, text="evaluated")
+    if mode == "shared":
+        return None
+    folder = run_dir(target, spec)
+    return {str(f.relative_to(folder)): f.read_bytes() for f in sorted(folder.rglob("*")) if f.is_file()}
+
+
+class ProgressBoard:
+    """The Ray actor workers post progress to: ``{task label: latest fields}``."""
+
+    def __init__(self) -> None:
+        self.state: dict[str, dict[str, Any]] = {}
+
+    def post(self, key: str, fields: Mapping[str, Any]) -> None:
+        self.state[key] = dict(fields)
+
+    def snapshot(self) -> dict[str, dict[str, Any]]:
+        return self.state
+
+
+# -------------------------------------------------------------------------------------------- driver
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise RayUnavailableError("--executor ray needs the ray package: pip install -e '.[ray]' "
+                                  "(or pip install 'offenc-bench[ray]')") from None
+    return ray
+
+
+def _start(ray: Any, options: RayOptions) -> bool:
+    """Connect to ``options.address`` or start a local Ray; True when this call started it."""
+    if ray.is_initialized():
+        return False
+    env = {key: os.environ.get(key, value) for key, value in WORKER_ENV.items()}
+    kwargs: dict[str, Any] = {"runtime_env": {"env_vars": env}, "log_to_driver": False}
+    if options.address is not None:
+        ray.init(address=options.address, **kwargs)
+    else:
+        ray.init(num_cpus=options.num_cpus, include_dashboard=False, **kwargs)
+    return True
+
+
+class _Display:
+    """The driver's progress: runs done / running / queued / failed, one line per running task."""
+
+    def __init__(self, console: Console, total: int, env_steps: int) -> None:
+        self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("{task.fields[text]}"), TimeElapsedColumn(), console=console)
+        self.overall = self.progress.add_task("runs", total=total, text="")
+        self.lines: dict[str, TaskID] = {}
+        self.env_steps, self.started = env_steps, time.perf_counter()
+
+    def update(self, board: Mapping[str, Mapping[str, Any]], running: set[str], counts: Mapping[str, int],
+               steps_done: int) -> None:
+        for key in [k for k in self.lines if k not in running]:
+            self.progress.remove_task(self.lines.pop(key))
+        live = 0
+        for key in sorted(running):
+            fields = board.get(key, {})
+            live += int(fields.get("done", 0)) if not key.startswith("pretrain ") else 0
+            if key not in self.lines:
+                self.lines[key] = self.progress.add_task(f"  {key}", total=None, text="starting")
+            self.progress.update(self.lines[key], completed=fields.get("done", 0), total=fields.get("total") or None,
+                                 text=fields.get("text", "starting"))
+        text = ", ".join(f"{n} {name}" for name, n in counts.items())
+        elapsed = time.perf_counter() - self.started
+        done = steps_done + live
+        if self.env_steps and done > 0:
+            rate = done / max(elapsed, 1e-9)
+            text += f"; {rate:.0f} env steps/s in all, ~{_minutes((self.env_steps - done) / rate)} left"
+        self.progress.update(self.overall, completed=counts.get("done", 0), text=text)
+
+
+def _minutes(seconds: float) -> str:
+    seconds = max(0.0, seconds)
+    return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
+
+
+#: Ray's exceptions for a task whose process or node went away (retried up to ``max_retries`` times).
+DIED = ("WorkerCrashedError", "NodeDiedError", "OutOfMemoryError", "TaskUnschedulableError")
+
+
+def _error_text(err: BaseException, retries: int = 0) -> str:
+    """The task's own exception message (Ray wraps it with the worker's traceback), or why it died."""
+    if type(err).__name__ in DIED:
+        return (f"its worker process died ({type(err).__name__}: killed, out of memory, or its node lost) "
+                f"{retries + 1} time(s); raise --max-retries to retry more often")
+    cause = getattr(err, "cause", None)
+    if cause is not None:
+        return f"{type(cause).__name__}: {cause}"
+    return str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
+
+
+def run_on_ray(
+    suite: Suite,
+    registry: PluginRegistry,
+    out: Path,
+    plans: dict[int, PretrainPlan],
+    device: str,
+    console: Console,
+    options: RayOptions,
+    positions: set[int] | None = None,
+) -> tuple[list[RunSpec], list[dict], list[RunFailure]]:
+    """Pretrain and run ``suite`` as Ray tasks; returns the runs (of ``positions``, all by default), the
+    result documents of those that finished, and the failures."""
+    ray = _import_ray()
+    resources = run_resources(suite, options.cpus, options.gpus)
+    runs, jobs = resolve_checkpoints(suite, registry, out, device, plans)
+    chosen = [i for i in range(len(runs)) if positions is None or i in positions]
+    started_here = _start(ray, options)
+    try:
+        results, failures = _drive(ray, out, device, console, options, resources, runs, jobs, chosen)
+        return [runs[i] for i in chosen], results, failures
+    except Exception as err:
+        if type(err).__module__.startswith("ray."):  # the cluster itself failed, not one of our tasks
+            raise RayClusterError(f"the Ray cluster failed ({type(err).__name__}: {str(err).splitlines()[0]}); "
+                                  "rerun the same command when it is back: finished runs are skipped") from None
+        raise
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptions,
+           resources: ResourcesConfig, runs: list[RunSpec], jobs: list[PendingPretraining],
+           chosen: list[int]) -> tuple[list[dict], list[RunFailure]]:
+    """Submit the pretrainings, the probe references and the runs; collect them as they finish."""
+    from offenc_bench.run.single_run import PROBE_DIR, reference_group
+
+    commit = process_commit()
+    mode, out_text = options.results, str(out)
+    task_options = {"num_cpus": resources.cpus, "num_gpus": resources.gpus, "max_retries": options.max_retries,
+                    "retry_exceptions": False}
+    board = ray.remote(num_cpus=0)(ProgressBoard).remote()
+    common = (out_text, mode, commit, resources, board)
+    # Side tasks (pretrainings, probe references) feed the runs: ref -> (display label, files' folder).
+    side: dict[Any, tuple[str, Path]] = {}
+
+    checkpoint_refs: dict[int, Any] = {}  # run index -> what its task gets for its checkpoint
+    for job in jobs:
+        reason = job.skip_reason(runs, out, set(chosen))
+        if reason is not None:
+            console.print(f"{job.plan.spec.name}: {reason}", highlight=False)
+            ref = ray.put(str(job.path) if mode == "shared" or not job.path.exists()
+                          else {job.path.name: job.path.read_bytes()})
+        else:
+            console.print(f"{job.plan.spec.name}: pretraining {job.plan.config.steps} steps on {job.plan.data} "
+                          f"into {job.path} (a Ray task)", highlight=False)
+            own = resources.for_pretraining()
+            ref = ray.remote(pretrain_task).options(**{**task_options, "num_cpus": own.cpus, "num_gpus": own.gpus}
+                                                    ).remote(job.plan, str(job.path), out_text, mode, commit, own,
+                                                             board)
+            side[ref] = (f"pretrain {job.plan.spec.name}", job.path.parent)
+        for i in job.runs:
+            checkpoint_refs[i] = ref
+
+    results: list[dict] = []
+    failures: list[RunFailure] = []
+    queue: list[int] = []
+    for i in chosen:
+        directory = run_dir(out, runs[i])
+        if is_finished(directory):
+            console.print(f"{run_id(runs[i])}: finished earlier, skipped ({directory})", highlight=False)
+            results.append(load_result(directory))
+        else:
+            queue.append(i)
+
+    reference_refs: dict[str, Any] = {}  # one task per group of runs that read the same reference rows
+    for i in queue:
+        group = reference_group(runs[i])
+        if group is not None and group not in reference_refs:
+            ref = ray.remote(references_task).options(**task_options).remote(runs[i], *common)
+            reference_refs[group] = ref
+            side[ref] = ("probe references", out / PROBE_DIR)
+
+    remote_run = ray.remote(run_task).options(**task_options)
+    known_steps = all(runs[i].budget.env_steps for i in queue)
+    display = _Display(console, len(queue), sum(runs[i].budget.env_steps or 0 for i in queue) if known_steps else 0)
+    limit = options.max_parallel or len(queue) or 1
+    active: dict[Any, int] = {}
+    finished_steps = completed = 0
+    with display.progress:
+        while queue or active or side:
+            while queue and len(active) < limit:
+                i = queue.pop(0)
+                group = reference_group(runs[i])
+                ref = remote_run.remote(runs[i], checkpoint_refs.get(i), reference_refs.get(group) if group else None,
+                                        out_text, device, mode, commit, resources, board)
+                active[ref] = i
+            ready, _ = ray.wait([*active, *side], num_returns=1, timeout=POST_EVERY_S)
+            for ref in ready:
+                if ref in side:
+                    _collect_side(ray, ref, *side.pop(ref), mode, console)
+                    continue
+                spec = runs[active.pop(ref)]
+                try:
+                    files = ray.get(ref)
+                except Exception as err:  # noqa: BLE001 - every task failure is reported, the others go on
+                    failures.append(RunFailure(run_id(spec), _error_text(err, options.max_retries)))
+                    continue
+                if files is not None:
+                    _write_run_files(run_dir(out, spec), files)
+                results.append(load_result(run_dir(out, spec)))
+                finished_steps += spec.budget.env_steps or 0
+                completed += 1
+            running = {run_id(runs[i]) for i in active.values()} | {label for label, _ in side.values()}
+            counts = {"done": completed, "running": len(active), "queued": len(queue), "failed": len(failures)}
+            try:
+                snapshot = ray.get(board.snapshot.remote(), timeout=10)
+            except Exception:  # noqa: BLE001 - the progress actor is a display; the runs go on without it
+                snapshot = {}
+            display.update(snapshot, running, counts, finished_steps)
+    for failure in failures:
+        console.print(f"[red]failed:[/] {failure.run_id}: {escape(failure.error)}", highlight=False)
+    return results, failures
+
+
+def _collect_side(ray: Any, ref: Any, label: str, folder: Path, mode: str, console: Console) -> None:
+    """A finished pretraining or references task: in driver mode its files go into ``folder`` under
+    ``--out``. A failure is only shown here; the runs that need its result fail with it, and say so."""
+    try:
+        value = ray.get(ref)
+    except Exception as err:  # noqa: BLE001
+        console.print(f"[red]{label} failed:[/] {escape(_error_text(err))}", highlight=False)
+        return
+    if mode == "driver" and isinstance(value, dict):
+        for name, data in value.items():
+            write_bytes_atomic(folder / name, data)
+    console.print(f"{label}: done", highlight=False)
+
+
+def _write_run_files(directory: Path, files: Mapping[str, bytes]) -> None:
+    """A driver-mode run's files into its folder; ``result.json`` last, so a folder with one is complete."""
+    for name in sorted(files, key=lambda n: n == RESULT_FILE):
+        write_bytes_atomic(directory / name, files[name])

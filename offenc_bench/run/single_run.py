@@ -1,0 +1,647 @@
+"""Turn one suite entry into a trained agent and its result files.
+
+``check_suite`` builds every encoder, head and the env once before any training starts, so a bad option
+fails in seconds with the suite line that caused it; it also checks each encoder's ``checkpoint`` (the
+file exists and fits the scheme and options) and ``pretrain`` block (options, data folder, objective).
+``prepare_checkpoints`` then pretrains the checkpoints that unfinished runs need and are not cached yet.
+``execute_run`` does one run:
+seed -> encoder (frozen unless trainable; from its checkpoint) -> feature shapes -> head -> envs ->
+algorithm -> evaluation episodes (CARLA route records) -> probe -> results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from rich.console import Console
+
+from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
+from offenc_bench.data.frame_rate import clip_stride, env_frame_interval, frame_stride
+from offenc_bench.plugins import PluginRegistry
+from offenc_bench.pretrain.checkpoints import CheckpointError, file_digest
+from offenc_bench.pretrain.loop import (
+    OptionError,
+    PretrainPlan,
+    check_pretrain_options,
+    plan_pretraining,
+    run_plan,
+    split_settings,
+)
+from offenc_bench.pretrain.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
+from offenc_bench.results.document import build_result, write_result
+from offenc_bench.rl.seeding import seed_everything
+from offenc_bench.run.carla_scores import RULES, global_record, route_record
+from offenc_bench.run.evaluation import UNLIMITED_STEPS, run_evaluation
+from offenc_bench.run.identity import file_stem, is_finished, run_dir, run_id, write_json_atomic
+from offenc_bench.run.taps import check_taps
+from offenc_bench.suite.config import EncoderRef, PluginRef, RunSpec, Suite
+from offenc_bench.suite.corpus import is_pending_data
+
+#: Where a suite's pretrained checkpoints are cached, under the run output directory.
+CHECKPOINT_DIR = "checkpoints"
+#: Where frozen encoders' linear probes are cached (one per encoder entry, not per run).
+PROBE_DIR = "probes"
+
+
+def make_env_factory(registry: PluginRegistry, spec: RunSpec) -> Callable[[int], Any]:
+    """``factory(index) -> gymnasium.Env`` for the run's env, routes, episode rules and options."""
+    env_spec = registry.get("env", spec.env.name)
+
+    def factory(index: int) -> Any:
+        return env_spec.make(
+            routes=list(spec.routes), max_steps=spec.episode.max_steps, reward=spec.reward, **spec.env.options
+        )
+
+    return factory
+
+
+def build_encoder(
+    registry: PluginRegistry, ref: PluginRef, checkpoint: str | Path | None = None
+) -> tuple[EncoderSpec, torch.nn.Module]:
+    """Build an encoder (from ``checkpoint`` when given); a frozen one is put in eval mode with gradients
+    off (the harness's job)."""
+    spec: EncoderSpec = registry.get("encoder", ref.name)
+    options = dict(ref.options)
+    if checkpoint is not None:
+        options["checkpoint"] = str(checkpoint)
+    module = spec.build(**options)
+    if not isinstance(module, torch.nn.Module):
+        raise TypeError(f"encoder {ref.name!r}: build() returned {type(module).__name__}, not a torch.nn.Module")
+    if not spec.trainable:
+        module.eval().requires_grad_(False)
+    return spec, module
+
+
+def probe_shapes(
+    encoder: torch.nn.Module, frame_shape: tuple[int, ...], observation: str = "frames"
+) -> dict[str, list[int]]:
+    """One forward pass on two random clips (for a state encoder: two random ``driving_state`` vectors),
+    checked against the tap contract (:func:`offenc_bench.run.taps.check_taps`): the shapes of every feature
+    tap, batch axis dropped.
+
+    Random clips, not zeros: on a constant input a pooled ``proj`` could not be told from a learned one.
+    """
+    generator = torch.Generator().manual_seed(0)
+    if observation == "state":
+        inputs = torch.rand(2, len(STATE_KEYS), generator=generator)
+    else:
+        height, width, channels = frame_shape
+        inputs = torch.rand(2, channels, CLIP_FRAMES, height, width, generator=generator)
+    was_training = encoder.training
+    encoder.eval()
+    try:
+        with torch.inference_mode():
+            taps = encoder(inputs)
+    finally:
+        encoder.train(was_training)
+    check_taps(taps, batch=2, observation=observation)
+    return {name: list(t.shape[1:]) for name, t in taps.items()}
+
+
+class MissingTapError(ValueError):
+    """A head reads a feature tap the encoder does not return (e.g. ``pro1d`` on an encoder without ``proj``)."""
+
+
+def reduced_shape(head: HeadSpec, shapes: dict[str, list[int]]) -> tuple[int, ...]:
+    """The shape ``head.reduce`` makes of taps with ``shapes`` (batch axis dropped).
+
+    Raises :class:`MissingTapError` when the encoder lacks the tap the head reads.
+    """
+    if head.tap not in shapes:
+        why = {"proj": " (it has no learned projection layer)",
+               "state": " (the 'state' tap is the state control's; its heads are fc_s and fc_xl)"}.get(head.tap, "")
+        if "state" in shapes:
+            why = " (it is a state encoder: it pairs with the heads that read 'state', fc_s and fc_xl)"
+        raise MissingTapError(
+            f"head {head.name!r} reads the {head.tap!r} tap, and this encoder returns only {sorted(shapes)}{why}"
+        )
+    taps = {name: torch.zeros(1, *shape) for name, shape in shapes.items()}
+    return tuple(head.reduce(taps).shape[1:])
+
+
+def _schemes(registry: PluginRegistry) -> str:
+    return ", ".join(n for n in registry.names("encoder") if registry.get("encoder", n).pretrain is not None)
+
+
+#: The env step of each suite env config seen in this process (building an env to ask costs ~0.1-1 s).
+_FRAME_INTERVALS: dict[str, float] = {}
+
+
+def suite_frame_interval(suite: Suite, registry: PluginRegistry) -> float:
+    """Seconds between two steps of the suite's env (``1 / metadata["render_fps"]``): the frame interval
+    of the RL frame stack, which pretraining and probe clips must share (:mod:`offenc_bench.data.frame_rate`)."""
+    key = _env_key(suite)
+    if key not in _FRAME_INTERVALS:
+        try:
+            env = make_env_factory(registry, suite.runs()[0])(0)
+            try:
+                _remember_frame_interval(suite, env)
+            finally:
+                env.close()
+        except (ValueError, TypeError) as err:
+            raise suite.error(("env", "options"), str(err)) from None
+    return _FRAME_INTERVALS[key]
+
+
+def _env_key(suite: Suite) -> str:
+    return json.dumps([suite.config.env.model_dump(), str(suite.route_file), suite.config.routes.ids], sort_keys=True)
+
+
+def _remember_frame_interval(suite: Suite, env: Any) -> None:
+    """Cache the step of ``env``, an env built from the suite's env config (see :func:`suite_frame_interval`)."""
+    _FRAME_INTERVALS[_env_key(suite)] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
+
+
+def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple[Path, dict[str, Any]]:
+    """Entry ``index``'s pretrain data folder (resolved) and its other settings, ``image_size``
+    defaulting to the env's so the encoder is pretrained at the resolution it will see, and
+    ``frame_interval`` set to the env's step so it is pretrained on the time scale it will see."""
+    settings = suite.config.encoders[index].pretrain.model_dump()
+    data = suite.resolve_path(settings.pop("data"))
+    env_size = suite.config.env.options.get("image_size")
+    if "image_size" not in settings and isinstance(env_size, int) and not isinstance(env_size, bool):
+        settings["image_size"] = env_size
+    if settings.get("frame_interval") is None:  # absent or null: the env's step
+        settings["frame_interval"] = frame_interval
+    given = settings["frame_interval"]
+    if isinstance(given, int | float) and not isinstance(given, bool) and abs(given - frame_interval) > 1e-9:
+        raise suite.error(
+            ("encoders", index, "pretrain", "frame_interval"),
+            f"{given:g} s, but the env {suite.config.env.name!r} steps every {frame_interval:g} s, so the frozen "
+            "encoder would see motion at another speed than it learned; remove frame_interval (it defaults to "
+            "the env's step) or change the env's dt",
+        )
+    return data, settings
+
+
+def plan_encoder_pretraining(
+    suite: Suite, registry: PluginRegistry, index: int, device: str | None = None
+) -> PretrainPlan | None:
+    """The :class:`~offenc_bench.pretrain.loop.PretrainPlan` of encoder entry ``index``'s ``pretrain`` block.
+
+    ``data`` is relative to the suite file; ``image_size`` defaults to the env's. When ``data`` is the
+    suite's ``corpus:`` and not rendered yet, only the options are checked and None is returned (``run``
+    renders the corpus first). Errors point at the block's line and field.
+    """
+    ref: EncoderRef = suite.config.encoders[index]
+    loc = ("encoders", index, "pretrain")
+    if ref.pretrain is None:
+        raise ValueError(f"encoder entry {index} has no pretrain block")
+    spec: EncoderSpec = registry.get("encoder", ref.name)
+    if spec.pretrain is None:
+        raise suite.error(loc, f"encoder {ref.name!r} has no pretraining scheme; schemes: {_schemes(registry)}")
+    data, settings = _pretrain_settings(suite, index, suite_frame_interval(suite, registry))
+    try:
+        if is_pending_data(suite, data):
+            check_pretrain_options(spec, ref.options, settings, device)
+            return None
+        return plan_pretraining(spec, data, ref.options, settings, device)
+    except OptionError as err:
+        raise suite.error((*loc, err.key) if err.key else loc, str(err)) from None
+    except (ValueError, TypeError) as err:
+        raise suite.error(("encoders", index, "options"), f"encoder {ref.name!r}: {err}") from None
+
+
+def plan_suite_pretraining(
+    suite: Suite, registry: PluginRegistry, device: str | None = None
+) -> dict[int, PretrainPlan]:
+    """Plans of every encoder entry with a ``pretrain`` block, by entry index (those whose data is the
+    suite's not-yet-rendered corpus are checked but left out)."""
+    plans = {i: plan_encoder_pretraining(suite, registry, i, device)
+             for i, ref in enumerate(suite.config.encoders) if ref.pretrain is not None}
+    return {i: plan for i, plan in plans.items() if plan is not None}
+
+
+def _checkpoint_file(suite: Suite, registry: PluginRegistry, index: int) -> Path:
+    """An entry's ``checkpoint``, resolved against the suite file; it must exist and have a scheme."""
+    ref: EncoderRef = suite.config.encoders[index]
+    loc = ("encoders", index, "checkpoint")
+    spec: EncoderSpec = registry.get("encoder", ref.name)
+    if spec.pretrain is None:
+        raise suite.error(loc, f"encoder {ref.name!r} is not pretrained, so it loads no checkpoint; "
+                               f"schemes that do: {_schemes(registry)}")
+    path = suite.resolve_path(ref.checkpoint or "")
+    if not path.is_file():
+        raise suite.error(loc, f"checkpoint file {str(path)!r} not found (paths are relative to the suite file); "
+                               f"write one with `offenc-bench pretrain --scheme {ref.name} --out FILE`")
+    return path
+
+
+def _reads_state(suite: Suite, registry: PluginRegistry) -> bool:
+    """Whether some encoder or control of the suite reads the env's ``driving_state``."""
+    refs = [*suite.config.encoders, *(c.encoder for c in suite.config.controls)]
+    return any(registry.get("encoder", ref.name).observation == "state" for ref in refs)
+
+
+def check_suite(
+    suite: Suite, registry: PluginRegistry, plans: dict[int, PretrainPlan] | None = None
+) -> dict[str, Any]:
+    """Build the env once, every encoder and every head on every encoder's features.
+
+    Each encoder's ``checkpoint`` must exist and load; each ``pretrain`` block is planned (``plans``
+    from :func:`plan_suite_pretraining`, made here when not given): options, data folder, objective.
+
+    Returns what it found (frame shape, per-encoder shapes, per-pair feature shapes, each pretrain
+    block's data and cache file) and raises the suite's :class:`~offenc_bench.suite.config.SuiteError` naming
+    the field of the first problem.
+    """
+    spec = suite.runs()[0]
+    try:
+        env = make_env_factory(registry, spec)(0)
+        try:
+            frame_shape = tuple(env.observation_space.shape)
+            _remember_frame_interval(suite, env)  # built anyway: no second env just to ask its step
+            if _reads_state(suite, registry) and "driving_state" not in env.reset(seed=0)[1]:
+                raise ValueError(f"env {suite.config.env.name!r} gives no info['driving_state'], which the state "
+                                 "control reads (see offenc_bench.contracts.STATE_KEYS); drop the control")
+        finally:
+            env.close()
+    except (ValueError, TypeError) as err:
+        raise suite.error(("env", "options"), str(err)) from None
+    interval = suite_frame_interval(suite, registry)
+    if suite.config.corpus is not None:  # the corpus `run` renders must have frames on the env's time scale
+        corpus = suite.config.corpus
+        try:
+            frame_stride(corpus.fps, interval, f"the corpus ({corpus.fps} fps) for env {suite.config.env.name!r} "
+                                               f"(one step every {interval:g} s)")
+        except ValueError as err:
+            raise suite.error(("corpus", "fps"), str(err)) from None
+    algorithm = registry.get("algorithm", spec.algorithm)
+    if algorithm.validate is not None:
+        try:
+            algorithm.validate(spec.algorithm_options)
+        except (ValueError, TypeError) as err:
+            raise suite.error(("algorithm", "options"), str(err)) from None
+    # fail now, not after the first run has trained (unless `run` is yet to render the probe's corpus)
+    if spec.probe is not None and not is_pending_data(suite, spec.probe_data):
+        from offenc_bench.data import open_source
+
+        try:
+            probe_source = open_source(spec.probe_data)
+        except (OSError, ValueError) as err:
+            raise suite.error(("probe", "data"), f"{err}; render a corpus with `offenc-bench make-videos`") from None
+        if not probe_source.has_labels or "val" not in probe_source.splits:
+            raise suite.error(("probe", "data"), f"{spec.probe_data} is not a labelled corpus with a val split; "
+                                                 "render one with `offenc-bench make-videos` (2 videos or more)")
+        try:  # probe clips on the RL frame stack's time scale
+            clip_stride(probe_source, suite_frame_interval(suite, registry))
+        except ValueError as err:
+            raise suite.error(("probe", "data"), str(err)) from None
+    found: dict[str, Any] = {"frame_shape": list(frame_shape), "encoders": {}, "features": {}, "pretrain": {}}
+    plans = plan_suite_pretraining(suite, registry) if plans is None else plans
+    for i, ref in enumerate(suite.config.encoders):
+        if ref.backend == "onnxruntime" and registry.get("encoder", ref.name).trainable:
+            raise suite.error(("encoders", i, "backend"), f"encoder {ref.name!r} is trained by the RL loss; "
+                                                          "only frozen encoders can run on onnxruntime")
+        if ref.backend == "onnxruntime" and registry.get("encoder", ref.name).observation == "state":
+            raise suite.error(("encoders", i, "backend"), f"encoder {ref.name!r} reads the env's state vector, "
+                                                          "not clips; it has no ONNX export (remove backend)")
+        checkpoint = _checkpoint_file(suite, registry, i) if ref.checkpoint is not None else None
+        if i in plans:
+            plan = plans[i]
+            found["pretrain"][ref.name] = {
+                "data": str(plan.data), "videos": len(plan.source), "steps": plan.config.steps,
+                "image_size": plan.config.image_size, "checkpoint": f"{file_stem(ref.name)}-{plan.key}.pt",
+            }
+        elif ref.pretrain is not None:  # its data is the suite's corpus, rendered by `run` first
+            # plan_suite_pretraining already checked its options; only the loop settings are shown here
+            data, settings = _pretrain_settings(suite, i, suite_frame_interval(suite, registry))
+            cfg, _ = split_settings(registry.get("encoder", ref.name), settings)
+            found["pretrain"][ref.name] = {
+                "data": str(data), "videos": None, "steps": cfg.steps, "image_size": cfg.image_size,
+                "checkpoint": f"{file_stem(ref.name)}-<key once the corpus exists>.pt",
+            }
+        try:
+            encoder_spec, encoder = build_encoder(registry, ref, checkpoint)
+            shapes = probe_shapes(encoder, frame_shape, encoder_spec.observation)
+        except CheckpointError as err:
+            raise suite.error(("encoders", i, "checkpoint"), str(err)) from None
+        except (ValueError, TypeError, RuntimeError, OSError) as err:  # OSError: a file an option names
+            raise suite.error(("encoders", i), f"encoder {ref.name!r} with options {ref.options}: {err}") from None
+        found["encoders"][ref.name] = shapes
+        for j, head_ref in enumerate(suite.config.heads):
+            if not suite.config.runs_pair(ref.name, head_ref.name):
+                continue
+            head: HeadSpec = registry.get("head", head_ref.name)
+            try:
+                shape = reduced_shape(head, shapes)
+                head.build(shape, 1)
+            except MissingTapError as err:
+                raise suite.error(
+                    ("heads", j), f"{err}: encoder {ref.name!r} cannot feed head {head_ref.name!r}. Leave the pair "
+                    f"out with `exclude: [{{encoder: {ref.name}, head: {head_ref.name}}}]` (patterns such as "
+                    f"\"{head_ref.name.split('_')[0]}_*\" work), or drop the head"
+                ) from None
+            except (ValueError, TypeError, RuntimeError) as err:
+                raise suite.error(
+                    ("heads", j), f"head {head_ref.name!r} on encoder {ref.name!r} features {shapes}: {err}"
+                ) from None
+            found["features"][f"{ref.name}/{head_ref.name}"] = list(shape)
+    for i, control in enumerate(suite.config.controls):
+        loc = ("controls", i)
+        try:
+            encoder_spec, encoder = build_encoder(registry, control.encoder)
+            shapes = probe_shapes(encoder, frame_shape, encoder_spec.observation)
+            head = registry.get("head", control.head.name)
+            shape = reduced_shape(head, shapes)
+            head.build(shape, 1)
+        except (ValueError, TypeError, RuntimeError) as err:
+            raise suite.error(loc, f"control {control.encoder.name} x {control.head.name}: {err}") from None
+        found["features"][f"{control.encoder.name}/{control.head.name}"] = list(shape)
+    return found
+
+
+def _entry_key(ref: PluginRef) -> str:
+    return json.dumps(ref.identity() if isinstance(ref, EncoderRef) else ref.model_dump(), sort_keys=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class PendingPretraining:
+    """One checkpoint a suite's ``pretrain`` block asks for: its plan, its cache file and the runs it feeds
+    (their indices in the suite's run order)."""
+
+    plan: PretrainPlan
+    path: Path
+    runs: tuple[int, ...]
+
+    def skip_reason(self, runs: list[RunSpec], out: Path, positions: set[int] | None = None) -> str | None:
+        """Why it need not be trained (cached, or every run of ``positions`` using it is finished)."""
+        if self.path.exists():
+            return f"pretrained checkpoint cached, skipped ({self.path})"
+        mine = [i for i in self.runs if positions is None or i in positions]
+        if all(is_finished(run_dir(out, runs[i])) for i in mine):
+            return f"every run using it is finished; not pretraining {self.path.name}"
+        return None
+
+
+def resolve_checkpoints(
+    suite: Suite,
+    registry: PluginRegistry,
+    out: Path,
+    device: str = "cpu",
+    plans: dict[int, PretrainPlan] | None = None,
+) -> tuple[list[RunSpec], list[PendingPretraining]]:
+    """The suite's runs with each encoder's checkpoint file filled in, and the pretrainings behind them.
+
+    An entry's ``checkpoint`` is used as is (identified by its SHA-256). A ``pretrain`` block's
+    checkpoint is ``OUT/checkpoints/<scheme>-<key>.pt``, ``key`` hashing the data fingerprint and the
+    resolved configuration; entries with the same block share one. Nothing is trained here.
+    """
+    plans = plan_suite_pretraining(suite, registry, device) if plans is None else plans
+    weights: dict[str, tuple[str, str]] = {}
+    pending: dict[str, tuple[PretrainPlan, Path]] = {}
+    for i, ref in enumerate(suite.config.encoders):
+        key = _entry_key(ref)
+        if key in weights:
+            continue
+        if ref.checkpoint is not None:
+            path = _checkpoint_file(suite, registry, i)
+            weights[key] = (str(path), f"sha256:{file_digest(path)}")
+        elif i in plans:
+            name = f"{file_stem(ref.name)}-{plans[i].key}"
+            path = Path(out) / CHECKPOINT_DIR / f"{name}.pt"
+            weights[key] = (str(path), name)
+            pending[key] = (plans[i], path)
+    runs = []
+    for run in suite.runs():
+        path, ident = weights.get(_entry_key(run.encoder), (None, None))
+        runs.append(dataclasses.replace(run, checkpoint=path, checkpoint_id=ident))
+    jobs = [
+        PendingPretraining(plan, path, tuple(i for i, r in enumerate(runs) if _entry_key(r.encoder) == key))
+        for key, (plan, path) in pending.items()
+    ]
+    return runs, jobs
+
+
+def prepare_checkpoints(
+    suite: Suite,
+    registry: PluginRegistry,
+    out: Path,
+    device: str = "cpu",
+    console: Console | None = None,
+    plans: dict[int, PretrainPlan] | None = None,
+    positions: set[int] | None = None,
+) -> list[RunSpec]:
+    """The suite's runs with each encoder's checkpoint filled in (:func:`resolve_checkpoints`), pretraining
+    those still missing, one after another.
+
+    A checkpoint is trained (or resumed) only when absent and some run that uses it is not finished, so a
+    rerun skips it. With ``positions`` (indices into the suite's run order: a shard's slice) only the
+    checkpoints those runs need are trained.
+    """
+    console = console or Console(stderr=True)
+    runs, jobs = resolve_checkpoints(suite, registry, out, device, plans)
+    for job in jobs:
+        name = job.plan.spec.name
+        reason = job.skip_reason(runs, out, positions)
+        if reason is not None:
+            console.print(f"{name}: {reason}", highlight=False)
+            continue
+        console.print(f"{name}: pretraining {job.plan.config.steps} steps on {job.plan.data} "
+                      f"({len(job.plan.source)} videos) into {job.path}", highlight=False)
+        run_plan(job.plan, job.path, console=console)
+    return runs
+
+
+def execute_run(
+    spec: RunSpec,
+    registry: PluginRegistry,
+    out: Path,
+    on_episode: Callable[[EpisodeRecord], None] = lambda record: None,
+    device: str = "cpu",
+) -> dict[str, Any]:
+    """Train one run and write its ``result.json`` and ``curves.csv``; returns the result document."""
+    started = time.perf_counter()
+    directory = run_dir(out, spec)
+    if directory.exists() and not is_finished(directory):
+        # an interrupted attempt (killed, Ctrl-C): its partial TensorBoard curve and files would sit beside
+        # the new ones, so the folder starts empty; runs do not resume mid-way
+        shutil.rmtree(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    ref = spec.encoder
+    if (getattr(ref, "checkpoint", None) or getattr(ref, "pretrain", None)) and spec.checkpoint is None:
+        raise ValueError(f"run {run_id(spec)}: encoder {ref.name!r} needs its checkpoint; get the runs from "
+                         "prepare_checkpoints (offenc-bench run does), not Suite.runs()")
+    seed_everything(spec.seed)
+    encoder_spec, encoder = build_encoder(registry, spec.encoder, spec.checkpoint)
+    head: HeadSpec = registry.get("head", spec.head.name)
+    algorithm = registry.get("algorithm", spec.algorithm)
+
+    factory = make_env_factory(registry, spec)
+    probe_env = factory(0)
+    if spec.encoder.backend == "onnxruntime" and not isinstance(encoder, OnnxRuntimeEncoder):
+        # The same frozen weights, exported once per run and run by onnxruntime instead of torch.
+        onnx_file = export_encoder(encoder, directory / "encoder.onnx", probe_env.observation_space.shape[0],
+                                   metadata={"encoder": spec.encoder.name})
+        encoder = load_onnx_encoder(onnx_file)
+    shapes = probe_shapes(encoder, tuple(probe_env.observation_space.shape), encoder_spec.observation)
+    feature_shape = reduced_shape(head, shapes)
+    handed_out = {"probe": probe_env}
+
+    def make_env(index: int) -> Any:
+        # The env built for probing is reused as env 0 so no env is constructed twice.
+        env = handed_out.pop("probe", None) if index == 0 else None
+        return env if env is not None else factory(index)
+
+    job = TrainJob(
+        make_env=make_env,
+        num_envs=spec.num_envs,
+        encoder=encoder.to(device),
+        encoder_spec=encoder_spec,
+        head=head,
+        seed=spec.seed,
+        budget=spec.budget,
+        options={**spec.algorithm_options, **({"env_workers": spec.env_workers} if spec.env_workers else {})},
+        log_dir=directory / "tensorboard",
+        on_episode=on_episode,  # progress only: the episodes are the ones the algorithm returns
+        device=device,
+    )
+    outcome = algorithm.train(job)
+    episodes = list(outcome.episodes)  # one owner: TrainResult.episodes
+    records, evaluation = [], None
+    if outcome.policy is not None:
+        records, evaluation = evaluate_policy(spec, registry, outcome.policy, encoder, head,
+                                              encoder_spec.trainable, device, encoder_spec.observation)
+    probe = None
+    # after training: for e2e this probes the encoder the RL loss trained; a state encoder has no probe
+    if spec.probe is not None and encoder_spec.observation == "frames":
+        probe = probe_encoder(spec, encoder, encoder_spec.trainable, int(probe_env.observation_space.shape[0]),
+                              Path(out) / PROBE_DIR, env_frame_interval(probe_env.metadata), head.tap)
+    result = build_result(
+        run_id=run_id(spec),
+        config=spec.resolved_config(),
+        encoder_shapes=shapes,
+        feature_shape=feature_shape,
+        episodes=episodes,
+        env_steps=outcome.env_steps,
+        iterations=outcome.iterations,
+        wall_time_s=time.perf_counter() - started,
+        extra=outcome.extra,
+        probe=probe,
+        inference_backend=getattr(encoder, "backend", "torch"),
+        records=records,
+        evaluation=evaluation,
+        suite_sha256=file_digest(Path(spec.suite_file), 64) if spec.suite_file else None,
+        encoder_checkpoint=spec.checkpoint_id,
+        encoder_checkpoint_sha256=file_digest(spec.checkpoint, 64) if spec.checkpoint else None,
+        head_tap=head.tap,
+        exclude=[rule.model_dump() for rule in spec.exclude],
+        control=spec.control,
+    )
+    write_result(directory, result, episodes)
+    return result
+
+
+def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, image_size: int,
+                  cache: Path, frame_interval: float | None = None, tap: str = "fmap") -> dict[str, Any]:
+    """The run's linear probe (:func:`offenc_bench.run.probe.run_probe`) of ``tap``, the feature tap its head
+    reads (a board of ``avg2d`` heads is not judged by a ``proj`` no head of it reads).
+
+    A frozen encoder is the same for every head and seed of its entry, so its probe of a tap is computed
+    once and cached in ``cache`` under a hash of the encoder entry, its checkpoint, the tap, the probe
+    settings and rule, the corpus' fingerprint and the image size; an encoder the RL loss trained (``e2e``)
+    is probed every run.
+    The entry's ``references`` are the probe's two reference rows for this corpus, image size and width
+    (:func:`offenc_bench.run.probe_references.cached_references`, cached in ``cache`` too). Clips take frames
+    ``frame_interval`` seconds apart: the env's step, the RL frame stack's time scale.
+    """
+    from offenc_bench.data import open_source
+    from offenc_bench.run.probe import PROBE_TARGETS, RESAMPLES, RIDGES, RULE, run_probe
+    from offenc_bench.run.probe_references import cached_references, encoder_width
+
+    fingerprint = open_source(spec.probe_data).fingerprint()
+    references = cached_references(spec.probe_data, spec.probe.clips, image_size,
+                                   encoder_width(spec.encoder.options, encoder), cache, fingerprint,
+                                   steps=spec.probe.supervised_steps, frame_interval=frame_interval)
+    label = f"encoder {spec.encoder.name}"
+    if trainable:
+        return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
+                            frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap]),
+                "references": references}
+    # what the encoder's probe depends on: not supervised_steps (that is the reference rows'), but the
+    # probe's grid, targets and bootstrap, so a change to them is not served from an old cache file
+    key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
+                      "probe": spec.probe.model_dump(exclude={"supervised_steps"}, exclude_none=True), "rule": RULE,
+                      "ridges": list(RIDGES), "targets": list(PROBE_TARGETS), "resamples": RESAMPLES,
+                      "data": fingerprint,
+                      "image_size": image_size, "frame_interval": frame_interval, "tap": tap}, sort_keys=True)
+    file = cache / f"{file_stem(spec.encoder.name)}-{tap}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
+    if file.is_file():
+        return {**json.loads(file.read_text()), "references": references}
+    probe = run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
+                      frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
+    write_json_atomic(file, probe)
+    return {**probe, "references": references}
+
+
+def reference_group(spec: RunSpec) -> str | None:
+    """Runs with one key read the same probe reference rows (:func:`prepare_probe_references`); None for a
+    run without a probe, or whose reference width is known only once its encoder is built."""
+    if spec.probe is None or spec.control or not spec.encoder.options.get("width"):
+        return None
+    return json.dumps({"probe": spec.probe.model_dump(), "data": spec.probe_data,
+                       "width": spec.encoder.options["width"], "env": spec.env.model_dump()}, sort_keys=True)
+
+
+def prepare_probe_references(spec: RunSpec, registry: PluginRegistry, out: Path) -> None:
+    """Compute (or find) in ``out/probes`` the probe's reference rows that ``spec``'s run will read, so runs
+    started in parallel (the Ray executor) find them cached instead of each training them."""
+    from offenc_bench.data import open_source
+    from offenc_bench.run.probe_references import cached_references, encoder_width
+
+    env = make_env_factory(registry, spec)(0)
+    try:
+        image_size, interval = int(env.observation_space.shape[0]), env_frame_interval(env.metadata)
+    finally:
+        env.close()
+    cached_references(spec.probe_data, spec.probe.clips, image_size, encoder_width(spec.encoder.options),
+                      Path(out) / PROBE_DIR, open_source(spec.probe_data).fingerprint(),
+                      steps=spec.probe.supervised_steps, frame_interval=interval)
+
+
+def evaluate_policy(
+    spec: RunSpec,
+    registry: PluginRegistry,
+    policy: Callable[[Any], torch.Tensor],
+    encoder: torch.nn.Module,
+    head: HeadSpec,
+    trainable: bool,
+    device: str = "cpu",
+    observation: str = "frames",
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Drive the suite's evaluation episodes with the final policy; CARLA route records and the
+    ``evaluation`` block of the result (settings, rule, per-episode events, global record)."""
+    settings = spec.evaluation
+    env_spec = registry.get("env", spec.env.name)
+    max_steps = settings.max_steps or UNLIMITED_STEPS
+
+    def make_env() -> Any:
+        return env_spec.make(routes=list(spec.routes), max_steps=max_steps, reward=spec.reward,
+                             **spec.env.options)
+
+    encoder.eval()  # e2e trains its encoder; evaluation runs it like the frozen ones
+    episodes = run_evaluation(
+        policy, make_env, encoder, head, [r.route_id for r in spec.routes],
+        episodes_per_route=settings.episodes_per_route, from_route_start=settings.start == "route_start",
+        seed=spec.seed, trainable_encoder=trainable, device=device, observation=observation,
+    )
+    by_id = {r.route_id: r for r in spec.routes}
+    records = [route_record(e, i, by_id[e.route_id].leaderboard_length, by_id[e.route_id].length)
+               for i, e in enumerate(episodes)]
+    evaluation = {
+        "rule": f"{RULES}; the final policy's mean action, {settings.episodes_per_route} episode(s) per route "
+                f"from {'its start' if settings.start == 'route_start' else 'a random spawn'}, "
+                f"{'until the route ends' if settings.max_steps is None else f'at most {max_steps} steps'}",
+        "settings": settings.model_dump(),
+        "episodes": [dataclasses.asdict(e) for e in episodes],
+        "global_record": global_record(records),
+    }
+    return records, evaluation
