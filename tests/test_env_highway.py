@@ -196,6 +196,18 @@ def test_same_seed_same_episode_different_seeds_different_spawns():
     assert np.array_equal(first, again)
 
 
+def test_driving_into_a_car_is_a_vehicle_collision():
+    env = HighwayDrivingEnv(routes=[straight_route()], image_size=16, **QUIET)
+    env.reset(seed=0)
+    ego, lane = env.ego, env.layout.lane_at(env.ego.d)
+    # a stopped car 0.2 m ahead of the ego's bumper: no brakes stop 8 m/s within one step
+    colour = env.renderer.appearance.traffic[0]
+    env.road.vehicles.append(StoppedVehicle(env.road, lane, ego.s + ego.LENGTH + 0.2, 0.0, colour))
+    rewards, infos, terminated, _ = run(env, lambda e: np.zeros(1, np.float32), 5)
+    assert terminated and infos[-1]["collision"] == 1 and rewards[-1] == -30.0
+    assert infos[-1]["collision_with"] == "vehicle"
+
+
 def test_reset_can_pick_the_route():
     env = HighwayDrivingEnv(image_size=16)
     assert env.reset(seed=0, options={"route_id": "35"})[1]["route_id"] == "35"

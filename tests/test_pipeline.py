@@ -86,9 +86,9 @@ def test_auto_overlaps_frozen_cpu_runs_and_not_e2e(tmp_path, monkeypatch):
     job, _ = make_job(tmp_path, num_envs=4, budget=Budget(env_steps=4 * 32))
     assert ppo.train(job).extra["pipeline"] == "sequential"
     monkeypatch.setenv(ppo.PIPELINE_ENV_VAR, "fast")
-    with pytest.raises(ValueError, match="OFFENC_BENCH_PIPELINE must be 'auto', 'sequential' or 'overlapped'"):
+    with pytest.raises(ValueError, match=r"\$OFFENC_BENCH_PIPELINE must be one of 'auto', 'sequential', 'overlapped', got 'fast'"):
         ppo.train(make_job(tmp_path, num_envs=4)[0])
-    with pytest.raises(ValueError, match="'pipeline' must be 'auto', 'sequential' or 'overlapped'"):
+    with pytest.raises(ValueError, match="ppo option 'pipeline' must be one of 'auto', 'sequential', 'overlapped' or null, got 'threads'"):
         ppo.resolve_options({"pipeline": "threads"})
 
 

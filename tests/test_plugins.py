@@ -33,8 +33,12 @@ def _encoder_plugin(name: str, *names: str) -> types.ModuleType:
 
 
 def test_public_api_names_are_exported():
-    for name in ("hookimpl", "EncoderSpec", "HeadSpec", "EnvSpec", "AlgorithmSpec"):
-        assert hasattr(offenc_bench, name)
+    from offenc_bench import contracts, hookspecs
+
+    assert {"hookimpl", "EncoderSpec", "HeadSpec", "EnvSpec", "AlgorithmSpec"} <= set(offenc_bench.__all__)
+    for name in ("EncoderSpec", "HeadSpec", "EnvSpec", "AlgorithmSpec"):
+        assert getattr(offenc_bench, name) is getattr(contracts, name)  # the contracts themselves, not copies
+    assert offenc_bench.hookimpl.project_name == hookspecs.PROJECT_NAME == "offenc_bench"
 
 
 def test_one_module_registers_several_specs_with_provenance():

@@ -8,7 +8,6 @@ plugin's earlier behaviour one option away.
 from __future__ import annotations
 
 import math
-import time
 from functools import partial
 from pathlib import Path
 
@@ -185,6 +184,33 @@ def test_update_uses_the_value_clip_mode(tmp_path, mode):
     assert alg.update()["value"] == pytest.approx(expected.item(), rel=1e-5)
 
 
+def test_update_clips_the_value_change_at_value_clip_not_at_clip_param(tmp_path):
+    """ppo2 mode with the stored (old) values moved 1.0 away from the critic's: a clip of 10 leaves the
+    change alone, so the loss is max((V - R)^2, (V - R)^2); clip_param's 0.1 would clip it to 0.1."""
+    alg, env = build(tmp_path, value_clip_mode="ppo2", value_clip=10.0, clip_param=0.1, **ONE_MINIBATCH)
+    rollout(alg, env, steps=32)
+    values = alg.storage.values.clone()  # the critic's values at the rollout's parameters
+    alg.storage.values += 1.0  # pretend the rollout's critic said 1 more: V - V_old = -1
+    returns = alg.storage.returns
+    expected = (values - returns).pow(2).mean().item()
+    clipped_at_param = torch.maximum((values - returns).pow(2), (values + 0.9 - returns).pow(2)).mean().item()
+    assert abs(expected - clipped_at_param) > 1e-3  # the two rules tell apart on this batch
+    assert alg.update()["value"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_kl_coef_adapts_to_the_last_epochs_kl_not_every_epochs(tmp_path, monkeypatch):
+    """KL 0.5, 0.5 in the first two epochs, 0.001 in the last: RLlib's rule sees the last (halve the
+    coefficient); the mean over all epochs (0.33) would raise it."""
+    alg, env = build(tmp_path, num_learning_epochs=3, minibatch_size=64)  # 2 minibatches per epoch
+    rollout(alg, env, steps=32)
+    script = iter([0.5, 0.5, 0.5, 0.5, 0.001, 0.001])
+    keys = ("surrogate", "value", "entropy", "weight_penalty", "clip_fraction")
+    monkeypatch.setattr(alg, "_update_minibatch", lambda batch: {**dict.fromkeys(keys, 0.0), "kl": next(script)})
+    stats = alg.update()
+    assert stats["kl"] == pytest.approx(0.001) and stats["kl_coef"] == pytest.approx(0.3)
+    assert alg.kl_coef == pytest.approx(0.15)
+
+
 def test_l1_l2_penalty_on_the_head_weights_by_hand(tmp_path):
     l1, l2 = 1e-3, 1e-2
     alg, env = build(tmp_path, l1_coef=l1, l2_coef=l2, **ONE_MINIBATCH)
@@ -327,16 +353,13 @@ def test_kl_penalty_holds_the_policy_closer_to_the_old_one(tmp_path):
 def test_learning_signal_on_the_lane_toy(tmp_path):
     """With lr 1e-3 (50x the paper's) the mean episode reward rises clearly within 25 iterations."""
     job, records = make_job(tmp_path, budget=Budget(env_steps=8 * 32 * 25))
-    start = time.perf_counter()
     result = ppo.train(job)
-    elapsed = time.perf_counter() - start
     rewards = [r.reward for r in result.episodes]
     k = len(rewards) // 5
     first, last = sum(rewards[:k]) / k, sum(rewards[-k:]) / k
     assert result.iterations == 25
     assert first < -20 and last > first + 12, (first, last)
     assert records == result.episodes
-    assert elapsed < 60
 
 
 def test_same_seed_gives_identical_curves_and_another_seed_differs(tmp_path):

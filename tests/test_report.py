@@ -14,7 +14,6 @@ from report_synthetic import write_matrix, write_run
 from offenc_bench.cli import main
 from offenc_bench.report import load as load_module
 from offenc_bench.report.build import ReportError, Settings, build_report
-from offenc_bench.report.stats import last_window_means, median_over, run_window
 from offenc_bench.results.schema import canonical_digest
 
 TINY_SUITE = """
@@ -137,8 +136,10 @@ def test_paper_view_cell_is_the_median_over_seeds_of_last_window_means(matrix, t
             json.loads(p.read_text())
             for p in sorted((matrix / "synthetic").glob(f"{encoder}-{head}-s*/result.json"))
         ]
-        cells = [last_window_means(r["episodes"], run_window(len(r["episodes"])))["reward"] for r in results]
-        assert rows[(encoder, head)]["reward"] == pytest.approx(median_over(cells))
+        # by hand: 60 episodes -> the last 20 (a third, below the 100-episode window); two seeds -> their mean
+        cells = [sum(e["reward"] for e in r["episodes"][-20:]) / 20 for r in results]
+        assert [len(r["episodes"]) for r in results] == [60, 60]
+        assert rows[(encoder, head)]["reward"] == pytest.approx((cells[0] + cells[1]) / 2)
         assert rows[(encoder, head)]["seeds"] == 2
 
 

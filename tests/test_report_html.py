@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -35,28 +33,13 @@ FLAGS = (
 )  # no name resolves: offline
 
 
-def _apt(*args: str) -> subprocess.CompletedProcess:
-    env = os.environ | {"DEBIAN_FRONTEND": "noninteractive"}
-    return subprocess.run(["apt-get", *args], capture_output=True, text=True, env=env, timeout=900)
-
-
 @pytest.fixture(scope="session")
 def chromium() -> tuple[Path, Path]:
-    """Chromium and its driver, installed with apt if missing (``apt-get update`` first if needed)."""
+    """Chromium and its driver: installed by ``.ci/run`` in CI (tests install nothing); elsewhere this test
+    fails with the command that installs them, rather than passing without having looked at the page."""
     if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
-        if shutil.which("apt-get") is None or os.geteuid() != 0:
-            pytest.fail(
-                "headless Chromium is missing: run `apt-get install -y --no-install-recommends chromium "
-                "chromium-driver` as root (Debian)"
-            )
-        packages = ("install", "-y", "--no-install-recommends", "chromium", "chromium-driver")
-        done = _apt(*packages)
-        if done.returncode != 0:  # a clean machine has no package lists yet
-            _apt("update")
-            done = _apt(*packages)
-        assert done.returncode == 0, (
-            f"apt-get install chromium failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}"
-        )
+        pytest.fail("headless Chromium is missing: run `apt-get install -y --no-install-recommends chromium "
+                    "chromium-driver` as root (Debian; `.ci/run` does this), then rerun the tests")
     return CHROMIUM, CHROMEDRIVER
 
 

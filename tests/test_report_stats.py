@@ -23,6 +23,25 @@ from offenc_bench.report.stats import (
 )
 
 
+def test_iqm_is_the_25_percent_trimmed_mean_on_a_skewed_array():
+    # An asymmetric oracle: the median (1.5), a 20% trim (10.5) and the mean (132.875) all differ from it.
+    values = [0.0, 1000.0, 0.0, 2.0, 50.0, 0.0, 10.0, 1.0]  # sorted: 0 0 | 0 1 2 10 | 50 1000
+    assert iqm(values) == pytest.approx((0 + 1 + 2 + 10) / 4)
+    # n = 12: a quarter is 3 values each side
+    twelve = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 100.0, 200.0, 400.0]
+    assert iqm(twelve) == pytest.approx(sum([4.0, 5.0, 6.0, 7.0, 8.0, 9.0]) / 6)
+
+
+def test_the_bootstrap_resamples_within_each_stratum_never_across():
+    # Each stratum is constant: a stratified resample always holds four 0s and four 10s, so every
+    # bootstrap mean is 5 and the interval is exactly (5, 5); resampling the pooled runs would spread it.
+    low, high = stratified_bootstrap_ci([[0.0] * 4, [10.0] * 4], np.mean, n_resamples=300)
+    assert low == pytest.approx(5.0) and high == pytest.approx(5.0)
+    # unequal strata: the statistic is over all values, each stratum keeping its size
+    low, high = stratified_bootstrap_ci([[0.0] * 2, [10.0] * 6], np.mean, n_resamples=300)
+    assert low == pytest.approx(7.5) and high == pytest.approx(7.5)
+
+
 def test_iqm_of_fixed_arrays():
     assert iqm(np.arange(1, 9)) == 4.5  # drops 1, 2 and 7, 8: mean of 3..6
     assert iqm([-100.0, 1, 2, 3, 4, 5, 6, 1000.0]) == 3.5  # the outliers and the next ones go
@@ -34,16 +53,18 @@ def test_iqm_of_fixed_arrays():
 @pytest.mark.parametrize("statistic", [np.mean, iqm], ids=["mean", "iqm"])
 def test_stratified_bootstrap_ci_covers_the_true_value(statistic):
     # Three routes with runs ~ N(-1, 1), N(0, 1), N(1, 1), ten each: the pooled distribution is
-    # symmetric about 0, so both its mean and its IQM are 0. Nominal 95%: expect >= 90 of 100 to cover.
+    # symmetric about 0, so both its mean and its IQM are 0.
+    # Percentile intervals of 30 runs cover a little under nominal (~93% here): 300 datasets put the
+    # bounds 85% and 99% several standard errors (1.5 points) away from it, so the test is not at an edge.
     rng = np.random.default_rng(12345)
     covered, widths = 0, []
-    for dataset in range(100):
+    for dataset in range(300):
         strata = [rng.normal(centre, 1.0, size=10) for centre in (-1.0, 0.0, 1.0)]
         low, high = stratified_bootstrap_ci(strata, statistic, n_resamples=500, seed=dataset)
         covered += low <= 0.0 <= high
         widths.append(high - low)
-    assert covered >= 90, f"{covered}/100 intervals covered the true value"
-    assert covered <= 99  # an interval that always covers is too wide to be a 95% interval
+    assert covered >= 255, f"{covered}/300 intervals covered the true value"
+    assert covered <= 297  # an interval that always covers is too wide to be a 95% interval
     # The standard error of a 30-run mean of this design is sqrt(1/30) = 0.18: a 95% interval ~0.7 wide.
     assert 0.4 < float(np.median(widths)) < 1.1
 

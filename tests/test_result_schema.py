@@ -31,7 +31,18 @@ def test_written_results_round_trip(tmp_path):
     result, episodes = document()
     write_result(tmp_path, result, episodes)
     assert load_result(tmp_path) == result
-    assert result["digest"] == canonical_digest(result)
+    assert result["digest"].startswith("sha256:") and len(result["digest"]) == 7 + 64
+
+
+def test_the_digest_is_sha256_of_the_sorted_compact_json_without_the_digest():
+    import hashlib
+
+    # The canonical form, written out by hand: keys sorted, no spaces, UTF-8, the digest itself left out.
+    text = '{"a":[1.5,"é"],"b":{"c":null,"d":true},"schema_version":2}'
+    expected = "sha256:" + hashlib.sha256(text.encode("utf-8")).hexdigest()
+    document = {"schema_version": 2, "b": {"d": True, "c": None}, "a": [1.5, "é"], "digest": "sha256:whatever"}
+    assert canonical_digest(document) == expected
+    assert canonical_digest({**document, "b": {"c": None, "d": False}}) != expected  # any value counts
 
 
 def test_an_edited_result_is_refused_naming_the_file(tmp_path):

@@ -106,6 +106,29 @@ def test_info_nce_leaves_keys_of_the_querys_own_video_out():
     assert torch.isfinite(q.grad).all()
 
 
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_moco_pairs_each_query_with_the_key_of_its_other_clip(symmetric):
+    """Temporal persistency: the positive of q(clips_i) is k(positives_i), a different clip of the video.
+    A by-hand InfoNCE (no queue, no videos) is the oracle; pairing a query with its own clip's key would
+    make each positive logit exactly 1 / temperature and the loss something else."""
+    torch.manual_seed(0)
+    encoder = spec_of("moco").build(width=8)
+    objective = moco.MoCoObjective(encoder, {"queue_size": 0, "symmetric": symmetric})
+    clips, positives = torch.rand(4, 3, 4, 16, 16), torch.rand(4, 3, 4, 16, 16)
+    loss, _ = objective({"clips": clips, "positives": positives})
+    with torch.no_grad():
+        def nce(query_clips, key_clips):
+            q = F.normalize(encoder(query_clips)["proj"], dim=1)
+            k = F.normalize(objective.key_encoder(key_clips)["proj"], dim=1)
+            return F.cross_entropy(q @ k.T / 0.1, torch.arange(4))
+        expected = nce(clips, positives)
+        if symmetric:
+            expected = 0.5 * (expected + nce(positives, clips))
+        own = nce(clips, clips)
+    assert abs(expected.item() - own.item()) > 1e-3  # the two pairings tell apart here
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
 def test_moco_queue_keeps_each_keys_video_and_masks_it():
     objective = moco.build_objective(moco.build(**TINY), {"queue_size": 6})
     batch = blob_batch(0, "pair", batch_size=4)
