@@ -7,6 +7,7 @@ import json
 import textwrap
 
 import pytest
+from driving_helpers import TINY_SUITE
 
 from offenc_bench.cli import main
 from offenc_bench.plugins import PluginError, build_registry
@@ -41,19 +42,7 @@ def make_model():
 NOT_A_SPEC = 3
 '''
 
-SUITE = """\
-suite: classpath
-routes: {file: routes_training.xml, ids: ["31"]}
-env: {name: highway, options: {image_size: 32}}
-episode: {max_steps: 10}
-encoders: [ENCODER]
-heads: [avg1d_s]
-algorithm: {name: ppo, options: {num_steps_per_env: 8}}
-seeds: [0]
-num_envs: 2
-budget: {episodes: 1}
-evaluation: {max_steps: 20}
-"""
+SUITE = TINY_SUITE.replace("SUITE", "classpath")
 
 
 @pytest.fixture

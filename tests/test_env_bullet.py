@@ -13,6 +13,7 @@ import re
 
 import numpy as np
 import pytest
+from driving_helpers import run, straight_route
 from offenc_bench_plugins.envs.bullet import BulletDrivingEnv, make_env
 from offenc_bench_plugins.envs.bullet_look import Appearance, paint_atlas, sample_appearance
 from offenc_bench_plugins.envs.bullet_scene import SceneBuilder
@@ -20,7 +21,6 @@ from offenc_bench_plugins.envs.bullet_sheet import pure_pursuit
 from offenc_bench_plugins.envs.bullet_traffic import Car
 
 from offenc_bench import RewardCoefficients
-from offenc_bench.suite.routes import Route
 
 QUIET = {"traffic": 0.0, "spawn_jitter": 0.0}
 BARE = {**QUIET, "parked": 0.0, "roadside": 0.0}
@@ -37,11 +37,6 @@ INFO_KEYS = {
 STATE_KEYS = {"lateral_offset", "heading_error", "curvature_ahead", "gap_ahead", "lane", "s", "d", "speed", "steering"}
 
 
-def straight_route(length: float = 1000.0) -> Route:
-    """A straight road along +x: two waypoints ``length`` metres apart with the same yaw."""
-    return Route("straight", "test", np.array([[0.0, 0.0, 0.0], [length, 0.0, 0.0]]), "test")
-
-
 def wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
@@ -56,22 +51,6 @@ def keep_lane(env: BulletDrivingEnv) -> np.ndarray:
 
 def no_steering(env: BulletDrivingEnv) -> np.ndarray:
     return np.zeros(1, np.float32)
-
-
-def run(env: BulletDrivingEnv, policy, steps: int) -> tuple[list[float], list[dict], bool, bool]:
-    """Step ``policy(env)`` until the episode ends or ``steps`` pass.
-
-    Returns (rewards, infos, terminated, truncated) of the steps taken.
-    """
-    rewards, infos = [], []
-    terminated = truncated = False
-    for _ in range(steps):
-        _, reward, terminated, truncated, info = env.step(policy(env))
-        rewards.append(reward)
-        infos.append(info)
-        if terminated or truncated:
-            break
-    return rewards, infos, terminated, truncated
 
 
 def reset_in_lane(env: BulletDrivingEnv, lane: int) -> None:

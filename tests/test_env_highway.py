@@ -12,6 +12,7 @@ import re
 
 import numpy as np
 import pytest
+from driving_helpers import run, straight_route
 from offenc_bench_plugins.envs.highway import HighwayDrivingEnv, StoppedVehicle, make_env
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry, RouteNetwork
 from offenc_bench_plugins.envs.topdown_render import EGO_COLOUR, GROUND, TRAFFIC_COLOURS
@@ -21,11 +22,6 @@ from offenc_bench.suite.routes import Route, load_routes, packaged_route_file
 
 QUIET = {"traffic": 0.0, "spawn_jitter": 0.0}
 INFO_KEYS = {"lane_invasion", "collision", "route_id", "route_completion", "distance_m"}
-
-
-def straight_route(length: float = 1000.0) -> Route:
-    """A straight road along +x: two waypoints ``length`` metres apart with the same yaw."""
-    return Route("straight", "test", np.array([[0.0, 0.0, 0.0], [length, 0.0, 0.0]]), "test")
 
 
 def wrap(angle: float) -> float:
@@ -48,22 +44,6 @@ def keep_lane(env: HighwayDrivingEnv) -> np.ndarray:
     kappa = k_ref - 0.15 * (ego.d - offset) - 0.8 * heading_error
     slip = math.asin(max(-1.0, min(1.0, kappa * ego.LENGTH / 2)))
     return np.array([math.atan(2 * math.tan(slip)) / ego.max_steer], dtype=np.float32)
-
-
-def run(env: HighwayDrivingEnv, policy, steps: int) -> tuple[list[float], list[dict], bool, bool]:
-    """Step ``policy(env)`` until the episode ends or ``steps`` pass.
-
-    Returns (rewards, infos, terminated, truncated) of the steps taken.
-    """
-    rewards, infos = [], []
-    terminated = truncated = False
-    for _ in range(steps):
-        _, reward, terminated, truncated, info = env.step(policy(env))
-        rewards.append(reward)
-        infos.append(info)
-        if terminated or truncated:
-            break
-    return rewards, infos, terminated, truncated
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from driving_helpers import TINY_SUITE
 from onnx import TensorProto, helper
 
 from offenc_bench.plugins import get_registry
@@ -163,19 +164,7 @@ def test_garbage_and_missing_files(tmp_path):
         load_onnx_encoder(tmp_path / "missing.onnx")
 
 
-SUITE = """\
-suite: backend
-routes: {file: routes_training.xml, ids: ["31"]}
-env: {name: highway, options: {image_size: 32}}
-episode: {max_steps: 10}
-encoders: [ENCODER]
-heads: [avg1d_s]
-algorithm: {name: ppo, options: {num_steps_per_env: 8}}
-seeds: [0]
-num_envs: 2
-budget: {episodes: 1}
-evaluation: {max_steps: 20}
-"""
+SUITE = TINY_SUITE.replace("SUITE", "backend")
 
 
 def test_suite_can_run_a_frozen_encoder_on_onnxruntime_and_says_so(tmp_path):

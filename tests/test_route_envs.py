@@ -15,6 +15,7 @@ import re
 import gymnasium
 import numpy as np
 import pytest
+from driving_helpers import run, straight_route
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from offenc_bench_plugins.envs.common import RouteEnvMaker
 from offenc_bench_plugins.envs.route_env import RouteDrivingEnv
@@ -22,7 +23,6 @@ from offenc_bench_plugins.envs.route_env import RouteDrivingEnv
 from offenc_bench import RewardCoefficients
 from offenc_bench.plugin_utils import STATE_KEYS
 from offenc_bench.plugins import build_registry, get_registry
-from offenc_bench.suite.routes import Route
 from offenc_bench.testing import check_env
 
 QUIET = {"traffic": 0.0, "spawn_jitter": 0.0}
@@ -49,24 +49,6 @@ def env_name(request) -> str:
 
 def make(name: str, **kwargs) -> RouteDrivingEnv:
     return _route_env_class(name)(**{"image_size": 16, **kwargs})
-
-
-def straight_route(length: float = 1000.0) -> Route:
-    """A straight road along +x: two waypoints ``length`` metres apart with the same yaw."""
-    return Route("straight", "test", np.array([[0.0, 0.0, 0.0], [length, 0.0, 0.0]]), "test")
-
-
-def run(env: RouteDrivingEnv, policy, steps: int) -> tuple[list[float], list[dict], bool, bool]:
-    """Step ``policy(env)`` until the episode ends or ``steps`` pass: (rewards, infos, terminated, truncated)."""
-    rewards, infos = [], []
-    terminated = truncated = False
-    for _ in range(steps):
-        _, reward, terminated, truncated, info = env.step(policy(env))
-        rewards.append(reward)
-        infos.append(info)
-        if terminated or truncated:
-            break
-    return rewards, infos, terminated, truncated
 
 
 def no_steering(env: RouteDrivingEnv) -> np.ndarray:
