@@ -384,11 +384,12 @@ def _validate(registry, args) -> int:
     found = check_suite(suite, registry)
     runs = suite.runs()
     c = suite.config
-    cells = len(runs) // len(c.seeds)
+    cells = sum(not r.control for r in runs) // len(c.seeds)  # the matrix; controls are rows of their own
     left_out = len(c.encoders) * len(c.heads) - cells
     pairs = f"{len(c.encoders)} encoders x {len(c.heads)} heads"
     pairs = f"({pairs} - {left_out} excluded pairs)" if left_out else pairs
-    print(f"{args.suite}: valid suite {c.suite!r}: {len(runs)} runs ({pairs} x {len(c.seeds)} seeds) "
+    controls = f" + {len(c.controls)} control{'s' if len(c.controls) != 1 else ''}" if c.controls else ""
+    print(f"{args.suite}: valid suite {c.suite!r}: {len(runs)} runs ({pairs}{controls} x {len(c.seeds)} seeds) "
           f"on {c.env.name}, routes "
           f"{', '.join(suite.config.routes.ids)}")
     print(f"  frame {tuple(found['frame_shape'])}")

@@ -262,7 +262,10 @@ class TrainJob:
         head: the head spec (reduce + network factory).
         seed: the run's seed; the algorithm seeds torch, numpy and the envs from it.
         budget: when to stop.
-        options: algorithm options (the algorithm's defaults overlaid with the suite's).
+        options: algorithm options (the algorithm's defaults overlaid with the suite's), plus
+            ``env_workers`` (an int) when the suite's ``resources.env_workers`` asks for env subprocesses:
+            a runtime setting, never part of a run id, which an algorithm hands to
+            :class:`~offenc_bench.rl.vecenv.EncodedVecEnv` (its ``validate`` sees it too).
         log_dir: a directory the algorithm may write logs into (TensorBoard, checkpoints).
         on_episode: called once per finished episode, in order; drives progress bars (the result file's
             episodes are the ones :class:`TrainResult` returns).

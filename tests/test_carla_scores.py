@@ -162,3 +162,24 @@ def test_route_length_is_the_leaderboards_and_the_centre_line_is_kept(tmp_path):
     # a packaged route: the straight lines between its 11 waypoints are shorter than the curved centre line
     town01 = select_routes("routes_training.xml", ["0"])[0]
     assert town01.leaderboard_length == pytest.approx(737.42, abs=0.01) and town01.length > 745.0
+
+
+def test_infractions_are_written_as_the_leaderboard_writes_them():
+    """The texts of each infraction list, word for word (what a CARLA results parser reads)."""
+    lane = {"kind": "lane_invasion", "count": 2, "step": 4, "distance_m": 3.25, "route_completion": 0.0}
+    events = [collision("vehicle", step=7), collision("layout", step=9), collision(None, step=11), lane]
+    record = route_record(episode(events=events, terminated=True, outside=2.0, distance=40.0, completion=0.02),
+                          index=0, route_length_m=1000.0)
+    infractions = record["infractions"]
+    assert infractions["collisions_vehicle"] == ["Agent collided against a vehicle at step 7, 8.0 m driven"]
+    assert infractions["collisions_layout"] == [
+        "Agent collided against the barrier (layout) at step 9, 8.0 m driven",
+        "Agent collided against an object at step 11, 8.0 m driven",
+    ]
+    assert infractions["lane_invasions"] == ["Agent crossed a lane marking at step 4, 3.2 m driven"] * 2
+    assert infractions["outside_route_lanes"] == [
+        "Agent went outside its route lanes for about 2.0 meters (5.00% of the completed route)"]
+    assert record["status"] == "Failed - Agent collided" and infractions["route_timeout"] == []
+    # penalties: vehicle 0.60, layout 0.65 twice, outside lanes 5%
+    assert record["scores"]["score_penalty"] == pytest.approx(0.60 * 0.65 * 0.65 * 0.95, abs=1e-6)
+    assert record["meta"] == {"route_length": 1000.0, "distance_m": 40.0, "steps": 400, "reward": -8.0}

@@ -6,6 +6,7 @@ import re
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from offenc_bench.plugins import PLUGINS_ENV_VAR, build_registry
@@ -41,6 +42,12 @@ def test_readme_encoder_plugin_installs_and_registers(tmp_path, monkeypatch):
     encoder = registry.get("encoder", "tiny").build(channels=16)
     taps = encoder(torch.rand(2, 3, 4, 64, 64))
     assert taps["fmap"].shape == (2, 16, 1, 8, 8) and taps["proj"].shape == (2, 64)
+    # the README's plugin keeps the contracts, its spec pickles, and it refuses a bad option in one line
+    from offenc_bench.testing import check_encoder
+
+    assert check_encoder(registry.get("encoder", "tiny"), {"channels": 8}) == []
+    with pytest.raises(ValueError, match=r"^tiny option 'channels' must be a positive integer, got 0$"):
+        registry.get("encoder", "tiny").build(channels=0)
 
     monkeypatch.setenv(PLUGINS_ENV_VAR, "")  # built-ins only: the third party is not loaded
     assert "tiny" not in build_registry().names("encoder")

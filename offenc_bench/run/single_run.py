@@ -127,6 +127,11 @@ def reduced_shape(head: HeadSpec, shapes: dict[str, list[int]]) -> tuple[int, ..
     return tuple(head.reduce(taps).shape[1:])
 
 
+def job_options(spec: RunSpec) -> dict[str, Any]:
+    """``TrainJob.options``: the suite's algorithm options, plus the runtime ``env_workers`` when asked for."""
+    return {**spec.algorithm_options, **({"env_workers": spec.env_workers} if spec.env_workers else {})}
+
+
 def _schemes(registry: PluginRegistry) -> str:
     return ", ".join(n for n in registry.names("encoder") if registry.get("encoder", n).pretrain is not None)
 
@@ -276,8 +281,8 @@ def check_suite(
             raise suite.error(("corpus", "fps"), str(err)) from None
     algorithm = registry.get("algorithm", spec.algorithm)
     if algorithm.validate is not None:
-        try:
-            algorithm.validate(spec.algorithm_options)
+        try:  # the options exactly as the run will pass them (TrainJob.options)
+            algorithm.validate(job_options(spec))
         except (ValueError, TypeError) as err:
             raise suite.error(("algorithm", "options"), str(err)) from None
     # fail now, not after the first run has trained (unless `run` is yet to render the probe's corpus)
@@ -499,7 +504,7 @@ def execute_run(
         head=head,
         seed=spec.seed,
         budget=spec.budget,
-        options={**spec.algorithm_options, **({"env_workers": spec.env_workers} if spec.env_workers else {})},
+        options=job_options(spec),
         log_dir=directory / "tensorboard",
         on_episode=on_episode,  # progress only: the episodes are the ones the algorithm returns
         device=device,

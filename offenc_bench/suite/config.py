@@ -638,6 +638,13 @@ def load_suite(
         checks += [(kind, getattr(c, kind).name, ("controls", i, kind))
                    for i, c in enumerate(config.controls) for kind in ("encoder", "head")]
         checks += [("algorithm", config.algorithm.name, ("algorithm", "name"))]
+        heads = [(("heads", j), h) for j, h in enumerate(config.heads)]
+        heads += [(("controls", i, "head"), c.head) for i, c in enumerate(config.controls)]
+        for loc, head in heads:
+            if head.options:  # HeadSpec takes none: they would be silently dropped
+                raise fail((*loc, "options"), f"head {head.name!r} takes no options (a head's sizes are its "
+                           "name, e.g. avg2d_s or avg2d_xl); remove them, or register a head with those "
+                           "settings under a name of its own")
         for kind, name, loc in checks:
             if is_class_path(name):  # imported here, so a bad one is blamed on its line
                 try:
