@@ -75,6 +75,10 @@ class EncodedVecEnv(VecEnv):
         threads: torch threads of each process while overlapped (set here, restored by :meth:`close`).
         observation: what the encoder reads: ``"frames"`` (4-frame clips) or ``"state"`` (each env's
             ``info["driving_state"]``; a frozen encoder only).
+        env_workers: step the envs in that many forked subprocesses (:mod:`offenc_bench.rl.env_worker`),
+            each a contiguous slice of the envs, while this process stacks the frames and encodes all envs
+            in one batch (the pipeline is then sequential); the same episodes as in-process stepping. 0
+            (default): in this process. An algorithm passes on ``TrainJob.options["env_workers"]``.
 
     Tensors returned by :meth:`step` and :meth:`get_observations` are fresh each step and never modified
     afterwards (rsl-rl keeps a reference to the observation until after the next step). Called outside

@@ -106,9 +106,13 @@ from offenc_bench.plugin_utils import (
 from offenc_bench_plugins.envs.common import (
     RouteEnvMaker,
     check_episode_args,
+    last_frame,
+    pick_route,
     register_gymnasium_env,
     resolve_routes,
     state_vector,
+    steering,
+    step_outcome,
 )
 
 ENV_ID = "offenc_bench/Carla-v0"
@@ -423,14 +427,7 @@ class CarlaDrivingEnv(gymnasium.Env):
         route_id = options.pop("route_id", None)
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: route_id")
-        ids = [r.route_id for r in self.routes]
-        if route_id is None:
-            index = int(self.np_random.integers(len(self.routes)))
-        elif str(route_id) in ids:
-            index = ids.index(str(route_id))
-        else:
-            raise ValueError(f"route_id {route_id!r} is not one of {ids}")
-        self.route = route = self.routes[index]
+        self.route = route = self.routes[pick_route(self.routes, route_id, self.np_random)]
         o, carla = self.options, self.carla
         try:
             self._destroy_actors()
@@ -460,15 +457,13 @@ class CarlaDrivingEnv(gymnasium.Env):
     def step(self, action: Any):
         if self.ego is None:
             raise RuntimeError("call reset() before step()")
-        command = np.asarray(action, dtype=np.float64).reshape(-1)
-        if command.size != 1 or not np.isfinite(command[0]):
-            raise ValueError(f"action must be one finite steering value in [-1, 1], got {action!r}")
+        command = steering(action)
         o, carla = self.options, self.carla
         try:
             speed = self._ego_speed()
             throttle, brake = self.controller(speed, self._gap_ahead())
             # Our action is positive to the left (right-handed); CARLA's steer is positive to the right.
-            steer = -float(np.clip(command[0], -1.0, 1.0)) * o["max_steer"]
+            steer = -command * o["max_steer"]
             self.ego.apply_control(carla.VehicleControl(throttle=throttle, steer=steer, brake=brake))
             frame = self.world.tick(o["timeout"])
             self._frame = self._camera_frame(frame)
@@ -480,19 +475,14 @@ class CarlaDrivingEnv(gymnasium.Env):
         self._odometer += math.hypot(xy[0] - self._last_xy[0], xy[1] - self._last_xy[1])
         self._last_xy = xy
         self._s_best = max(self._s_best, self._progress.update(*xy))
-        c = self.reward_coefficients
-        reward = float(c.lane_invasion * invasions + c.collision * collision)
-        terminated = bool(collision)
         at_end = self._s_best >= self.route.length - 2.0
-        truncated = not terminated and (self._steps >= self.max_steps or at_end)
+        reward, terminated, truncated = step_outcome(self.reward_coefficients, invasions, collision, self._steps,
+                                                     self.max_steps, at_end)
         return self._frame, reward, terminated, truncated, self._info(invasions, collision)
 
     def render(self) -> np.ndarray | None:
         """The last observation (``render_mode="rgb_array"``); None without a render mode."""
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() without render_mode; construct with render_mode='rgb_array'")
-            return None
-        return None if self._frame is None else self._frame.copy()
+        return last_frame(self.render_mode, self._frame)
 
     def close(self) -> None:
         """Destroy this env's actors, give the server back its original settings, free the server."""

@@ -61,6 +61,42 @@ def check_episode_args(
     return int(max_steps), reward or RewardCoefficients()
 
 
+def pick_route(routes: Sequence[Route], route_id: Any, rng: np.random.Generator) -> int:
+    """The index of the episode's route: ``route_id``'s (a reset option), else one drawn from ``rng``."""
+    if route_id is None:
+        return int(rng.integers(len(routes)))
+    ids = [r.route_id for r in routes]
+    if str(route_id) not in ids:
+        raise ValueError(f"route_id {route_id!r} is not one of {ids}")
+    return ids.index(str(route_id))
+
+
+def steering(action: Any) -> float:
+    """The one steering value of an action, clipped to [-1, 1]; ``ValueError`` for anything else."""
+    command = np.asarray(action, dtype=np.float64).reshape(-1)
+    if command.size != 1 or not np.isfinite(command[0]):
+        raise ValueError(f"action must be one finite steering value in [-1, 1], got {action!r}")
+    return float(np.clip(command[0], -1.0, 1.0))
+
+
+def last_frame(render_mode: str | None, frame: np.ndarray | None) -> np.ndarray | None:
+    """What ``render()`` returns: a copy of the last observation, or None (with gymnasium's warning)
+    when the env was made without ``render_mode="rgb_array"``."""
+    if render_mode is None:
+        gymnasium.logger.warn("render() without render_mode; construct with render_mode='rgb_array'")
+        return None
+    return None if frame is None else frame.copy()
+
+
+def step_outcome(coefficients: RewardCoefficients, invasions: int, collision: int, steps: int, max_steps: int,
+                 at_end: bool) -> tuple[float, bool, bool]:
+    """``(reward, terminated, truncated)`` of a step: ``-2 * invasions - 30 * collision`` (the paper's
+    coefficients by default); a collision ends the episode; the step limit or the route's end truncates it."""
+    reward = float(coefficients.lane_invasion * invasions + coefficients.collision * collision)
+    terminated = bool(collision)
+    return reward, terminated, not terminated and (steps >= max_steps or at_end)
+
+
 def state_vector(values: Mapping[str, float]) -> tuple[float, ...]:
     """``info["driving_state"]``: ``values[k]`` for each ``k`` of :data:`~offenc_bench.contracts.STATE_KEYS`,
     with ``gap_ahead`` capped at :data:`~offenc_bench.contracts.STATE_GAP_CAP` (inf: nobody ahead)."""

@@ -23,7 +23,15 @@ import numpy as np
 
 from offenc_bench import RewardCoefficients
 from offenc_bench.plugin_utils import CURVATURE_LOOKAHEAD, Route
-from offenc_bench_plugins.envs.common import check_episode_args, resolve_routes, state_vector
+from offenc_bench_plugins.envs.common import (
+    check_episode_args,
+    last_frame,
+    pick_route,
+    resolve_routes,
+    state_vector,
+    steering,
+    step_outcome,
+)
 from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry
 from offenc_bench_plugins.envs.topdown_render import SceneLabels
 
@@ -174,13 +182,7 @@ class RouteDrivingEnv(gymnasium.Env):
         spawn_s = options.pop("spawn_s", None)
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: route_id, spawn_s")
-        if route_id is None:
-            index = int(self.np_random.integers(len(self.routes)))
-        else:
-            ids = [r.route_id for r in self.routes]
-            if str(route_id) not in ids:
-                raise ValueError(f"route_id {route_id!r} is not one of {ids}")
-            index = ids.index(str(route_id))
+        index = pick_route(self.routes, route_id, self.np_random)
         assets = self._route_assets(index)
         length = assets.geometry.length
         if spawn_s is not None and not (
@@ -210,11 +212,8 @@ class RouteDrivingEnv(gymnasium.Env):
     def step(self, action: Any):
         if self.ego is None:
             raise RuntimeError("call reset() before step()")
-        command = np.asarray(action, dtype=np.float64).reshape(-1)
-        if command.size != 1 or not np.isfinite(command[0]):
-            raise ValueError(f"action must be one finite steering value in [-1, 1], got {action!r}")
         ego, geometry = self.ego, self._active.geometry
-        ego.steer(float(np.clip(command[0], -1.0, 1.0)))
+        ego.steer(steering(action))
         before = ego.position.copy()
         self._advance()
         self._steps += 1
@@ -234,20 +233,15 @@ class RouteDrivingEnv(gymnasium.Env):
         hit_vehicle = self._hit_vehicle()
         collision = int(hit_vehicle or beyond_barrier)
         self._collision_with = "vehicle" if hit_vehicle else "layout" if beyond_barrier else None
-        c = self.reward_coefficients
-        reward = float(c.lane_invasion * invasions + c.collision * collision)
-        terminated = bool(collision)
         at_end = ego.s >= geometry.length - ego.LENGTH / 2
-        truncated = not terminated and (self._steps >= self.max_steps or at_end)
+        reward, terminated, truncated = step_outcome(self.reward_coefficients, invasions, collision, self._steps,
+                                                     self.max_steps, at_end)
         self._frame = self._render_frame()
         return self._frame, reward, terminated, truncated, self._info(invasions, collision)
 
     def render(self) -> np.ndarray | None:
         """The last observation (``render_mode="rgb_array"``); None without a render mode."""
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() without render_mode; construct with render_mode='rgb_array'")
-            return None
-        return None if self._frame is None else self._frame.copy()
+        return last_frame(self.render_mode, self._frame)
 
     # -- ground truth --------------------------------------------------------------------------------------
 
