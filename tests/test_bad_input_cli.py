@@ -110,14 +110,14 @@ def test_a_bad_set_key_is_blamed_on_the_set_not_on_a_line(tmp_path, suite):
 
 
 def test_ctrl_c_ends_in_one_line_exit_130_and_the_same_command_resumes(tmp_path, suite):
-    suite.write_text(SUITE.replace("budget: {episodes: 1}", "budget: {env_steps: 1500}")
+    suite.write_text(SUITE.replace("budget: {episodes: 1}", "budget: {env_steps: 3000}")  # long enough to catch
                      .replace("{num_steps_per_env: 8}", "{num_steps_per_env: 16, tensorboard: true}"))
     child = subprocess.Popen(cli_command("run", "suite.yaml", "--out", "out"), cwd=tmp_path, env=cli_env(),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
     while not list((tmp_path / "out").glob("bad-input/*/tensorboard/events.out.tfevents.*")) \
             and time.monotonic() < deadline:
-        time.sleep(0.2)  # wait until the run is training (its TensorBoard file exists)
+        time.sleep(0.05)  # wait until the run is training (its TensorBoard file exists)
     child.send_signal(signal.SIGINT)
     _, err = child.communicate(timeout=120)
     assert child.returncode == 130, err[-2000:]

@@ -230,7 +230,7 @@ def test_checkpoint_files_that_are_not_ours_are_refused_by_name(tmp_path):
         moco.build(checkpoint=tmp_path / "missing.pt")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a torch file")
-    with pytest.raises(CheckpointError, match="garbage.pt: cannot read"):
+    with pytest.raises(CheckpointError, match="garbage.pt: not a torch encoder checkpoint"):
         moco.build(checkpoint=garbage)
     foreign = tmp_path / "foreign.pt"
     torch.save({"model": {}}, foreign)

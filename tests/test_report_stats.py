@@ -17,6 +17,7 @@ from offenc_bench.report.stats import (
     median_curve,
     median_curve_over_steps,
     median_of,
+    median_over,
     moving_average,
     probability_of_improvement,
     stratified_bootstrap_ci,
@@ -40,6 +41,27 @@ def test_the_bootstrap_resamples_within_each_stratum_never_across():
     # unequal strata: the statistic is over all values, each stratum keeping its size
     low, high = stratified_bootstrap_ci([[0.0] * 2, [10.0] * 6], np.mean, n_resamples=300)
     assert low == pytest.approx(7.5) and high == pytest.approx(7.5)
+
+
+def test_edge_sizes_of_the_summaries():
+    assert iqm([5.0]) == 5.0 and iqm([1.0, 3.0]) == 2.0  # too few to trim: the mean
+    assert math.isnan(median_of([])) and median_of([3.0, 1.0, 2.0]) == 2.0
+    assert math.isnan(median_over([])) and median_over([4.0, 1.0]) == 2.5
+
+
+def test_bootstrap_intervals_are_reproducible_from_their_seed():
+    strata = [[0.0, 1.0, 5.0, 2.0], [3.0, 8.0, 1.0]]
+    assert stratified_bootstrap_ci(strata, np.mean, seed=3) == stratified_bootstrap_ci(strata, np.mean, seed=3)
+    assert stratified_bootstrap_ci(strata, np.mean, seed=3) != stratified_bootstrap_ci(strata, np.mean, seed=4)
+    x, y = {"31": [1.0, 4.0, 2.0], "35": [3.0, 0.0]}, {"31": [0.0, 2.0, 5.0], "35": [1.0, 2.0]}
+    assert probability_of_improvement(x, y, seed=1) == probability_of_improvement(x, y, seed=1)
+
+
+def test_probability_of_improvement_pairs_each_stratum_with_itself():
+    # route 31: x beats y (1); route 35: x loses (0): P = 0.5. Comparing x's route 35 with anything but
+    # y's route 35 (x's own runs, a tie) would give 0.75.
+    x, y = {"31": [1.0], "35": [5.0]}, {"31": [0.0], "35": [10.0]}
+    assert probability_of_improvement(x, y)[0] == pytest.approx(0.5)
 
 
 def test_iqm_of_fixed_arrays():

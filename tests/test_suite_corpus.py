@@ -72,7 +72,7 @@ def test_a_corpus_rendered_with_other_settings_is_refused(tmp_path):
     path = write_suite(tmp_path)
     ensure_corpus(load_suite(path, registry=get_registry()), progress=False)
     other = load_suite(path, ["corpus.hours=0.01"], registry=get_registry())
-    with pytest.raises(SuiteError, match=r"suite.yaml:4: corpus\.hours: .*videos holds a corpus rendered with "
+    with pytest.raises(SuiteError, match=r"suite.yaml \(--set corpus\.hours\): corpus\.hours: .*videos holds a corpus rendered with "
                                          r"hours 0\.005 \(corpus\.json\), not 0\.01; delete the folder"):
         ensure_corpus(other, progress=False)
 
@@ -88,8 +88,11 @@ def test_an_interrupted_render_is_redone(tmp_path):
 
 def test_corpus_fields_are_range_checked_with_the_line(tmp_path):
     path = write_suite(tmp_path)
+    with pytest.raises(SuiteError, match=r"suite.yaml \(--set corpus\.image_size\): corpus\.image_size: .*multiple of 2"):
+        load_suite(path, ["corpus.image_size=33"])  # given on the command line: blamed on the --set
+    path.write_text(path.read_text().replace("hours: 0.005, image_size: 32", "hours: 0.005, image_size: 33"))
     with pytest.raises(SuiteError, match=r"suite.yaml:4: corpus\.image_size: .*multiple of 2"):
-        load_suite(path, ["corpus.image_size=33"])
+        load_suite(path)  # written in the file: blamed on its line
 
 
 def test_probe_folds_keep_each_video_whole():

@@ -122,11 +122,10 @@ def test_report_accepts_the_cells_a_suite_excludes(tmp_path):
 
     exclude = [{"encoder": "dpc", "head": "pro1d_*"}]
     for encoder, head in (("dpc", "avg1d_s"), ("moco", "avg1d_s"), ("moco", "pro1d_s")):
-        write_run(tmp_path, "syn", encoder, head, 0, episodes=10, exclude=exclude)
+        write_run(tmp_path, "syn", encoder, head, 0, episodes=10, exclude=exclude, schema=2)  # exclude: v2
     assert load_runs([tmp_path]).issues == []
-    write_run(tmp_path / "other", "syn", "dpc", "avg1d_s", 0, episodes=10)  # the same cells without the rule
-    write_run(tmp_path / "other", "syn", "moco", "avg1d_s", 0, episodes=10)
-    write_run(tmp_path / "other", "syn", "moco", "pro1d_s", 0, episodes=10)
+    for encoder, head in (("dpc", "avg1d_s"), ("moco", "avg1d_s"), ("moco", "pro1d_s")):  # no rule
+        write_run(tmp_path / "other", "syn", encoder, head, 0, episodes=10, schema=2)
     [issue] = load_runs([tmp_path / "other"], allow_mixed=True).issues
     assert "entry dpc/pro1d_s has no runs at all" in issue.message
 
