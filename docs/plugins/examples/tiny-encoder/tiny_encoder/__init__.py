@@ -1,0 +1,1 @@
+"""tiny-encoder: an example offenc-bench encoder plugin (see docs/plugins/encoder.md)."""

@@ -1,0 +1,13 @@
+# The `lanestrip` env: every run of this suite drives it (the env is one per suite).
+suite: tiny-env
+routes: {file: routes_training.xml, ids: ["31", "46"]}
+env: {name: lanestrip, options: {image_size: 32}}
+episode: {max_steps: 10}
+encoders:
+  - {name: random, options: {width: 8}}
+heads: [avg1d_s]
+algorithm: {name: ppo, options: {num_steps_per_env: 8, tensorboard: false}}
+seeds: [0]
+num_envs: 2
+budget: {episodes: 1}
+evaluation: {max_steps: 20}

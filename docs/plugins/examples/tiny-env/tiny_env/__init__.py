@@ -1,0 +1,1 @@
+"""tiny-env: an example offenc-bench env plugin (see docs/plugins/env.md)."""

@@ -1,0 +1,1 @@
+"""tiny-head: an example offenc-bench head plugin (see docs/plugins/head.md)."""
