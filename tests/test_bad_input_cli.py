@@ -112,8 +112,11 @@ def test_a_bad_set_key_is_blamed_on_the_set_not_on_a_line(tmp_path, suite):
 def test_ctrl_c_ends_in_one_line_exit_130_and_the_same_command_resumes(tmp_path, suite):
     suite.write_text(SUITE.replace("budget: {episodes: 1}", "budget: {env_steps: 3000}")  # long enough to catch
                      .replace("{num_steps_per_env: 8}", "{num_steps_per_env: 16, tensorboard: true}"))
+    # Ctrl-C as a terminal delivers it: a test runner started in the background (`cmd &` in a script) has
+    # SIGINT ignored, which its children would inherit; the child gets the default disposition back.
     child = subprocess.Popen(cli_command("run", "suite.yaml", "--out", "out"), cwd=tmp_path, env=cli_env(),
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 240
     while not list((tmp_path / "out").glob("bad-input/*/tensorboard/events.out.tfevents.*")) \
             and time.monotonic() < deadline:
