@@ -55,23 +55,20 @@ class Option:
         elif self.kind == "text":
             words = "a string"
         else:
-            noun = "integer" if self.kind == "integer" else "number"
-            if self.odd:
-                noun = f"odd {noun}"
-            if self.above == 0 and self.high is None:
-                words = f"a positive {noun}"
-            elif self.kind == "integer" and self.low == 1 and self.high is None:
+            noun = ("odd " if self.odd else "") + ("integer" if self.kind == "integer" else "number")
+            article = "an" if noun[0] in "aeiou" else "a"
+            if (self.above == 0 or (self.kind == "integer" and self.low == 1)) and self.high is None:
                 words = f"a positive {noun}"
             elif self.low is not None and self.high is not None:
-                words = f"{'an' if noun[0] in 'aeiou' else 'a'} {noun} in [{self.low:g}, {self.high:g}]"
+                words = f"{article} {noun} in [{self.low:g}, {self.high:g}]"
             elif self.above is not None:
-                words = f"{'an' if noun[0] in 'aeiou' else 'a'} {noun} > {self.above:g}"
+                words = f"{article} {noun} > {self.above:g}"
             elif self.low is not None:
-                words = f"{'an' if noun[0] in 'aeiou' else 'a'} {noun} >= {self.low:g}"
+                words = f"{article} {noun} >= {self.low:g}"
             elif self.high is not None:
-                words = f"{'an' if noun[0] in 'aeiou' else 'a'} {noun} <= {self.high:g}"
+                words = f"{article} {noun} <= {self.high:g}"
             else:
-                words = f"{'an' if noun[0] in 'aeiou' else 'a'} {noun}"
+                words = f"{article} {noun}"
         if self.nullable:
             words += " or null"
         return f"{words} {self.note}" if self.note else words

@@ -95,12 +95,10 @@ from offenc_bench.plugin_utils import (
     CURVATURE_LOOKAHEAD,
     Option,
     Route,
-    check_value,
     from_carla_frame,
     int_option,
     number_option,
     text_option,
-    unknown_option,
     validate_options,
 )
 from offenc_bench_plugins.envs.common import (
@@ -143,19 +141,15 @@ STRING_OPTIONS = {"host": "localhost", "vehicle": "vehicle.tesla.model3"}
 
 def resolve_options(options: Mapping[str, Any]) -> dict[str, Any]:
     """All options with defaults filled in; unknown names or bad values raise ``ValueError``."""
-    known = [*STRING_OPTIONS, *OPTIONS]
-    for name in options:
-        if name not in known:
-            raise ValueError(unknown_option("carla", name, known))
-    strings = {name: check_value("carla", name, text_option(default), options.get(name, default))
-               for name, default in STRING_OPTIONS.items()}
-    if not strings["host"] or any(c.isspace() for c in strings["host"]):
+    table = {**{name: text_option(default) for name, default in STRING_OPTIONS.items()}, **OPTIONS}
+    values = validate_options("carla", table, options)
+    if not values["host"] or any(c.isspace() for c in values["host"]):
         raise ValueError(f"carla option 'host' must be a host name or IP address such as 'localhost', "
-                         f"got {strings['host']!r}")
-    if not strings["vehicle"].startswith("vehicle."):
+                         f"got {values['host']!r}")
+    if not values["vehicle"].startswith("vehicle."):
         raise ValueError(f"carla option 'vehicle' must be a CARLA vehicle blueprint id such as "
-                         f"'vehicle.tesla.model3', got {strings['vehicle']!r}")
-    return {**strings, **validate_options("carla", OPTIONS, {k: v for k, v in options.items() if k in OPTIONS})}
+                         f"'vehicle.tesla.model3', got {values['vehicle']!r}")
+    return values
 
 
 # -- the client package and the server ---------------------------------------------------------------------
