@@ -458,8 +458,13 @@ def _pretrain(registry, args) -> int:
             f"--set {bad or ''}: encoder {args.scheme!r}: {err}{hint} (loop options: {', '.join(LOOP_FIELDS)}; "
             f"{args.scheme} options: {', '.join(spec.pretrain.defaults)})"
         ) from None
+    from offenc_bench.data.clips import NoUsableVideoError, worker_error_message
+
     try:
         out = run_plan(plan, args.out, resume=not args.restart, console=console)
+    except NoUsableVideoError as err:  # frames that scanned fine failed while training (files changed)
+        raise UsageError(f"--data {args.data}: {worker_error_message(err)} (steps up to the last resume "
+                         "state are kept; rerun to resume)") from None
     except FloatingPointError as err:
         console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return 1
@@ -637,10 +642,14 @@ def _run(registry, args) -> int:
     threads = args.threads or (max(1, int(args.cpus_per_run)) if args.cpus_per_run else None)
     if threads and ray is None:
         torch.set_num_threads(threads)
+    from offenc_bench.data.clips import NoUsableVideoError, worker_error_message
+
     try:
         run_suite(suite, registry, args.out, device=device, shard=shard, ray=ray, threads=threads)
     except RayUnavailableError as err:
         raise UsageError(str(err)) from None
+    except NoUsableVideoError as err:  # frames that scanned fine failed while pretraining
+        raise UsageError(f"{args.suite}: pretraining data: {worker_error_message(err)}") from None
     except (RunsFailedError, RayClusterError) as err:
         console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return 1

@@ -12,6 +12,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -236,3 +237,25 @@ def test_warnings_print_as_one_line_each(tmp_path, suite):
     [line] = [x for x in done.stderr.splitlines() if "a library said something" in x]
     assert line.startswith("warning: UserWarning: a library said something (fake_warns.py:2)")
     assert "warnings.warn(" not in done.stderr  # no source line echoed
+
+
+def test_damaged_frames_cost_their_clips_and_nothing_left_is_exit_2(tmp_path):
+    from tests.test_data import index_frames, write_frames
+
+    data = tmp_path / "drives"
+    write_frames(data / "good", np.concatenate([index_frames(40, 0), index_frames(40, 1)]))
+    (data / "good" / "frame7.png").write_bytes(b"\x89PNG truncated")
+    train = ("pretrain", "--scheme", "moco", "--data", str(data), "--steps", "2",
+             "--set", "image_size=16", "--set", "batch_size=4", "--set", "num_workers=0")
+    done = cli(tmp_path, *train, "--out", "moco.pt")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "Traceback" not in done.stderr
+    [line] = [x for x in done.stderr.splitlines() if "did not decode" in x]
+    assert line == f"warning: video {data / 'good'}: 1 of 80 frames did not decode (7); clips avoid them"
+    assert (tmp_path / "moco.pt").is_file()
+    for image in list((data / "good").iterdir())[::2]:  # every other frame: no stretch long enough for a pair
+        image.write_bytes(b"")
+    refused(cli(tmp_path, *train, "--out", "moco2.pt"),
+            f"--data: pretraining data '{data}': no video has a run of",
+            "have frames that do not decode); lower stride, frames, blocks or min_gap, or replace the damaged")
+    assert not (tmp_path / "moco2.pt").exists()

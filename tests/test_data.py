@@ -12,6 +12,7 @@ import json
 import os
 import re
 import warnings
+from pathlib import Path
 
 import av
 import numpy as np
@@ -22,7 +23,9 @@ from offenc_bench_plugins.envs.highway_recorder import GAP_CAP_FRACTION
 from offenc_bench.data import AugmentConfig, UnreadableVideoWarning, make_loader, open_source
 from offenc_bench.data.augment import ClipAugment, apply_colour, centre_box, crop_boxes, crop_mask, draw
 from offenc_bench.data.corpus import CORPUS_VERSION, GAP_CAP, PROBE_LABELS, make_videos
-from offenc_bench.data.sources import Box, FrameReader
+from offenc_bench.data.clips import NoUsableVideoError, worker_error_message
+from offenc_bench.data.scan import frame_ranges, good_runs
+from offenc_bench.data.sources import Box, FrameReader, Video
 
 FPS = 10
 SIZE = (48, 64)  # height, width: not square, so the centred crop matters
@@ -223,9 +226,156 @@ def test_a_video_failing_mid_sampling_is_dropped(tmp_path):
     source = open_source(tmp_path)
     for image in (tmp_path / "spoilt").iterdir():
         image.write_bytes(b"spoilt after probing")
-    with pytest.warns(UserWarning, match=r"dropping video .*spoilt"):
+    # unscanned (BDD100K-sized sources): found while sampling
+    with pytest.warns(UnreadableVideoWarning, match=r"video .*spoilt: frames .* did not decode while sampling"):
+        batch = first_batch(source, "clip", frames=2, stride=1, scan=False)
+    assert {video_id(clip) for clip in batch["clips"]} == {0}
+    # scanned (the default): left out before sampling, by name
+    with (
+        pytest.warns(UnreadableVideoWarning, match=r"spoilt: 12 of 12 frames did not decode \(0-11\)"),
+        pytest.warns(UserWarning, match=r"1 of 2 videos have no run of 2 good frames.*for damaged frames.*spoilt"),
+    ):
         batch = first_batch(source, "clip", frames=2, stride=1)
     assert {video_id(clip) for clip in batch["clips"]} == {0}
+
+
+# -- damaged frames ----------------------------------------------------------------------------------------
+
+
+def damage(path, start: float, end: float) -> None:
+    """Scramble the bytes of ``path``'s media data from fraction ``start`` to ``end`` of it."""
+    data = bytearray(path.read_bytes())
+    mdat = data.find(b"mdat")
+    size = len(data) - mdat
+    for k in range(mdat + int(size * start), mdat + int(size * end)):
+        data[k] = (data[k] * 7 + 13) % 256
+    path.write_bytes(bytes(data))
+
+
+def frames_before_the_first_error(path) -> int:
+    """Frames PyAV's plain decoder gives before it stops at the damage (an oracle independent of ours)."""
+    count = 0
+    with av.open(str(path)) as container:
+        try:
+            for _ in container.decode(container.streams.video[0]):
+                count += 1
+        except av.error.FFmpegError:
+            pass
+    return count
+
+
+def sampled_frames(source, batches: int = 4, **kwargs) -> set[tuple[int, int]]:
+    """(video id, frame index) of every frame in a few batches of consecutive 4-frame clips; each clip's
+    gray levels must be its frames in order (so no clip holds a concealed or missing frame)."""
+    options = {"image_size": 16, "batch_size": 32, "num_workers": 0, "augment": NO_AUG, "hflip": False,
+               "frames": 4, "stride": 1, **kwargs}
+    seen = set()
+    loader = iter(make_loader(source, "clip", **options))
+    for _ in range(batches):
+        for clip in next(loader)["clips"]:
+            index = frame_index(clip)
+            assert index == list(range(index[0], index[0] + 4)), f"a clip with a hole or a wrong frame: {index}"
+            seen |= {(video_id(clip), i) for i in index}
+    return seen
+
+
+def test_a_damaged_stretch_costs_only_its_frames(tmp_path):
+    write_video(tmp_path / "a.mp4", index_frames(40, 0))
+    damage(tmp_path / "a.mp4", 0.4, 0.5)
+    head = frames_before_the_first_error(tmp_path / "a.mp4")
+    assert 8 <= head < 30  # the damage is where it was put
+    source = open_source(tmp_path)
+    assert source.videos[0].frames == 40  # it opens and probes fine: only a full decode finds the damage
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        seen = {i for _, i in sampled_frames(source)}
+    (message,) = [str(w.message) for w in caught if issubclass(w.category, UnreadableVideoWarning)]
+    match = re.fullmatch(rf"video {re.escape(str(tmp_path / 'a.mp4'))}: (\d+) of 40 frames did not decode "
+                         rf"\({head}-(\d+)\); clips avoid them", message)
+    assert match, message
+    lost, last_bad = int(match[1]), int(match[2])
+    assert lost == last_bad - head + 1 and last_bad < 39
+    assert set(range(head)) <= seen  # the frames before the stretch ...
+    assert seen & set(range(last_bad + 1, 40))  # ... and after it are sampled
+    assert not seen & set(range(head, last_bad + 1))  # the damaged ones never
+
+
+def test_a_truncated_tail_is_left_out(tmp_path):
+    frames = index_frames(40, 0)
+    with av.open(str(tmp_path / "full.mp4"), "w", options={"movflags": "faststart"}) as container:
+        stream = container.add_stream("libx264", rate=FPS)  # the index before the data, as cameras write it
+        stream.height, stream.width = frames.shape[1:3]
+        stream.pix_fmt, stream.options = "yuv420p", {"crf": "0"}
+        stream.codec_context.gop_size = 5
+        for image in frames:
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(format="yuv420p", threads=1)
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+    data = (tmp_path / "full.mp4").read_bytes()
+    (tmp_path / "full.mp4").unlink()
+    (tmp_path / "cut.mp4").write_bytes(data[: int(len(data) * 0.6)])
+    head = frames_before_the_first_error(tmp_path / "cut.mp4")
+    source = open_source(tmp_path)
+    with pytest.warns(UnreadableVideoWarning, match=rf"{40 - head} of 40 frames did not decode \({head}-39\)"):
+        seen = {i for _, i in sampled_frames(source)}
+    assert seen == set(range(head))  # every good frame, nothing past the cut
+
+
+def test_one_corrupt_image_in_a_frame_folder(tmp_path):
+    write_frames(tmp_path / "drive", index_frames(20, 0))
+    (tmp_path / "drive" / "frame7.png").write_bytes(b"\x89PNG not really")
+    source = open_source(tmp_path)
+    with pytest.warns(UnreadableVideoWarning) as caught:
+        seen = {i for _, i in sampled_frames(source, batches=6)}
+    assert [str(w.message) for w in caught] == [
+        f"video {tmp_path / 'drive'}: 1 of 20 frames did not decode (7); clips avoid them"
+    ]
+    assert seen == set(range(20)) - {7}  # both sides of it, every good frame, not the bad one
+
+
+def test_damage_is_reported_once_per_video(tmp_path):
+    write_frames(tmp_path / "drive", index_frames(20, 0))
+    (tmp_path / "drive" / "frame3.png").write_bytes(b"")
+    source = open_source(tmp_path)
+    with pytest.warns(UnreadableVideoWarning):
+        first_batch(source, "clip", frames=2, stride=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnreadableVideoWarning)  # a second loader: scanned, nothing new
+        first_batch(source, "clip", frames=2, stride=1)
+
+
+def test_nothing_left_after_the_scan_is_an_error_naming_why(tmp_path):
+    write_frames(tmp_path / "drive", index_frames(12, 0))
+    for k in range(1, 12, 2):  # every other frame: no run of 2 good frames
+        (tmp_path / "drive" / f"frame{k}.png").write_bytes(b"")
+    source = open_source(tmp_path)
+    with pytest.warns(UnreadableVideoWarning, match=r"6 of 12 frames did not decode \(1, 3, 5, 7, \.\.\.\)"):
+        with pytest.raises(NoUsableVideoError, match=r"no video has a run of 2 good frames, too few for 'clip' "
+                                                     r"sampling \(1 of 1 have frames that do not decode\)"):
+            first_batch(source, "clip", frames=2, stride=1)
+    assert issubclass(NoUsableVideoError, ValueError)  # the pretrain and run commands' exit 2
+
+
+def test_nothing_left_while_sampling_in_a_worker_keeps_our_message(tmp_path):
+    write_frames(tmp_path / "drive", index_frames(12, 0))
+    source = open_source(tmp_path)
+    for image in (tmp_path / "drive").iterdir():
+        image.write_bytes(b"spoilt after probing")
+    loader = make_loader(source, "clip", image_size=16, batch_size=4, num_workers=1, frames=2, stride=1,
+                         scan=False)
+    with pytest.raises(NoUsableVideoError) as caught:
+        next(iter(loader))
+    assert "Original Traceback" in str(caught.value)  # PyTorch's wrapping ...
+    assert worker_error_message(caught.value).startswith(  # ... and our sentence out of it
+        f"every video failed to decode while sampling (last: {tmp_path / 'drive'}: 2 frame(s) did not decode")
+
+
+def test_frame_ranges_and_good_runs():
+    assert frame_ranges([3, 19, 20, 21, 40]) == "3, 19-21, 40"
+    assert frame_ranges([1, 3, 5, 7, 9], limit=2) == "1, 3, ..."
+    video = Video("v", Path("v"), 12, None, 8, 8, bad_frames=(0, 4, 5, 11))
+    assert good_runs(video) == [(1, 3), (6, 5)]
+    assert good_runs(Video("w", Path("w"), 5, None, 8, 8)) == [(0, 5)]
 
 
 def test_loader_argument_errors(videos, corpus):

@@ -36,7 +36,7 @@ import warnings
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -44,7 +44,15 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from offenc_bench.contracts import CLIP_FRAMES, SAMPLINGS
 from offenc_bench.data.augment import AugmentConfig, ClipAugment, apply_colour, crop_boxes, crop_mask, draw
-from offenc_bench.data.sources import DecodeError, FrameReader, Video, VideoSource, open_source
+from offenc_bench.data.scan import frame_ranges, good_runs, scan_videos
+from offenc_bench.data.sources import (
+    DecodeError,
+    FrameReader,
+    UnreadableVideoWarning,
+    Video,
+    VideoSource,
+    open_source,
+)
 
 #: Ground-truth arrays of a corpus' labels that ``targets=True`` adds to labelled samples (and their sign
 #: under a horizontal flip).
@@ -52,6 +60,34 @@ TARGETS = {"lateral_offset": -1.0, "heading_error": -1.0, "gap_ahead": 1.0, "pro
            "probe_heading_error": -1.0, "probe_gap_ahead": 1.0, "probe_road_offset": -1.0}
 #: Labels files kept decoded per worker (a corpus video's labels are a few MB).
 LABEL_CACHE = 6
+
+
+class NoUsableVideoError(ValueError):
+    """No video has a stretch of good frames long enough for the sampling.
+
+    Raised where the loader is made (after the scan), or inside a DataLoader worker when frames fail
+    while sampling; there PyTorch re-raises it in the training process with the worker's traceback in
+    the message, and :func:`worker_error_message` gets our sentence back out of it.
+    """
+
+
+def worker_error_message(error: BaseException) -> str:
+    """``error``'s own message, also when a DataLoader worker raised it (the last line of the traceback
+    PyTorch puts in the message, less the exception's name)."""
+    text = str(error).strip()
+    if "Original Traceback" not in text:
+        return text
+    last = text.splitlines()[-1]
+    return last.split(": ", 1)[1] if ": " in last else last
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A run of consecutive good frames of a video: frames ``start`` to ``start + frames - 1``."""
+
+    video: Video
+    start: int
+    frames: int
 
 
 @dataclass(frozen=True)
@@ -92,8 +128,12 @@ class SamplingConfig:
 class ClipDataset(IterableDataset):
     """An endless stream of samples (dicts of tensors, no batch axis) drawn from ``videos``.
 
-    Videos too short for the sampling are left out with a warning; a video whose frames fail to decode is
-    dropped by that worker with a warning naming it, and the sample is drawn again elsewhere.
+    A sample comes from one **segment**: a run of consecutive good frames of a video (the whole video
+    unless :attr:`Video.bad_frames` lists some), so no clip holds a frame that did not decode. Segments
+    too short for the sampling are left out, and a video with none is left out with a warning naming it.
+    Frames that fail while sampling (a video changed since it was scanned, or one never scanned) join
+    the video's bad frames in that worker, with a warning, and the sample is drawn again; a video that
+    cannot be opened at all is dropped. When nothing is left, :class:`NoUsableVideoError`.
     """
 
     def __init__(
@@ -119,17 +159,26 @@ class ClipDataset(IterableDataset):
                     f"{len(unlabelled)} videos without labels are left out of 'labelled' sampling",
                     stacklevel=3,
                 )
-        short = [v for v in videos if v.frames < need]
-        self.videos = [v for v in videos if v.frames >= need]
+        short = [v for v in videos if not self._segments(v)]
+        self.videos = [v for v in videos if self._segments(v)]
         if short and self.videos:
+            damaged = sum(1 for v in short if v.bad_frames)
             warnings.warn(
-                f"{len(short)} of {len(videos)} videos have fewer than {need} frames, too few for "
-                f"{config.sampling!r} sampling (frames={config.frames}, stride={config.stride}); left out: "
+                f"{len(short)} of {len(videos)} videos have no run of {need} good frames, too few for "
+                f"{config.sampling!r} sampling (frames={config.frames}, stride={config.stride})"
+                f"{f'; {damaged} of them for damaged frames' if damaged else ''}; left out: "
                 f"{', '.join(v.name for v in short[:5])}{' ...' if len(short) > 5 else ''}",
                 stacklevel=3,
             )
         if not self.videos:
-            raise ValueError(
+            damaged = [v for v in videos if v.bad_frames]
+            if damaged:
+                raise NoUsableVideoError(
+                    f"no video has a run of {need} good frames, too few for {config.sampling!r} sampling "
+                    f"({len(damaged)} of {len(videos)} have frames that do not decode); lower stride, "
+                    "frames, blocks or min_gap, or replace the damaged videos"
+                )
+            raise NoUsableVideoError(
                 f"no video is long enough for {config.sampling!r} sampling: it needs {need} frames; "
                 "lower stride, frames, blocks or min_gap, or use longer videos"
             )
@@ -144,51 +193,74 @@ class ClipDataset(IterableDataset):
         rng = np.random.default_rng([self.seed, worker, self._epoch])
         if self._reader is None:
             self._reader = FrameReader()
-        videos = list(self.videos)
-        cumulative = self._cumulative(videos)
+        segments = [segment for video in self.videos for segment in self._segments(video)]
+        cumulative = self._cumulative(segments)
         while True:
             # Weighted by the number of possible starts, so every moment of footage is equally likely.
-            video = videos[int(np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right"))]
+            segment = segments[int(np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right"))]
             try:
                 with _one_thread():
-                    sample = self.sample(video, rng)
+                    sample = self.sample(segment, rng)
             except DecodeError as error:
-                warnings.warn(f"dropping video {video.path} from sampling: {error}", stacklevel=2)
-                videos.remove(video)
-                if not videos:
-                    raise RuntimeError(
-                        f"every video failed to decode in this worker (last: {error})"
+                segments = self._after_failure(segments, segment.video, error)
+                if not segments:
+                    raise NoUsableVideoError(
+                        f"every video failed to decode while sampling (last: {error}); check the files "
+                        "with `ffprobe`, or leave the damaged ones out"
                     ) from error
-                cumulative = self._cumulative(videos)
+                cumulative = self._cumulative(segments)
                 continue
             yield sample
 
-    def _cumulative(self, videos: list[Video]) -> np.ndarray:
+    def _segments(self, video: Video) -> list[Segment]:
         need = self.config.needed()
-        return np.cumsum([v.frames - need + 1 for v in videos], dtype=np.float64)
+        return [Segment(video, start, length) for start, length in good_runs(video) if length >= need]
+
+    def _after_failure(self, segments: list[Segment], video: Video, error: DecodeError) -> list[Segment]:
+        """``segments`` without ``video``'s frames that just failed (or without ``video`` when it cannot
+        be read at all), with a warning that says which."""
+        others = [s for s in segments if s.video.name != video.name]
+        if not error.missing:
+            warnings.warn(f"dropping video {video.path} from sampling: {error}", UnreadableVideoWarning,
+                          stacklevel=3)
+            return others
+        bad = tuple(sorted({*video.bad_frames, *error.missing}))
+        damaged = replace(video, bad_frames=bad)
+        kept = self._segments(damaged)
+        warnings.warn(
+            f"video {video.path}: frames {frame_ranges(error.missing)} did not decode while sampling; "
+            + (f"sampling from its other {len(kept)} good stretch(es)" if kept else "dropping it from sampling"),
+            UnreadableVideoWarning,
+            stacklevel=3,
+        )
+        return others + kept
+
+    def _cumulative(self, segments: list[Segment]) -> np.ndarray:
+        need = self.config.needed()
+        return np.cumsum([s.frames - need + 1 for s in segments], dtype=np.float64)
 
     # -- one sample --------------------------------------------------------------------------------------
 
-    def sample(self, video: Video, rng: np.random.Generator) -> dict[str, torch.Tensor]:
-        """One sample from ``video``, as documented in the module docstring."""
-        cfg = self.config
+    def sample(self, segment: Segment, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """One sample from ``segment`` (all its frames decode), as documented in the module docstring."""
+        cfg, video, offset = self.config, segment.video, segment.start
         if cfg.sampling == "pair":
             low, high = cfg.gaps
-            room = video.frames - cfg.span
+            room = segment.frames - cfg.span
             gap = int(rng.integers(low, min(high, room) + 1))
-            first = int(rng.integers(0, room - gap + 1))
+            first = offset + int(rng.integers(0, room - gap + 1))
             starts = [first, first + gap] if rng.random() < 0.5 else [first + gap, first]
             a, _ = self._clip(video, self._indices(starts[0]), rng)
             b, _ = self._clip(video, self._indices(starts[1]), rng)
             return {"clips": a, "positives": b, "video": self._video_id(video)}
         if cfg.sampling == "sequence":
             block = cfg.frames * cfg.stride
-            first = int(rng.integers(0, video.frames - cfg.needed() + 1))
+            first = offset + int(rng.integers(0, segment.frames - cfg.needed() + 1))
             indices = [i for j in range(cfg.blocks) for i in self._indices(first + j * block)]
             clip, _ = self._clip(video, indices, rng)  # (3, N*T, H, W), one augmentation for all
             blocks = clip.reshape(3, cfg.blocks, cfg.frames, cfg.image_size, cfg.image_size)
             return {"blocks": blocks.permute(1, 0, 2, 3, 4).contiguous()}
-        first = int(rng.integers(0, video.frames - cfg.span + 1))
+        first = offset + int(rng.integers(0, segment.frames - cfg.span + 1))
         indices = self._indices(first)
         clip, aug = self._clip(video, indices, rng)
         if cfg.sampling == "clip":
@@ -259,6 +331,17 @@ def _one_thread() -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
+def _scan(videos: list[Video]) -> list[Video]:
+    """:func:`scan_videos`, with a progress bar when there are enough videos for it to take a while."""
+    if len(videos) < 200:
+        return scan_videos(videos)
+    from rich.progress import Progress
+
+    with Progress(transient=True) as bar:
+        task = bar.add_task(f"checking the frames of {len(videos)} videos", total=len(videos))
+        return scan_videos(videos, progress=lambda done, _: bar.update(task, completed=done))
+
+
 def _collate(samples: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     with _one_thread():  # stacking is a copy: threads only add overhead here too
         return {key: torch.stack([sample[key] for sample in samples]) for key in samples[0]}
@@ -290,6 +373,7 @@ def make_loader(
     prefetch: int = 4,
     pin_memory: bool = False,
     context: str | None = None,
+    scan: bool = True,
 ) -> DataLoader:
     """An endless loader of batches for a scheme's ``sampling`` (see the module docstring).
 
@@ -315,6 +399,13 @@ def make_loader(
             platform's). Our own decoding is single-threaded, so forking is safe after it; a process that
             ran *threaded* FFmpeg work itself (PyAV's default ``to_ndarray`` scaling) must not fork: pass
             ``"forkserver"`` (its script then needs an ``if __name__ == "__main__":`` guard).
+        scan: decode every frame of the split's videos first (:func:`offenc_bench.data.scan.scan_videos`),
+            so clips avoid the frames that do not decode and a split with nothing usable fails here, not
+            in a worker; one warning per damaged video. ``False`` skips it (BDD100K-sized sources, where
+            it takes hours): bad frames are then found, and avoided, while sampling.
+
+    Raises ``ValueError`` for a bad argument, and :class:`NoUsableVideoError` (a ``ValueError``) when no
+    video of the split has enough good frames for one sample.
 
     ``iter(loader)`` never ends; take as many batches as needed.
     """
@@ -348,7 +439,10 @@ def make_loader(
     )
     # Ids from every video of the source, not the split's: a val video's id is not a train video's.
     ids = {v.name: i for i, v in enumerate(source.videos)}
-    dataset = ClipDataset(source.select(split), config, augment or AugmentConfig(), seed, ids)
+    videos = source.select(split)
+    if scan:
+        videos = _scan(videos)
+    dataset = ClipDataset(videos, config, augment or AugmentConfig(), seed, ids)
     return DataLoader(
         dataset,
         batch_size=batch_size,

@@ -14,7 +14,8 @@ Outside the corpus and BDD100K every video is in split ``"train"``.
 
 Every video is probed when the source opens (its first frame is decoded); unreadable ones are skipped with
 an :class:`UnreadableVideoWarning` naming each, then one warning with the count. A source with no readable
-video is a ``ValueError`` naming the folder.
+video is a ``ValueError`` naming the folder. Frames that fail further in are found by
+:mod:`offenc_bench.data.scan` before sampling, and clips avoid them.
 
 Frames are read by :class:`FrameReader` (one per process; it keeps a few containers open): video files
 through PyAV, seeking to the keyframe before the first wanted frame and decoding only up to the last, and
@@ -30,7 +31,7 @@ import os
 import re
 import warnings
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -48,7 +49,15 @@ class UnreadableVideoWarning(UserWarning):
 
 
 class DecodeError(RuntimeError):
-    """Frames of a video that probed fine could not be read (a damaged stretch, a short file)."""
+    """Frames of a video that probed fine could not be read (a damaged stretch, a short file).
+
+    ``missing`` holds the indices of the wanted frames that did not decode, when the reader knows them
+    (the rest of the video may still be sampled); empty when the whole video failed (it cannot be opened).
+    """
+
+    def __init__(self, message: str, missing: Sequence[int] = ()) -> None:
+        super().__init__(message)
+        self.missing = tuple(missing)
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,8 @@ class Video:
         split: ``"train"``, ``"val"`` or another BDD100K folder name.
         frame_files: for frame folders, the image files in order; empty for video files.
         labels: the corpus' ``labels/<name>.npz`` for this video, else ``None``.
+        bad_frames: indices of frames that do not decode, sorted (found by
+            :func:`offenc_bench.data.scan.scan_videos`; empty until scanned, or when every frame is good).
     """
 
     name: str
@@ -75,6 +86,7 @@ class Video:
     split: str = "train"
     frame_files: tuple[Path, ...] = ()
     labels: Path | None = None
+    bad_frames: tuple[int, ...] = ()
 
     @property
     def seconds(self) -> float | None:
@@ -358,6 +370,7 @@ class FrameReader:
         from PIL import Image
 
         out = np.empty((len(indices), size, size, 3), dtype=np.uint8)
+        failed: dict[int, str] = {}
         for k, i in enumerate(indices):
             file = video.frame_files[i]
             try:
@@ -366,8 +379,12 @@ class FrameReader:
                     region = (box.x0 * w, box.y0 * h, (box.x0 + box.w) * w, (box.y0 + box.h) * h)
                     # Pillow resizes straight from the region, antialiased (no full-size copy).
                     out[k] = np.asarray(image.convert("RGB").resize((size, size), Image.BILINEAR, box=region))
-            except Exception as error:
-                raise DecodeError(f"{file}: {type(error).__name__}: {error}") from error
+            except Exception as error:  # Pillow raises many types for a damaged image; each means: missing
+                failed.setdefault(i, f"{file.name}: {type(error).__name__}: {error}")
+        if failed:
+            first = next(iter(failed.values()))
+            raise DecodeError(f"{video.path}: {len(failed)} frame(s) did not decode (first: {first})",
+                              missing=sorted(failed))
         return out
 
     def _container(self, path: Path):
@@ -424,7 +441,7 @@ class FrameReader:
             seconds = max(first / fps - back, 0.0)
             container.seek(start + int(seconds / base), stream=stream, backward=True, any_frame=False)
             earliest = None
-            for frame in container.decode(stream):
+            for frame in decode_cleanly(container, stream):
                 index = round(float((frame.pts - start) * base) * fps) if frame.pts is not None else None
                 if index is None:
                     raise DecodeError(f"{video.path}: frames without timestamps cannot be seeked")
@@ -443,7 +460,39 @@ class FrameReader:
         missing = [i for i in wanted if i not in got]
         if missing:
             raise DecodeError(
-                f"{video.path}: frames {missing[:4]} of {video.frames} could not be decoded "
-                "(the file may be truncated or its frame count wrong)"
+                f"{video.path}: frames {missing[:4]}{' ...' if len(missing) > 4 else ''} of {video.frames} "
+                "could not be decoded (a damaged stretch, a truncated file or a wrong frame count)",
+                missing=missing,
             )
         return got
+
+
+def decode_cleanly(container, stream) -> Iterator:
+    """The frames of ``stream`` from the container's position on, leaving out those that did not decode.
+
+    Packet by packet, so one damaged packet costs its frames, not the rest of the video (PyAV's
+    ``container.decode`` ends at the first error). A frame that comes out after a failed packet and before
+    the next keyframe is left out too: the decoder paints it from the data it lost, so it decodes without
+    an error but shows the wrong picture. A read error (a truncated file) ends the stream.
+    """
+    import av
+
+    packets = container.demux(stream)
+    tainted = False
+    while True:
+        try:
+            packet = next(packets)
+        except StopIteration:
+            return
+        except av.error.FFmpegError:  # the container cannot be read further: what follows is lost
+            return
+        try:
+            frames = stream.decode(packet)
+        except av.error.FFmpegError:
+            tainted = True
+            continue
+        for frame in frames:
+            if frame.key_frame:
+                tainted = False
+            if not tainted:
+                yield frame
