@@ -1,4 +1,5 @@
-"""Shared test setup: headless rendering, quiet GitPython, and the CPU thread count CI has."""
+"""Shared test setup: headless rendering, quiet GitPython, the CPU thread count CI has, and the order
+pytest-xdist hands the files out in (the README's test command runs one worker per core)."""
 
 import os
 
@@ -8,6 +9,20 @@ import torch
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+# Under pytest-xdist each worker gets its share of the cores: a worker with as many torch threads as the
+# machine has cores makes OpenMP spin against the other workers (several times slower, mostly system time).
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _WORKERS > 1:
+    _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    torch.set_num_threads(max(1, _CORES // _WORKERS))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Files holding a ``slow`` test first, the rest in their usual order: with ``--dist loadfile`` a file
+    runs on one worker, so the longest files must start first or the whole run waits on them at its end."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)
 
 
 @pytest.fixture(scope="module")

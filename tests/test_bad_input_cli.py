@@ -110,6 +110,7 @@ def test_a_bad_set_key_is_blamed_on_the_set_not_on_a_line(tmp_path, suite):
     assert "suite.yaml:1" not in err
 
 
+@pytest.mark.slow
 def test_ctrl_c_ends_in_one_line_exit_130_and_the_same_command_resumes(tmp_path, suite):
     suite.write_text(SUITE.replace("budget: {episodes: 1}", "budget: {env_steps: 3000}")  # long enough to catch
                      .replace("{num_steps_per_env: 8}", "{num_steps_per_env: 16, tensorboard: true}"))

@@ -168,6 +168,7 @@ def _results(out: Path, suite: str) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted((out / suite).glob("*/result.json"))]
 
 
+@pytest.mark.slow
 def test_a_highway_suite_with_the_example_encoders_head_and_algorithm_runs_to_rows(venv, tmp_path):
     (tmp_path / "suite.yaml").write_text(HIGHWAY_SUITE)
     done = venv.offenc_bench("run", "suite.yaml", "--out", "out", cwd=tmp_path)
