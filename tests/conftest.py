@@ -19,10 +19,15 @@ if _WORKERS > 1:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Files holding a ``slow`` test first, the rest in their usual order: with ``--dist loadfile`` a file
-    runs on one worker, so the longest files must start first or the whole run waits on them at its end."""
-    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow_files)
+    """The files holding ``slow`` tests first, longest first (``@pytest.mark.slow(minutes=N)``: the
+    measured minutes of the file's longest test on one CI core, 1 when not given), the rest in their
+    usual order: with ``--dist loadfile`` a file runs on one worker, so the longest files must start
+    first or the whole run waits on them at its end."""
+    minutes: dict = {}
+    for item in items:
+        for marker in item.iter_markers("slow"):
+            minutes[item.path] = max(minutes.get(item.path, 0), marker.kwargs.get("minutes", 1))
+    items.sort(key=lambda item: -minutes.get(item.path, 0))
 
 
 @pytest.fixture(scope="module")

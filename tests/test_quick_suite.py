@@ -13,7 +13,7 @@ from offenc_bench.results.document import find_results, load_result
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=10)  # on one of CI's two cores
 def test_quick_suite_learns_within_its_budget(tmp_path):
     assert main(["run", str(REPO / "suites" / "quick.yaml"), "--out", str(tmp_path)]) == 0
     results = [load_result(p) for p in find_results(tmp_path)]
