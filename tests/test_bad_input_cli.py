@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import signal
 import subprocess
 import textwrap
@@ -254,9 +255,26 @@ def test_damaged_frames_cost_their_clips_and_nothing_left_is_exit_2(tmp_path):
     [line] = [x for x in done.stderr.splitlines() if "did not decode" in x]
     assert line == f"warning: video {data / 'good'}: 1 of 80 frames did not decode (7); clips avoid them"
     assert (tmp_path / "moco.pt").is_file()
-    for image in list((data / "good").iterdir())[::2]:  # every other frame: no stretch long enough for a pair
-        image.write_bytes(b"")
+    for k in range(1, 80, 2):  # every other frame: no stretch long enough for a pair
+        (data / "good" / f"frame{k}.png").write_bytes(b"")
     refused(cli(tmp_path, *train, "--out", "moco2.pt"),
             f"--data: pretraining data '{data}': no video has a run of",
             "have frames that do not decode); lower stride, frames, blocks or min_gap, or replace the damaged")
     assert not (tmp_path / "moco2.pt").exists()
+
+
+def test_a_partly_decodable_mp4_is_trained_on_around_its_damage(tmp_path):
+    from tests.test_data import damage, index_frames, write_video
+
+    data = tmp_path / "videos"
+    data.mkdir()
+    write_video(data / "a.mp4", index_frames(40, 0))
+    damage(data / "a.mp4", 0.4, 0.5)
+    done = cli(tmp_path, "pretrain", "--scheme", "moco", "--data", str(data), "--steps", "2", "--out", "moco.pt",
+               "--set", "image_size=16", "--set", "batch_size=4", "--set", "num_workers=1", "--set", "stride=1")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "Traceback" not in done.stderr
+    [line] = [x for x in done.stderr.splitlines() if "did not decode" in x]
+    assert re.fullmatch(rf"warning: video {re.escape(str(data / 'a.mp4'))}: \d+ of 40 frames did not decode "
+                        r"\(\d+-\d+\); clips avoid them", line), line
+    assert (tmp_path / "moco.pt").is_file()
