@@ -9,6 +9,8 @@
     batch = next(iter(loader))                      # {"clips": (32,3,4,64,64), "positives": ...}
 
 * :mod:`~offenc_bench.data.sources`: find and probe videos (PyAV, Pillow), read chosen frames;
+* :mod:`~offenc_bench.data.scan`: which frames of each video decode (a damaged stretch costs only its
+  clips), found once before sampling;
 * :mod:`~offenc_bench.data.clips`: the samplings of :data:`offenc_bench.contracts.SAMPLINGS` as an
   endless DataLoader with worker processes;
 * :mod:`~offenc_bench.data.augment`: clip-consistent augmentations in plain torch;
@@ -17,7 +19,8 @@
 """
 
 from offenc_bench.data.augment import AugmentConfig
-from offenc_bench.data.clips import make_loader
+from offenc_bench.data.clips import NoUsableVideoError, make_loader
 from offenc_bench.data.sources import UnreadableVideoWarning, Video, VideoSource, open_source
 
-__all__ = ["AugmentConfig", "UnreadableVideoWarning", "Video", "VideoSource", "make_loader", "open_source"]
+__all__ = ["AugmentConfig", "NoUsableVideoError", "UnreadableVideoWarning", "Video", "VideoSource", "make_loader",
+           "open_source"]
