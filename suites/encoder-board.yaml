@@ -29,7 +29,8 @@
 #   route once from its start for the CARLA route records.
 # Seeds: 5, the issue's "3 seeds (5 if the CIs need it)": with 3 the VAE's AUC interval spans -0.01 to 0.53
 #   (leaderboard/README.md), so 3 cannot place it; seeds 0-2 were run first and keep their run ids.
-# Compute: about 7 CPU-hours on 2 cores (pretraining ~1 h; frozen runs ~5-8 min, e2e runs ~30 min each).
+# Compute: about 11 CPU-hours on 2 cores, measured (pretraining ~1 h; 35 frozen and state runs 4.6 h, 5-17 min
+# each beside other work; e2e runs ~60-70 min each on one thread: the RL loss trains the encoder too).
 suite: encoder-board
 description: CPU encoder board - 7 encoders (width 8) x avg2d_s x 5 seeds + state control, bullet 48 px, 100k env steps per run
 routes:
