@@ -18,6 +18,13 @@ if _WORKERS > 1:
     torch.set_num_threads(max(1, _CORES // _WORKERS))
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    # pytest-xdist hands out the files with the most tests first; the order below matters more (the
+    # one-test quick-suite file takes 10 minutes and would otherwise start last, as the run's tail).
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The files holding ``slow`` tests first, longest first (``@pytest.mark.slow(minutes=N)``: the
     measured minutes of the file's longest test on one CI core, 1 when not given), the rest in their
