@@ -39,8 +39,8 @@ def index_frames(count: int, video_id: int, size: tuple[int, int] = SIZE) -> np.
     return frames
 
 
-def write_video(path, frames: np.ndarray, fps: int = FPS) -> None:
-    with av.open(str(path), "w") as container:
+def write_video(path, frames: np.ndarray, fps: int = FPS, container_options: dict | None = None) -> None:
+    with av.open(str(path), "w", options=container_options or {}) as container:
         stream = container.add_stream("libx264", rate=fps)
         stream.height, stream.width = frames.shape[1:3]
         stream.pix_fmt = "yuv420p"
@@ -301,16 +301,8 @@ def test_a_damaged_stretch_costs_only_its_frames(tmp_path):
 
 
 def test_a_truncated_tail_is_left_out(tmp_path):
-    frames = index_frames(40, 0)
-    with av.open(str(tmp_path / "full.mp4"), "w", options={"movflags": "faststart"}) as container:
-        stream = container.add_stream("libx264", rate=FPS)  # the index before the data, as cameras write it
-        stream.height, stream.width = frames.shape[1:3]
-        stream.pix_fmt, stream.options = "yuv420p", {"crf": "0"}
-        stream.codec_context.gop_size = 5
-        for image in frames:
-            frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(format="yuv420p", threads=1)
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode())
+    # the index before the data, as cameras write it, so the cut file still opens
+    write_video(tmp_path / "full.mp4", index_frames(40, 0), container_options={"movflags": "faststart"})
     data = (tmp_path / "full.mp4").read_bytes()
     (tmp_path / "full.mp4").unlink()
     (tmp_path / "cut.mp4").write_bytes(data[: int(len(data) * 0.6)])

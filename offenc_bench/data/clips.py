@@ -159,8 +159,9 @@ class ClipDataset(IterableDataset):
                     f"{len(unlabelled)} videos without labels are left out of 'labelled' sampling",
                     stacklevel=3,
                 )
-        short = [v for v in videos if not self._segments(v)]
-        self.videos = [v for v in videos if self._segments(v)]
+        usable = {v.name for v in videos if self._segments(v)}
+        short = [v for v in videos if v.name not in usable]
+        self.videos = [v for v in videos if v.name in usable]
         if short and self.videos:
             damaged = sum(1 for v in short if v.bad_frames)
             warnings.warn(

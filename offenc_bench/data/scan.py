@@ -22,7 +22,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from offenc_bench.data.sources import UnreadableVideoWarning, Video, decode_cleanly
+from offenc_bench.data.sources import (
+    UnreadableVideoWarning,
+    Video,
+    decode_cleanly,
+    frame_number,
+    one_decoding_thread,
+)
 
 #: (path, size, mtime_ns) of a video file or of every image of a frame folder -> its bad frames
 _SCANNED: dict[tuple, tuple[int, ...]] = {}
@@ -118,12 +124,12 @@ def _bad_video_frames(video: Video) -> tuple[int, ...]:
     try:
         with av.open(str(video.path)) as container:
             stream = container.streams.video[0]
-            stream.codec_context.thread_type, stream.codec_context.thread_count = "NONE", 1
+            one_decoding_thread(stream)
             start, base = stream.start_time or 0, stream.time_base
             for order, frame in enumerate(decode_cleanly(container, stream)):
-                # the same frame numbering as FrameReader; frames without a timestamp count in order
-                index = order if frame.pts is None else round(float((frame.pts - start) * base) * video.fps)
-                good.add(index)
+                # FrameReader's numbering; frames without a timestamp count in order
+                index = frame_number(frame, start, base, video.fps)
+                good.add(order if index is None else index)
     except (av.error.FFmpegError, OSError):  # it opened when probed; now it does not: nothing is good
         good.clear()
     return tuple(i for i in range(video.frames) if i not in good)

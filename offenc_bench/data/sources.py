@@ -393,10 +393,7 @@ class FrameReader:
         container = self._open.pop(path, None)
         if container is None:
             container = av.open(str(path))
-            # One decoding thread: parallelism comes from the loader's worker processes, and a parent
-            # holding live FFmpeg threads when the DataLoader forks its workers can deadlock them.
-            codec = container.streams.video[0].codec_context
-            codec.thread_type, codec.thread_count = "NONE", 1
+            one_decoding_thread(container.streams.video[0])
             if len(self._open) >= self.max_open:
                 _, oldest = self._open.popitem(last=False)
                 oldest.close()
@@ -442,7 +439,7 @@ class FrameReader:
             container.seek(start + int(seconds / base), stream=stream, backward=True, any_frame=False)
             earliest = None
             for frame in decode_cleanly(container, stream):
-                index = round(float((frame.pts - start) * base) * fps) if frame.pts is not None else None
+                index = frame_number(frame, start, base, fps)
                 if index is None:
                     raise DecodeError(f"{video.path}: frames without timestamps cannot be seeked")
                 earliest = index if earliest is None else earliest
@@ -465,6 +462,18 @@ class FrameReader:
                 missing=missing,
             )
         return got
+
+
+def one_decoding_thread(stream) -> None:
+    """Decode ``stream`` on one thread: parallelism comes from the loader's worker processes, and a parent
+    holding live FFmpeg threads when the DataLoader forks its workers can deadlock them."""
+    stream.codec_context.thread_type, stream.codec_context.thread_count = "NONE", 1
+
+
+def frame_number(frame, start: int, base, fps: float) -> int | None:
+    """The index of a decoded ``frame`` in its video (from its timestamp, the stream's ``start_time``
+    ``start`` and ``time_base`` ``base``), or ``None`` when it carries no timestamp."""
+    return round(float((frame.pts - start) * base) * fps) if frame.pts is not None else None
 
 
 def decode_cleanly(container, stream) -> Iterator:
