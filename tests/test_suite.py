@@ -189,3 +189,50 @@ def test_shipped_suites_are_valid(name):
     assert runs and len({(r.encoder.name, r.head.name, r.seed) for r in runs}) == len(runs)
     # every shipped suite carries the state control that the validity rule needs
     assert any(r.control and r.encoder.name == "state" for r in runs)
+
+
+HEAD_OPTIONS = TINY.replace("options: {learning_rate: 0.001}", """options: {learning_rate: 0.001}
+  head_options:
+    - {heads: "pro1d_*", options: {learning_rate: 0.0003}}""")
+
+
+def test_head_options_set_algorithm_options_for_matching_heads_only(tmp_path):
+    plain = {(r.encoder.name, r.head.name, r.seed): r for r in load_suite(write(tmp_path, TINY)).runs()}
+    runs = load_suite(write(tmp_path, HEAD_OPTIONS, "heads.yaml"), registry=get_registry()).runs()
+    rates = {(r.head.name, r.algorithm_options["learning_rate"]) for r in runs}
+    assert rates == {("avg1d_s", 0.001), ("pro1d_s", 0.0003)}
+    assert runs[0].algorithm_options["num_learning_epochs"] == 3  # defaults still resolved under the rule
+    # the runs of other heads keep their ids; the matching heads' runs are new runs
+    for run in load_suite(write(tmp_path, HEAD_OPTIONS, "heads.yaml")).runs():
+        same = run_id(run) == run_id(plain[(run.encoder.name, run.head.name, run.seed)])
+        assert same == (run.head.name == "avg1d_s")
+
+
+def test_head_options_rules_apply_in_order_and_reach_control_heads(tmp_path):
+    text = HEAD_OPTIONS.replace("heads: [avg1d_s, pro1d_s]", "heads: [avg1d_s, pro1d_s]\ncontrols: [{encoder: state, head: fc_xl}]")
+    text = text.replace('options: {learning_rate: 0.0003}}', 'options: {learning_rate: 0.0003}}\n'
+                        '    - {heads: "*_xl", options: {learning_rate: 0.0001, gamma: 0.95}}\n'
+                        '    - {heads: "fc_*", options: {gamma: 0.99}}')
+    runs = load_suite(write(tmp_path, text), registry=get_registry()).runs()
+    control = next(r for r in runs if r.control)
+    assert (control.algorithm_options["learning_rate"], control.algorithm_options["gamma"]) == (0.0001, 0.99)
+
+
+@pytest.mark.parametrize("rule, expected", [
+    ('{heads: "avg2d_*", options: {learning_rate: 0.1}}',
+     "algorithm.head_options[0].heads: 'avg2d_*' matches no head of this suite (heads: avg1d_s, pro1d_s)"),
+    ('{heads: "pro1d_*", options: {learning_rat: 0.1}}',
+     "algorithm.head_options[0].options.learning_rat: unknown ppo option"),
+    ('{heads: "pro1d_*", options: {}}', "algorithm.head_options[0].options"),
+])
+def test_bad_head_options_name_the_rule(tmp_path, rule, expected):
+    text = HEAD_OPTIONS.replace('{heads: "pro1d_*", options: {learning_rate: 0.0003}}', rule)
+    message = error_of(write(tmp_path, text))
+    assert expected in message and "suite.yaml:" in message
+
+
+def test_bad_head_options_value_is_caught_before_any_run(tmp_path, capsys):
+    text = HEAD_OPTIONS.replace("{learning_rate: 0.0003}", "{gamma: 1.5}")
+    assert main(["validate", str(write(tmp_path, text))]) == 2
+    err = capsys.readouterr().err
+    assert "algorithm.head_options[0].options" in err and "'gamma' must be a number in [0, 1]" in err

@@ -281,10 +281,19 @@ def check_suite(
             raise suite.error(("corpus", "fps"), str(err)) from None
     algorithm = registry.get("algorithm", spec.algorithm)
     if algorithm.validate is not None:
-        try:  # the options exactly as the run will pass them (TrainJob.options)
-            algorithm.validate(job_options(spec))
-        except (ValueError, TypeError) as err:
-            raise suite.error(("algorithm", "options"), str(err)) from None
+        # the options exactly as the runs will pass them (TrainJob.options): the suite's, and those of the
+        # first run of each `head_options` rule, blamed on that rule
+        checks = [(("algorithm", "options"), spec)]
+        runs = suite.runs()
+        for i, rule in enumerate(suite.config.algorithm.head_options):
+            matching = next((r for r in runs if rule.matches(r.head.name)), None)
+            if matching is not None:
+                checks.append((("algorithm", "head_options", i, "options"), matching))
+        for loc, checked in checks:
+            try:
+                algorithm.validate(job_options(checked))
+            except (ValueError, TypeError) as err:
+                raise suite.error(loc, str(err)) from None
     # fail now, not after the first run has trained (unless `run` is yet to render the probe's corpus)
     if spec.probe is not None and not is_pending_data(suite, spec.probe_data):
         from offenc_bench.data import open_source

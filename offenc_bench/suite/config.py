@@ -17,6 +17,7 @@ encoders x heads x seeds trained by one algorithm under one budget::
     exclude: [{encoder: dpc, head: "pro1d_*"}]   # cells not to run (dpc has no proj tap)
     controls: [{encoder: state, head: fc_s}]    # control rows: run for every seed, marked, never ranked
     algorithm: {name: ppo, options: {learning_rate: 3.0e-4}}
+    # algorithm: {..., head_options: [{heads: "*_xl", options: {learning_rate: 1.0e-4}}]}  # per head size
     seeds: [0, 1, 2]
     num_envs: 10
     budget: {episodes: 200}
@@ -160,9 +161,27 @@ class EncoderRef(PluginRef):
         return data
 
 
+class HeadOptions(_Strict):
+    """Algorithm options for some heads only: ``{heads: "*_xl", options: {learning_rate: 3.0e-4}}``.
+
+    For settings that depend on the head's size, tuned on the suite's controls (never on the entries it
+    ranks) and written beside the reason. ``heads`` is a shell-style pattern on head names (matrix heads
+    and control heads alike); the rule's options replace the suite's for every run of a matching head, so
+    the runs of other heads keep their ids.
+    """
+
+    heads: str = Field(description="head name or pattern, e.g. fc_xl or '*_xl'")
+    options: dict[str, Any] = Field(min_length=1, description="algorithm options for those heads")
+
+    def matches(self, head: str) -> bool:
+        return fnmatch.fnmatchcase(head, self.heads)
+
+
 class AlgorithmConfig(_Strict):
     name: str = "ppo"
     options: dict[str, Any] = Field(default_factory=dict)
+    head_options: list[HeadOptions] = Field(
+        default_factory=list, description="options for matching heads only, applied in order over `options`")
 
 
 class BudgetConfig(_Strict):
@@ -407,6 +426,15 @@ class Suite:
         path = Path(value).expanduser()
         return path if path.is_absolute() else self.path.parent / path
 
+    def algorithm_options_for(self, head: str) -> dict[str, Any]:
+        """The algorithm options of the runs of ``head``: the suite's, then each matching ``head_options``
+        rule's in order (a later rule wins a key both set)."""
+        options = dict(self.algorithm_options)
+        for rule in self.config.algorithm.head_options:
+            if rule.matches(head):
+                options.update(rule.options)
+        return options
+
     def runs(self) -> list[RunSpec]:
         """The ``controls`` x seeds first (cheap, and they say whether the budget suffices), then the matrix
         encoders x heads x seeds, in that nesting order, less the ``exclude`` cells."""
@@ -425,7 +453,7 @@ class Suite:
                 route_file=str(self.route_file),
                 episode=c.episode,
                 algorithm=c.algorithm.name,
-                algorithm_options=self.algorithm_options,
+                algorithm_options=self.algorithm_options_for(head.name),
                 num_envs=c.num_envs,
                 budget=Budget(c.budget.episodes, c.budget.env_steps),
                 probe=c.probe,
@@ -630,6 +658,12 @@ def load_suite(
                 (c.encoder.name, c.head.name) for c in config.controls[:i]]:
             raise fail(("controls", i), f"{pair[0]} x {pair[1]} is already a row of this suite; a cell runs once")
 
+    head_names = [h.name for h in config.heads] + [c.head.name for c in config.controls]
+    for i, rule in enumerate(config.algorithm.head_options):
+        if not any(rule.matches(name) for name in head_names):
+            raise fail(("algorithm", "head_options", i, "heads"),
+                       f"{rule.heads!r} matches no head of this suite (heads: {', '.join(dict.fromkeys(head_names))}); "
+                       "remove the rule or fix the pattern")
     algorithm_options = dict(config.algorithm.options)
     if registry is not None:
         checks = [("env", config.env.name, ("env", "name"))]
@@ -654,11 +688,11 @@ def load_suite(
             elif name not in registry.entries[kind]:
                 raise fail(loc, unknown_name_message(kind, name, registry.names(kind)))
         defaults = dict(registry.get("algorithm", config.algorithm.name).defaults)
-        for key in algorithm_options:
+        keys = [(("algorithm", "options", key), key) for key in algorithm_options]
+        keys += [(("algorithm", "head_options", i, "options", key), key)
+                 for i, rule in enumerate(config.algorithm.head_options) for key in rule.options]
+        for loc, key in keys:
             if key not in defaults:
-                raise fail(
-                    ("algorithm", "options", key),
-                    unknown_name_message(f"{config.algorithm.name} option", key, defaults),
-                )
+                raise fail(loc, unknown_name_message(f"{config.algorithm.name} option", key, defaults))
         algorithm_options = {**defaults, **algorithm_options}
     return Suite(config, path, routes, route_file, algorithm_options, lines)
