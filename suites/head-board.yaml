@@ -33,6 +33,14 @@ algorithm:
     learning_rate: 1.0e-3
     init_noise_std: 0.3
     tensorboard: false
+  # The _xl heads learn at 1e-4, not the encoder board's 1e-3. Tuned on the state control fc_xl only (the
+  # FC layers of every _xl head), never on the rows ranked here; mean reward over the last 100 training
+  # episodes, seeds 0 and 1, this suite's settings: 1e-3: -11.46, -9.84 (and -10.80 at seed 2); 3e-4: -9.76,
+  # -7.66 (both reach ~-4 by 40k env steps, then drift back); 1e-4: -2.68, -1.50, against the validity
+  # rule's -5. fc_s meets the rule at 1e-3 (the encoder board), so the _s heads keep it. A departure from
+  # the paper, which uses one learning rate (2e-5) for every head.
+  head_options:
+    - {heads: "*_xl", options: {learning_rate: 1.0e-4}}
 seeds: [0, 1, 2]
 num_envs: 10
 budget:
