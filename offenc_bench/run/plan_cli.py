@@ -30,9 +30,21 @@ def _machine(suite: Any, args: Any) -> tuple[Machine, str]:
     return Machine(gpus=gpus, cpus=cpus, nodes=nodes, gpu_tflops=tflops), source
 
 
+def busy_warning(load: float, cores: int) -> str | None:
+    """A warning when other work keeps at least half the cores busy: ``plan`` times the env and the
+    encoders here, and beside other work (worst with oversubscribed OpenMP threads) they can come out
+    several times slower than the machine's idle speed."""
+    if load < 0.5 * cores:
+        return None
+    return (f"warning: this machine is busy (1-minute load {load:.1f} on {cores} cores): the env and encoder "
+            "timings below were taken beside other work and can be several times too slow; plan again on an "
+            "idle machine before trusting the run times")
+
+
 def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     suite = load_suite(args.suite, args.overrides, registry)
     machine, source = _machine(suite, args)
+    busy = busy_warning(os.getloadavg()[0], os.cpu_count() or 1)  # before our own timing adds to the load
     plan = plan_suite(suite, registry, machine, cpus=args.cpus_per_run, gpus=args.gpus_per_run, console=console)
     out = Console(width=max(Console().width, 140))
     gpu_text = (f"{machine.gpus} GPU(s) at {machine.gpu_tflops:g} TFLOP/s each"
@@ -40,6 +52,8 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     resources = plan.runs[0].resources if plan.runs else None
     out.print(f"plan: {args.suite} on {machine.nodes} node(s) x {machine.cpus} CPUs, {gpu_text} ({source})",
               highlight=False)
+    if busy is not None:
+        out.print(f"[yellow]{busy}[/]", highlight=False)
     if resources is not None:
         out.print(f"{len(plan.runs)} runs, each {resources.cpus:g} CPU(s) and {resources.gpus:g} GPU(s): "
                   f"{plan.slots} at once", highlight=False)
