@@ -2,8 +2,7 @@
 # floor; MoCo and BYOL, the paper's best schemes), 3 seeds, the state control with the FC layers of both head
 # sizes beside them. Everything else is suites/encoder-board.yaml's (same env, budget, corpus, pretraining,
 # probe and PPO settings, but the _xl heads' learning rate, below; the same --out shares its corpus and
-# checkpoints), whose header lists every
-# departure from the paper.
+# checkpoints), whose header lists every departure from the paper.
 # Compute: about 7.5 CPU-hours on 2 cores, measured (54 frozen runs of ~7.5 min and 6 state runs of ~6 min, one
 # a core; the pretraining is the encoder board's).
 suite: head-board
