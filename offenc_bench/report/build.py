@@ -26,6 +26,7 @@ from offenc_bench.report.load import (
     read_result,
 )
 from offenc_bench.report.probe_table import probe_rows, probe_units
+from offenc_bench.report.resolution import resolution_rows
 from offenc_bench.report.tables import display_columns, flat_rows, metadata, to_csv, to_json, to_markdown
 from offenc_bench.run.identity import write_atomic
 
@@ -79,6 +80,7 @@ def build_report(
     meta["verdicts"] = [{"suite": v.suite, "valid": v.valid, "text": v.text} for v in verdicts]
     meta["probe_table"], meta["probe_units"] = probe_rows(entries), probe_units(entries)
     pairs = pairwise_improvements(entries, settings)
+    meta["resolution"] = resolution_rows(pairs, rows)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     figures = write_figures(entries, out / FIGURES_DIR, settings)

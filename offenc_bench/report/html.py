@@ -15,6 +15,7 @@ from typing import Any
 
 from offenc_bench.report.figures import Figure
 from offenc_bench.report.probe_table import probe_html
+from offenc_bench.report.resolution import needed_text, resolution_caption
 from offenc_bench.report.tables import Column, improvement_matrices, pair_cell
 
 _CSS = """
@@ -134,6 +135,20 @@ def _matrices_html(pairs: Sequence[dict[str, Any]]) -> str:
     return "".join(parts)
 
 
+def _resolution_html(entries: Sequence[dict[str, Any]], confidence: float) -> str:
+    if not entries:
+        return ""
+    body = "".join(
+        f"<tr><td>{html.escape(e['suite'])}</td><td>{html.escape(e['head'])}</td><td>{html.escape(e['better'])}</td>"
+        f"<td>{html.escape(e['worse'])}</td><td class=\"num\">{_cell(pair_cell(e))}</td>"
+        f"<td class=\"num\">{e['seeds']}</td><td>{html.escape(needed_text(e))}</td></tr>"
+        for e in entries
+    )
+    return (f"<h2>Resolution</h2><p>{html.escape(resolution_caption(confidence))}</p><table><thead><tr>"
+            "<th>suite</th><th>head</th><th>better</th><th>worse</th><th class=\"num\">P(better &gt; worse)</th>"
+            f"<th class=\"num\">seeds</th><th>to resolve</th></tr></thead><tbody>{body}</tbody></table>")
+
+
 def to_html(
     rows: Sequence[dict[str, Any]],
     columns: Sequence[Column],
@@ -181,6 +196,7 @@ Click a column title to sort.</p>
 <h2>Figures</h2>
 {"".join(_figure_html(f) for f in figures)}
 {"<h2>Probability of improvement</h2>" + matrices if matrices else ""}
+{_resolution_html(meta.get("resolution") or [], meta["settings"]["confidence"])}
 <h2>Rules</h2><ul class="rules">{rules}</ul>
 <p class="meta">Settings: <code>{html.escape(json.dumps(meta["settings"]))}</code></p>
 <h2>Inputs</h2><details><summary>{len(meta["inputs"])} result files</summary>

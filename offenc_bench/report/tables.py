@@ -19,6 +19,7 @@ from typing import Any
 from offenc_bench.report.aggregate import Entry, Interval, Settings, rules
 from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
 from offenc_bench.report.probe_table import probe_markdown
+from offenc_bench.report.resolution import needed_text, resolution_caption
 
 #: The CARLA names of the evaluation scores, as column titles.
 SCORE_TITLES = {
@@ -300,6 +301,18 @@ def improvement_matrices(
     return out
 
 
+def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float) -> list[str]:
+    """The "Resolution" section: each pair once, resolved or the seeds that would resolve it."""
+    if not entries:
+        return []
+    lines = ["## Resolution", "", resolution_caption(confidence), "",
+             "| suite | head | better | worse | P(better > worse) [CI] | seeds | to resolve |",
+             "|---|---|---|---|---:|---:|---|"]
+    lines += [f"| {e['suite']} | {e['head']} | {e['better']} | {e['worse']} | {pair_cell(e)} | {e['seeds']} | "
+              f"{needed_text(e)} |" for e in entries]
+    return lines + [""]
+
+
 def to_markdown(
     rows: Sequence[dict[str, Any]],
     columns: Sequence[Column],
@@ -351,6 +364,7 @@ def to_markdown(
                 cells = ["-" if x == y else pair_cell(table[(x, y)]) for y in encoders]
                 lines.append(f"| {x} | " + " | ".join(cells) + " |")
             lines.append("")
+    lines += resolution_markdown(meta.get("resolution") or [], meta["settings"]["confidence"])
     lines += [
         "## Inputs",
         "",

@@ -1,0 +1,79 @@
+"""The report's resolution section: which pairs of rows a board separates, and what budget would separate
+the others (``offenc_bench.report.resolution``)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from report_synthetic import write_matrix
+
+from offenc_bench.report.build import Settings, build_report
+from offenc_bench.report.resolution import MAX_SEEDS, needed_text, resolution_rows, seeds_to_resolve
+
+
+def pair(x, y, p, low, high, suite="s", head="avg2d_s"):
+    return {"suite": suite, "head": head, "x": x, "y": y, "p": p, "low": low, "high": high}
+
+
+def row(encoder, seeds, suite="s", head="avg2d_s", control=False):
+    return {"suite": suite, "head": head, "encoder": encoder, "seeds": seeds, "control": control}
+
+
+def test_seeds_to_resolve_scales_the_lower_half_width_as_one_over_root_seeds():
+    # P 0.7 [0.5 - 0.1, ...] at 5 seeds: half-width 0.3 must shrink to 0.2: 5 * (0.3 / 0.2)^2 = 11.25 -> 12
+    assert seeds_to_resolve(0.7, 0.4, 5) == 12
+    # at that many seeds the lower end, 0.7 - 0.3 * sqrt(5 / 12), is above 1/2 (and one fewer is not)
+    assert 0.7 - 0.3 * math.sqrt(5 / 12) > 0.5 > 0.7 - 0.3 * math.sqrt(5 / 11)
+    # an interval that nearly clears 1/2 still needs at least one more seed
+    assert seeds_to_resolve(0.8, 0.499, 5) == 6
+    # P within 0.05 of 1/2 (as printed, 2 digits) is a tie: no seed count
+    assert seeds_to_resolve(0.54, 0.2, 5) is None
+    assert seeds_to_resolve(0.5466, 0.3, 5) is not None  # printed 0.55: not called a tie
+
+
+def test_each_pair_once_from_the_better_side_with_its_status():
+    pairs = [pair("a", "b", 0.9, 0.7, 1.0), pair("b", "a", 0.1, 0.0, 0.3),
+             pair("a", "c", 0.7, 0.4, 0.9), pair("c", "a", 0.3, 0.1, 0.6),
+             pair("b", "c", 0.48, 0.2, 0.7), pair("c", "b", 0.52, 0.3, 0.8)]
+    rows = [row("a", 5), row("b", 5), row("c", 3), row("state", 5, control=True)]
+    out = resolution_rows(pairs, rows)
+    assert [(e["better"], e["worse"], e["status"]) for e in out] == [
+        ("a", "b", "resolved"), ("a", "c", "open"), ("c", "b", "tie")]
+    open_pair = out[1]
+    assert open_pair["seeds"] == 3  # the fewer seeds of the two rows
+    assert open_pair["seeds_needed"] == seeds_to_resolve(0.7, 0.4, 3) == 7
+    assert [needed_text(e) for e in out] == ["resolved", "~7 seeds", "tie (|P - 1/2| < 0.05)"]
+    assert needed_text({**open_pair, "seeds_needed": MAX_SEEDS + 1}) == f"more than {MAX_SEEDS} seeds"
+
+
+def test_pairs_of_other_heads_and_suites_stay_apart():
+    pairs = [pair("a", "b", 0.9, 0.7, 1.0, head="h1"), pair("a", "b", 0.9, 0.6, 1.0, head="h2"),
+             pair("b", "a", 0.1, 0.0, 0.3, head="h1")]
+    out = resolution_rows(pairs, [row("a", 3, head="h1"), row("b", 3, head="h1"),
+                                  row("a", 3, head="h2"), row("b", 3, head="h2")])
+    assert [(e["head"], e["status"]) for e in out] == [("h1", "resolved"), ("h2", "resolved")]
+
+
+def test_report_writes_the_section_in_every_format(tmp_path):
+    runs = tmp_path / "runs"
+    write_matrix(runs, encoders=("e2e", "moco", "vae"), heads=("avg2d_s",), seeds=(0, 1, 2), episodes=60)
+    out = tmp_path / "report"
+    build_report([runs], out, settings=Settings(resamples=200))
+    document = json.loads((out / "leaderboard.json").read_text())
+    entries = document["metadata"]["resolution"]
+    assert len(entries) == 3  # 3 encoders: 3 unordered pairs
+    assert all(e["p"] >= 0.5 and e["status"] in {"resolved", "open", "tie"} for e in entries)
+    md = (out / "leaderboard.md").read_text()
+    assert "## Resolution" in md and "1/sqrt(seeds)" in md
+    for e in entries:
+        assert f"| {e['suite']} | avg2d_s | {e['better']} | {e['worse']} | {e['p']:.2f} [" in md
+    html = (out / "index.html").read_text()
+    assert "<h2>Resolution</h2>" in html and needed_text(entries[0]) in html
+
+
+@pytest.mark.parametrize("low", [float("nan"), None])
+def test_pairs_without_an_interval_are_named_so(low):
+    out = resolution_rows([pair("a", "b", 0.8, low, low)], [row("a", 1), row("b", 1)])
+    assert out[0]["status"] == "no interval" and needed_text(out[0]).startswith("no interval")
