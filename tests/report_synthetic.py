@@ -139,15 +139,17 @@ def write_run(
     curves_of: tuple[str, str] | None = None,
     exclude: list[dict[str, str]] | None = None,
     control: bool = False,
+    config_extra: dict[str, Any] | None = None,
 ) -> Path:
     """Write one run directory ``root/<suite>/<encoder>-<head>-s<seed>`` with the real writer.
 
-    ``curves_of=(encoder, head)`` gives it exactly the episodes that entry's run of this seed gets.
+    ``curves_of=(encoder, head)`` gives it exactly the episodes that entry's run of this seed gets;
+    ``config_extra`` adds keys to its resolved config (e.g. ``head_algorithm_options``).
     """
     skill = SKILL.get(encoder, 0.5) * HEAD_SKILL.get(head, 0.8)
     run_id = f"{encoder}-{head}-s{seed}"
     directory = root / suite / run_id
-    cfg = config(suite, encoder, head, seed, image_size, encoder_options)
+    cfg = {**config(suite, encoder, head, seed, image_size, encoder_options), **(config_extra or {})}
     source = curves_of or (encoder, head)
     history = make_episodes(SKILL.get(source[0], 0.5) * HEAD_SKILL.get(source[1], 0.8), episodes,
                             seed=zlib.crc32(f"{source[0]}-{source[1]}-s{seed}".encode()))

@@ -77,6 +77,7 @@ def test_plan_measures_each_cell_and_predicts_from_its_parts(tmp_path):
 def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp_path, capsys, monkeypatch):
     path = tmp_path / "suite.yaml"
     path.write_text(SUITE)
+    monkeypatch.setattr("offenc_bench.run.plan_cli.usable_cores", lambda: 2)
     monkeypatch.setattr("offenc_bench.run.plan_cli.os.getloadavg", lambda: (0.1, 0.1, 0.1))
     assert main(["plan", str(path)]) == 0
     out = capsys.readouterr().out
@@ -85,10 +86,10 @@ def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp
     assert "predicted wall time:" in out and "basis: env steps timed here" in out
     assert "compute budget: 1000 h" in out and "fits" in out
     # timings taken beside other work are flagged (a busy 2-core machine made a 7-minute run read 3 hours)
-    monkeypatch.setattr("offenc_bench.run.plan_cli.os.getloadavg", lambda: (64.0, 64.0, 64.0))
+    monkeypatch.setattr("offenc_bench.run.plan_cli.os.getloadavg", lambda: (1.5, 1.5, 1.5))
     assert main(["plan", str(path), "--set", "compute_budget.hours=0.0001"]) == 0
     out = capsys.readouterr().out
     assert "does not fit" in out
-    assert "warning: this machine is busy (1-minute load 64.0 on" in out and "plan again on an idle machine" in out
+    assert "warning: this machine is busy (1-minute load 1.5 on 2 cores" in out and "plan again on an idle machine" in out
     assert main(["plan", str(path), "--nodes", "0"]) == 2
     assert "--nodes 0: must be at least 1" in capsys.readouterr().err

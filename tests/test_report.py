@@ -419,3 +419,24 @@ def test_report_over_a_real_tiny_run(tmp_path, one_torch_thread):
     assert row["records"] == 2 and 0 <= row["score_composed_iqm"] <= 100  # one evaluation record per route
     # The paper-view cell is the number `run` printed into its own leaderboard.md.
     assert f"| {row['reward']:.2f} |" in (tmp_path / "runs" / "leaderboard.md").read_text()
+
+
+def test_runs_with_head_options_are_one_suite_and_another_rule_is_another_head(tmp_path):
+    """A suite's ``algorithm.head_options`` gives some heads other options (written beside the suite's as
+    ``head_algorithm_options``): their runs stay one suite with the others, and the same head under
+    another rule gets its own row."""
+    runs = tmp_path / "runs"
+    xl = {"head_algorithm_options": {"learning_rate": 1e-4}}
+    for seed in (0, 1):
+        write_run(runs, "board", "moco", "avg2d_s", seed, schema=2)
+        write_run(runs, "board", "moco", "avg2d_xl", seed, schema=2, config_extra=xl)
+    report = build_report([runs], tmp_path / "one", settings=FAST)
+    assert not report.issues
+    assert sorted((e.suite, e.head) for e in report.entries) == [("board", "avg2d_s"), ("board", "avg2d_xl")]
+    for seed in (0, 1):
+        write_run(tmp_path / "other", "board", "moco", "avg2d_xl", seed, schema=2,
+                  config_extra={"head_algorithm_options": {"learning_rate": 3e-4}})
+    mixed = build_report([runs, tmp_path / "other"], tmp_path / "two", settings=FAST)
+    labels = sorted(e.head for e in mixed.entries)
+    assert len(labels) == 3 and labels[0] == "avg2d_s" and all(label.startswith("avg2d_xl") for label in labels[1:])
+    assert len(set(labels)) == 3  # the two rules' avg2d_xl runs are two rows, never merged

@@ -44,7 +44,7 @@ def test_each_pair_once_from_the_better_side_with_its_status():
     open_pair = out[1]
     assert open_pair["seeds"] == 3  # the fewer seeds of the two rows
     assert open_pair["seeds_needed"] == seeds_to_resolve(0.7, 0.4, 3) == 7
-    assert [needed_text(e) for e in out] == ["resolved", "~7 seeds", "tie (|P - 1/2| < 0.05)"]
+    assert [needed_text(e) for e in out] == ["resolved", "~7 seeds", "tie (P near 1/2)"]
     assert needed_text({**open_pair, "seeds_needed": MAX_SEEDS + 1}) == f"more than {MAX_SEEDS} seeds"
 
 
@@ -70,10 +70,31 @@ def test_report_writes_the_section_in_every_format(tmp_path):
     for e in entries:
         assert f"| {e['suite']} | avg2d_s | {e['better']} | {e['worse']} | {e['p']:.2f} [" in md
     html = (out / "index.html").read_text()
-    assert "<h2>Resolution</h2>" in html and needed_text(entries[0]) in html
+    section = html[html.index("<h2>Resolution</h2>"):]
+    first = entries[0]
+    assert (f"<td>{first['better']}</td><td>{first['worse']}</td><td class=\"num\">{first['p']:.2f} "
+            f'<span class="ci">[{first["low"]:.2f}, {first["high"]:.2f}]</span>' in section.split("</table>")[0])
+    assert section.split("</table>")[0].count("<tr>") == 1 + len(entries)  # the header and one row a pair
 
 
 @pytest.mark.parametrize("low", [float("nan"), None])
 def test_pairs_without_an_interval_are_named_so(low):
-    out = resolution_rows([pair("a", "b", 0.8, low, low)], [row("a", 1), row("b", 1)])
+    out = resolution_rows([pair("a", "b", 0.8, low, low)], [row("a", 3), row("b", 3)])
     assert out[0]["status"] == "no interval" and needed_text(out[0]).startswith("no interval")
+
+
+def test_no_pair_is_dropped():
+    rows = [row("a", 3), row("b", 3), row("c", 1), row("d", 3)]
+    pairs = [
+        # P undefined on both sides (no route in common): kept, as no estimate
+        pair("a", "b", float("nan"), float("nan"), float("nan")), pair("b", "a", float("nan"), 0.1, 0.2),
+        # a row with one seed: its spread is not in the interval, so no verdict either way
+        pair("c", "a", 0.95, 0.9, 1.0), pair("a", "c", 0.05, 0.0, 0.1),
+        # both sides just under 1/2 (rounding): the larger is taken
+        pair("a", "d", 0.4999, 0.2, 0.8), pair("d", "a", 0.4998, 0.2, 0.8),
+    ]
+    out = {frozenset((e["better"], e["worse"])): e for e in resolution_rows(pairs, rows)}
+    assert len(out) == 3
+    assert out[frozenset("ab")]["status"] == "no estimate"
+    assert (out[frozenset("ac")]["status"], out[frozenset("ac")]["seeds"]) == ("too few seeds", 1)
+    assert (out[frozenset("ad")]["better"], out[frozenset("ad")]["status"]) == ("a", "tie")

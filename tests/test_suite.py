@@ -199,13 +199,31 @@ HEAD_OPTIONS = TINY.replace("options: {learning_rate: 0.001}", """options: {lear
 def test_head_options_set_algorithm_options_for_matching_heads_only(tmp_path):
     plain = {(r.encoder.name, r.head.name, r.seed): r for r in load_suite(write(tmp_path, TINY)).runs()}
     runs = load_suite(write(tmp_path, HEAD_OPTIONS, "heads.yaml"), registry=get_registry()).runs()
-    rates = {(r.head.name, r.algorithm_options["learning_rate"]) for r in runs}
+    rates = {(r.head.name, r.run_algorithm_options["learning_rate"]) for r in runs}
     assert rates == {("avg1d_s", 0.001), ("pro1d_s", 0.0003)}
-    assert runs[0].algorithm_options["num_learning_epochs"] == 3  # defaults still resolved under the rule
+    pro1d = next(r for r in runs if r.head.name == "pro1d_s")
+    assert pro1d.run_algorithm_options["num_learning_epochs"] == 3  # defaults still resolved under the rule
+    assert pro1d.algorithm_options["learning_rate"] == 0.001  # the suite's own options stay as written
     # the runs of other heads keep their ids; the matching heads' runs are new runs
     for run in load_suite(write(tmp_path, HEAD_OPTIONS, "heads.yaml")).runs():
         same = run_id(run) == run_id(plain[(run.encoder.name, run.head.name, run.seed)])
         assert same == (run.head.name == "avg1d_s")
+
+
+def test_head_options_keep_the_runs_one_experiment_for_the_report(tmp_path):
+    from offenc_bench.report.load import _variant, suite_fingerprint
+
+    runs = load_suite(write(tmp_path, HEAD_OPTIONS), registry=get_registry()).runs()
+    configs = {r.head.name: r.resolved_config() for r in runs}
+    # the rule travels as part of the head's entry, beside the suite's options, not merged into them
+    assert configs["pro1d_s"]["head_algorithm_options"] == {"learning_rate": 0.0003}
+    assert "head_algorithm_options" not in configs["avg1d_s"]
+    assert configs["pro1d_s"]["algorithm"] == configs["avg1d_s"]["algorithm"]
+    assert suite_fingerprint({"config": configs["pro1d_s"]}) == suite_fingerprint({"config": configs["avg1d_s"]})
+    # the same head under another rule is another variant of the head, never merged with this one
+    other = load_suite(write(tmp_path, HEAD_OPTIONS.replace("0.0003", "0.0001"), "other.yaml")).runs()
+    other_pro1d = next(r for r in other if r.head.name == "pro1d_s").resolved_config()
+    assert _variant(other_pro1d, "head") != _variant(configs["pro1d_s"], "head")
 
 
 def test_head_options_rules_apply_in_order_and_reach_control_heads(tmp_path):
@@ -215,7 +233,8 @@ def test_head_options_rules_apply_in_order_and_reach_control_heads(tmp_path):
                         '    - {heads: "fc_*", options: {gamma: 0.99}}')
     runs = load_suite(write(tmp_path, text), registry=get_registry()).runs()
     control = next(r for r in runs if r.control)
-    assert (control.algorithm_options["learning_rate"], control.algorithm_options["gamma"]) == (0.0001, 0.99)
+    options = control.run_algorithm_options
+    assert (options["learning_rate"], options["gamma"]) == (0.0001, 0.99)
 
 
 @pytest.mark.parametrize("rule, expected", [
@@ -231,8 +250,32 @@ def test_bad_head_options_name_the_rule(tmp_path, rule, expected):
     assert expected in message and "suite.yaml:" in message
 
 
+def test_heads_changed_by_set_name_the_set_and_the_override_that_drops_the_rules(tmp_path):
+    path = write(tmp_path, HEAD_OPTIONS)
+    message = error_of(path, ["heads=[avg1d_s]"])
+    assert "'pro1d_*' matches no head of this suite (heads: avg1d_s)" in message
+    assert "changed by --set heads" in message and "--set algorithm.head_options=[]" in message
+    assert load_suite(path, ["heads=[avg1d_s]", "algorithm.head_options=[]"], get_registry()).runs()
+
+
 def test_bad_head_options_value_is_caught_before_any_run(tmp_path, capsys):
     text = HEAD_OPTIONS.replace("{learning_rate: 0.0003}", "{gamma: 1.5}")
     assert main(["validate", str(write(tmp_path, text))]) == 2
     err = capsys.readouterr().err
-    assert "algorithm.head_options[0].options" in err and "'gamma' must be a number in [0, 1]" in err
+    assert "algorithm.head_options[0].options: for head 'pro1d_s'" in err and "'gamma' must be a number in [0, 1]" in err
+
+
+def test_a_bad_value_is_blamed_on_the_rule_that_sets_it(tmp_path, capsys):
+    # the first run's head matches both rules; the suite's own options are fine, the second rule is not
+    text = HEAD_OPTIONS.replace("heads: [avg1d_s, pro1d_s]", "heads: [pro1d_s, avg1d_s]").replace(
+        '{heads: "pro1d_*", options: {learning_rate: 0.0003}}',
+        '{heads: "pro1d_*", options: {learning_rate: 0.0003}}\n    - {heads: "*_s", options: {gamma: 1.5}}')
+    assert main(["validate", str(write(tmp_path, text))]) == 2
+    err = capsys.readouterr().err
+    assert "algorithm.head_options[1].options: for head 'pro1d_s'" in err and "'gamma'" in err
+    # and a bad suite-level value is the suite's, even where the first run's head has a rule
+    text = HEAD_OPTIONS.replace("heads: [avg1d_s, pro1d_s]", "heads: [pro1d_s, avg1d_s]").replace(
+        "options: {learning_rate: 0.001}", "options: {learning_rate: 0.001, gamma: 1.5}")
+    assert main(["validate", str(write(tmp_path, text, "second.yaml"))]) == 2
+    err = capsys.readouterr().err
+    assert "algorithm.options:" in err and "head_options" not in err

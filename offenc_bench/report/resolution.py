@@ -7,8 +7,8 @@ half-width narrowed as 1/sqrt(seeds), the usual scaling of a bootstrap interval 
     seeds_needed = ceil(seeds * ((p - low) / (p - 1/2)) ** 2)
 
 A rough guide to the budget, not a power analysis: P itself moves as seeds are added (a bimodal row's
-P can go either way). A pair whose P is within :data:`TIE` of 1/2 is a *tie*: no affordable budget
-separates it, and more seeds would only confirm that.
+P can go either way). A pair whose P, as printed (2 digits), is within :data:`TIE` of 1/2 is a *tie*:
+the rule gives no useful number there, and the board does not tell the two rows apart.
 """
 
 from __future__ import annotations
@@ -32,49 +32,70 @@ def seeds_to_resolve(p: float, low: float, seeds: int) -> int | None:
     return max(seeds + 1, math.ceil(seeds * ((p - low) / margin) ** 2))
 
 
+def _p(pair: dict[str, Any]) -> float:
+    value = pair["p"]
+    return -math.inf if value is None or math.isnan(value) else value
+
+
+def _missing(value: float | None) -> bool:
+    return value is None or math.isnan(value)
+
+
 def resolution_rows(pairs: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One entry per unordered pair of ``pairs`` (``pairwise_improvements``), oriented so that ``better``
-    has P >= 1/2, with its status (resolved, open, tie, no interval) and, for an open pair, the seeds per
-    row that would resolve it. Resolved pairs come first, then open ones by the seeds they need, then ties."""
+    is the side with the larger P, with its status and, for an open pair, the seeds per row that would
+    resolve it. ``seeds`` is the fewer of the two rows'. Statuses: resolved; open; tie (P, as printed,
+    within :data:`TIE` of 1/2); too few seeds (a row with one seed: its spread is not in the interval);
+    no interval; no estimate (P undefined, e.g. no route in common). Resolved pairs come first, then open
+    ones by the seeds they need, then the rest."""
     seeds = {(r["suite"], r["head"], r["encoder"]): int(r["seeds"]) for r in rows if not r.get("control")}
-    out, seen = [], set()
-    for pair in pairs:
+    sides: dict[tuple[str, str, frozenset[str]], dict[str, Any]] = {}
+    for pair in pairs:  # each pair once, from the side with the larger P (the first listed on a tie)
         key = (pair["suite"], pair["head"], frozenset((pair["x"], pair["y"])))
-        if key in seen or pair["p"] is None or math.isnan(pair["p"]) or pair["p"] < 0.5:
-            continue  # each pair once, from the better row's side (P = 1/2 exactly: the first side listed)
-        seen.add(key)
+        if key not in sides or _p(pair) > _p(sides[key]):
+            sides[key] = pair
+    out = []
+    for pair in sides.values():
         p, low, high = pair["p"], pair["low"], pair["high"]
         now = min(seeds.get((pair["suite"], pair["head"], name), 0) for name in (pair["x"], pair["y"]))
         entry = {"suite": pair["suite"], "head": pair["head"], "better": pair["x"], "worse": pair["y"],
                  "p": p, "low": low, "high": high, "seeds": now, "seeds_needed": None}
-        if low is None or math.isnan(low):
+        if _missing(p):
+            entry["status"] = "no estimate"
+        elif now < 2:
+            entry["status"] = "too few seeds"
+        elif _missing(low):
             entry["status"] = "no interval"
         elif low > 0.5:
             entry["status"] = "resolved"
         else:
-            entry["seeds_needed"] = seeds_to_resolve(p, low, max(now, 1))
+            entry["seeds_needed"] = seeds_to_resolve(p, low, now)
             entry["status"] = "tie" if entry["seeds_needed"] is None else "open"
         out.append(entry)
-    order = {"resolved": 0, "open": 1, "tie": 2, "no interval": 3}
-    out.sort(key=lambda e: (e["suite"], e["head"], order[e["status"]],
-                            e["seeds_needed"] or 0, -e["p"]))
+    order = {"resolved": 0, "open": 1, "tie": 2, "too few seeds": 3, "no interval": 4, "no estimate": 5}
+    out.sort(key=lambda e: (e["suite"], e["head"], order[e["status"]], e["seeds_needed"] or 0, -_p(e)))
     return out
 
 
 def needed_text(entry: dict[str, Any]) -> str:
     """The last column of the resolution table."""
-    if entry["status"] == "resolved":
-        return "resolved"
-    if entry["status"] == "tie":
-        return f"tie (|P - 1/2| < {TIE:g})"
-    if entry["status"] == "no interval":
-        return "no interval (one run per route)"
-    needed = entry["seeds_needed"]
-    return f"more than {MAX_SEEDS} seeds" if needed > MAX_SEEDS else f"~{needed} seeds"
+    status = entry["status"]
+    if status == "open":
+        needed = entry["seeds_needed"]
+        return f"more than {MAX_SEEDS} seeds" if needed > MAX_SEEDS else f"~{needed} seeds"
+    return {
+        "resolved": "resolved",
+        "tie": "tie (P near 1/2)",
+        "too few seeds": "too few seeds (a row has 1)",
+        "no interval": "no interval (one run per route)",
+        "no estimate": "no estimate (P undefined)",
+    }[status]
 
 
 def resolution_caption(confidence: float) -> str:
-    return (f"Each pair of rows once, the better first. Resolved: the {confidence:.0%} interval of P(better > "
-            "worse) lies above 1/2. Otherwise: the seeds per row that would resolve it if P stayed where it is "
-            "and its interval narrowed as 1/sqrt(seeds) (a rough guide, not a power analysis: P moves as seeds "
-            f"are added); tie: P within {TIE:g} of 1/2, which no affordable budget separates.")
+    return (f"Each pair of rows once, the better first; seeds: the fewer of the two rows'. Resolved: the "
+            f"{confidence:.0%} interval of P(better > worse) lies above 1/2. Otherwise: the seeds per row that "
+            "would resolve it if P stayed where it is and its interval narrowed as 1/sqrt(seeds) (a rough guide, "
+            f"not a power analysis: P moves as seeds are added); tie: P, as printed, within {TIE:g} of 1/2, "
+            "where that rule gives no useful number: this board does not tell the rows apart, and only a P "
+            "that moves away from 1/2 with more seeds would.")

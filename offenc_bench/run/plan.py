@@ -247,7 +247,7 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
     cpu_rate = measurer.cpu_rate() * max(1.0, resources.cpus) / max(1, threads_here)
     plans = []
     for spec, env_s, gflop, seconds_here, head_gflop, trainable, interval in measured:
-        epochs = int(spec.algorithm_options.get("num_learning_epochs", EPOCHS))
+        epochs = int(spec.run_algorithm_options.get("num_learning_epochs", EPOCHS))
         update_gflop = epochs * 3 * (head_gflop + (gflop if trainable else 0.0))
         if resources.gpus > 0:
             rate = machine.gpu_tflops * 1e12 * resources.gpus

@@ -36,15 +36,33 @@ def busy_warning(load: float, cores: int) -> str | None:
     several times slower than the machine's idle speed."""
     if load < 0.5 * cores:
         return None
-    return (f"warning: this machine is busy (1-minute load {load:.1f} on {cores} cores): the env and encoder "
+    return (f"warning: this machine is busy (1-minute load {load:.1f} on {cores} cores; a command that just "
+            "ended counts too): the env and encoder "
             "timings below were taken beside other work and can be several times too slow; plan again on an "
             "idle machine before trusting the run times")
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity, where the OS has one), not the host's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on every OS
+        return os.cpu_count() or 1
+
+
+def recent_load() -> float | None:
+    """The 1-minute load average, where the OS has one."""
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return None
 
 
 def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     suite = load_suite(args.suite, args.overrides, registry)
     machine, source = _machine(suite, args)
-    busy = busy_warning(os.getloadavg()[0], os.cpu_count() or 1)  # before our own timing adds to the load
+    load = recent_load()  # before our own timing adds to it
+    busy = None if load is None else busy_warning(load, usable_cores())
     plan = plan_suite(suite, registry, machine, cpus=args.cpus_per_run, gpus=args.gpus_per_run, console=console)
     out = Console(width=max(Console().width, 140))
     gpu_text = (f"{machine.gpus} GPU(s) at {machine.gpu_tflops:g} TFLOP/s each"

@@ -129,7 +129,7 @@ def reduced_shape(head: HeadSpec, shapes: dict[str, list[int]]) -> tuple[int, ..
 
 def job_options(spec: RunSpec) -> dict[str, Any]:
     """``TrainJob.options``: the suite's algorithm options, plus the runtime ``env_workers`` when asked for."""
-    return {**spec.algorithm_options, **({"env_workers": spec.env_workers} if spec.env_workers else {})}
+    return {**spec.run_algorithm_options, **({"env_workers": spec.env_workers} if spec.env_workers else {})}
 
 
 def _schemes(registry: PluginRegistry) -> str:
@@ -246,6 +246,33 @@ def _reads_state(suite: Suite, registry: PluginRegistry) -> bool:
     return any(registry.get("encoder", ref.name).observation == "state" for ref in refs)
 
 
+
+def _validate_algorithm_options(suite: Suite, spec: RunSpec, validate: Callable[[dict[str, Any]], Any]) -> None:
+    """Check the options exactly as the runs will pass them (``TrainJob.options``): the suite's alone, then
+    each head's with its ``head_options`` rules over them; a failure is blamed on the first rule that,
+    added in order, makes the head's options fail."""
+    def check(options_of: RunSpec) -> str | None:
+        try:
+            validate(job_options(options_of))
+        except (ValueError, TypeError) as err:
+            return str(err)
+        return None
+
+    problem = check(dataclasses.replace(spec, head_algorithm_options={}))
+    if problem is not None:
+        raise suite.error(("algorithm", "options"), problem)
+    rules = suite.config.algorithm.head_options
+    heads = dict.fromkeys(run.head.name for run in suite.runs())
+    for head in heads:
+        options: dict[str, Any] = {}
+        for i, rule in enumerate(rules):
+            if not rule.matches(head):
+                continue
+            options = {**options, **rule.options}
+            problem = check(dataclasses.replace(spec, head_algorithm_options=options))
+            if problem is not None:
+                raise suite.error(("algorithm", "head_options", i, "options"), f"for head {head!r}: {problem}")
+
 def check_suite(
     suite: Suite, registry: PluginRegistry, plans: dict[int, PretrainPlan] | None = None
 ) -> dict[str, Any]:
@@ -281,19 +308,7 @@ def check_suite(
             raise suite.error(("corpus", "fps"), str(err)) from None
     algorithm = registry.get("algorithm", spec.algorithm)
     if algorithm.validate is not None:
-        # the options exactly as the runs will pass them (TrainJob.options): the suite's, and those of the
-        # first run of each `head_options` rule, blamed on that rule
-        checks = [(("algorithm", "options"), spec)]
-        runs = suite.runs()
-        for i, rule in enumerate(suite.config.algorithm.head_options):
-            matching = next((r for r in runs if rule.matches(r.head.name)), None)
-            if matching is not None:
-                checks.append((("algorithm", "head_options", i, "options"), matching))
-        for loc, checked in checks:
-            try:
-                algorithm.validate(job_options(checked))
-            except (ValueError, TypeError) as err:
-                raise suite.error(loc, str(err)) from None
+        _validate_algorithm_options(suite, spec, algorithm.validate)
     # fail now, not after the first run has trained (unless `run` is yet to render the probe's corpus)
     if spec.probe is not None and not is_pending_data(suite, spec.probe_data):
         from offenc_bench.data import open_source

@@ -17,7 +17,7 @@ encoders x heads x seeds trained by one algorithm under one budget::
     exclude: [{encoder: dpc, head: "pro1d_*"}]   # cells not to run (dpc has no proj tap)
     controls: [{encoder: state, head: fc_s}]    # control rows: run for every seed, marked, never ranked
     algorithm: {name: ppo, options: {learning_rate: 3.0e-4}}
-    # algorithm: {..., head_options: [{heads: "*_xl", options: {learning_rate: 1.0e-4}}]}  # per head size
+    # algorithm: {..., head_options: [{heads: "pro1d_*", options: {learning_rate: 1.0e-4}}]}  # some heads
     seeds: [0, 1, 2]
     num_envs: 10
     budget: {episodes: 200}
@@ -41,6 +41,7 @@ import fnmatch
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -166,8 +167,9 @@ class HeadOptions(_Strict):
 
     For settings that depend on the head's size, tuned on the suite's controls (never on the entries it
     ranks) and written beside the reason. ``heads`` is a shell-style pattern on head names (matrix heads
-    and control heads alike); the rule's options replace the suite's for every run of a matching head, so
-    the runs of other heads keep their ids.
+    and control heads alike); the rule's options override the suite's values of those keys for every run
+    of a matching head. A run records them apart (``head_algorithm_options`` in its config, part of its
+    head's entry), so the runs of other heads keep their ids and ``report`` keeps all of them one suite.
     """
 
     heads: str = Field(description="head name or pattern, e.g. fc_xl or '*_xl'")
@@ -366,6 +368,7 @@ class RunSpec:
     route_file: str
     episode: EpisodeConfig
     algorithm: str
+    #: the suite's algorithm options (its ``algorithm.options`` over the algorithm's defaults)
     algorithm_options: dict[str, Any]
     num_envs: int
     budget: Budget
@@ -379,6 +382,13 @@ class RunSpec:
     control: bool = False
     #: subprocesses stepping the envs (the suite's ``resources.env_workers``): speed only, not in the run id
     env_workers: int = 0
+    #: what the suite's ``algorithm.head_options`` rules set for this run's head (over ``algorithm_options``)
+    head_algorithm_options: dict[str, Any] = dataclass_field(default_factory=dict)
+
+    @property
+    def run_algorithm_options(self) -> dict[str, Any]:
+        """The options this run's algorithm gets: the suite's, with its head's ``head_options`` over them."""
+        return {**self.algorithm_options, **self.head_algorithm_options}
 
     @property
     def reward(self) -> RewardCoefficients:
@@ -399,6 +409,10 @@ class RunSpec:
             "budget": {"episodes": self.budget.episodes, "env_steps": self.budget.env_steps},
             "evaluation": self.evaluation.model_dump(),
         }
+        if self.head_algorithm_options:
+            # beside the suite's options, not merged into them: `report` reads `algorithm` as the experiment's
+            # (alike in every run of the suite) and `head_*` keys as part of the head's entry
+            config["head_algorithm_options"] = dict(self.head_algorithm_options)
         if self.checkpoint_id is not None:
             config["encoder_checkpoint"] = self.checkpoint_id
         if self.probe is not None:  # only when asked for, so runs without a probe keep their ids
@@ -426,10 +440,10 @@ class Suite:
         path = Path(value).expanduser()
         return path if path.is_absolute() else self.path.parent / path
 
-    def algorithm_options_for(self, head: str) -> dict[str, Any]:
-        """The algorithm options of the runs of ``head``: the suite's, then each matching ``head_options``
-        rule's in order (a later rule wins a key both set)."""
-        options = dict(self.algorithm_options)
+    def head_algorithm_options(self, head: str) -> dict[str, Any]:
+        """What the ``head_options`` rules matching ``head`` set, in order (a later rule wins a key both
+        set); the runs of ``head`` take these over the suite's ``algorithm_options``."""
+        options: dict[str, Any] = {}
         for rule in self.config.algorithm.head_options:
             if rule.matches(head):
                 options.update(rule.options)
@@ -453,7 +467,7 @@ class Suite:
                 route_file=str(self.route_file),
                 episode=c.episode,
                 algorithm=c.algorithm.name,
-                algorithm_options=self.algorithm_options_for(head.name),
+                algorithm_options=self.algorithm_options,
                 num_envs=c.num_envs,
                 budget=Budget(c.budget.episodes, c.budget.env_steps),
                 probe=c.probe,
@@ -463,6 +477,7 @@ class Suite:
                 exclude=tuple(c.exclude),
                 control=control,
                 env_workers=c.resources.env_workers if c.resources else 0,
+                head_algorithm_options=self.head_algorithm_options(head.name),
             )
             for encoder, head, control in cells
             for seed in c.seeds
@@ -661,9 +676,12 @@ def load_suite(
     head_names = [h.name for h in config.heads] + [c.head.name for c in config.controls]
     for i, rule in enumerate(config.algorithm.head_options):
         if not any(rule.matches(name) for name in head_names):
+            changed = [".".join(keys) for keys, _ in parsed if keys[0] in ("heads", "controls")]
+            fix = (f"; the heads were changed by --set {', '.join(changed)}: drop the rules too with "
+                   "--set algorithm.head_options=[]" if changed else "; remove the rule or fix the pattern")
             raise fail(("algorithm", "head_options", i, "heads"),
-                       f"{rule.heads!r} matches no head of this suite (heads: {', '.join(dict.fromkeys(head_names))}); "
-                       "remove the rule or fix the pattern")
+                       f"{rule.heads!r} matches no head of this suite (heads: "
+                       f"{', '.join(dict.fromkeys(head_names))}){fix}")
     algorithm_options = dict(config.algorithm.options)
     if registry is not None:
         checks = [("env", config.env.name, ("env", "name"))]
