@@ -39,6 +39,8 @@ def board(tmp_path_factory, one_torch_thread):
                  "--set", "seeds=[0]"]) == 0
     assert main(["run", str(root / "suite.yaml"), "--out", str(root / "longer"), *theirs,
                  "--set", "budget.episodes=4"]) == 0
+    assert main(["run", str(root / "suite.yaml"), "--out", str(root / "own-rate"), *theirs,
+                 "--set", "algorithm.head_options=[{heads: avg1d_s, options: {learning_rate: 0.01}}]"]) == 0
     return root, leaderboard
 
 
@@ -93,6 +95,15 @@ def test_another_experiment_is_refused_with_the_difference(board, capsys):
     root, leaderboard = board
     err = refused(capsys, str(root / "longer"), "--leaderboard", str(leaderboard), "--check-only")
     assert "not the leaderboard's experiment (suite 'board'): budget.episodes: 3 vs 4" in err
+
+
+def test_a_head_trained_with_other_head_options_is_refused(board, capsys):
+    # not a difference of the experiment (head_options belong to the head's entry), but of the head
+    root, leaderboard = board
+    err = " ".join(refused(capsys, str(root / "own-rate"), "--leaderboard", str(leaderboard), "--check-only").split())
+    assert ("head 'avg1d_s' trained with head_algorithm_options {\"learning_rate\": 0.01}, the leaderboard's "
+            "runs of it with {} (the suite's algorithm.head_options)") in err
+    assert "not the leaderboard's experiment" not in err
 
 
 def test_runs_already_on_the_leaderboard_are_refused(board, capsys):

@@ -20,11 +20,13 @@ report is rebuilt over everything.
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from offenc_bench.report.load import (
     ReportError,
@@ -87,6 +89,11 @@ def check_submission(results: Path, leaderboard: Path, name: str | None = None,
     problems: list[str] = []
     reference = suite_fingerprint(published[0].data)
     published_ids = {r.data["run_id"]: r.file for r in published}
+    # a head's own algorithm options (the suite's `algorithm.head_options`) are part of the head's entry,
+    # so they are not in the fingerprint; a submitted run of a published head must have the same ones
+    head_options: dict[str, set[str]] = defaultdict(set)
+    for run in published:
+        head_options[run.data["head"]].add(_head_options_key(run.data))
     for run in runs:
         data, file = run.data, run.file
         if data["schema_version"] != 2:
@@ -100,6 +107,12 @@ def check_submission(results: Path, leaderboard: Path, name: str | None = None,
         if diff:
             problems.append(f"{file}: not the leaderboard's experiment (suite {published[0].data['suite']!r}): "
                             + ", ".join(diff))
+        own = _head_options_key(data)
+        if data["head"] in head_options and own not in head_options[data["head"]]:
+            theirs = " or ".join(sorted(head_options[data["head"]]))
+            problems.append(f"{file}: head {data['head']!r} trained with head_algorithm_options {own}, the "
+                            f"leaderboard's runs of it with {theirs} (the suite's algorithm.head_options): "
+                            "rerun with the board's suite")
         if data["run_id"] in published_ids:
             problems.append(f"{file}: run {data['run_id']} is already on the leaderboard "
                             f"({published_ids[data['run_id']]})")
@@ -116,6 +129,10 @@ def check_submission(results: Path, leaderboard: Path, name: str | None = None,
         lines = "\n".join(f"  - {p}" for p in problems)
         raise SubmissionError(f"submission {results} refused ({len(problems)} problem(s)):\n{lines}")
     return Submission(name, runs, published, target)
+
+
+def _head_options_key(data: dict[str, Any]) -> str:
+    return json.dumps(data["config"].get("head_algorithm_options") or {}, sort_keys=True)
 
 
 def merge_submission(submission: Submission, leaderboard: Path) -> Path:
