@@ -32,13 +32,13 @@ def seeds_to_resolve(p: float, low: float, seeds: int) -> int | None:
     return max(seeds + 1, math.ceil(seeds * ((p - low) / margin) ** 2))
 
 
-def _p(pair: dict[str, Any]) -> float:
-    value = pair["p"]
-    return -math.inf if value is None or math.isnan(value) else value
-
-
 def _missing(value: float | None) -> bool:
     return value is None or math.isnan(value)
+
+
+def _p(pair: dict[str, Any]) -> float:
+    """A pair's P for ordering: an undefined P sorts below every other."""
+    return -math.inf if _missing(pair["p"]) else pair["p"]
 
 
 def resolution_rows(pairs: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -301,16 +301,22 @@ def improvement_matrices(
     return out
 
 
+#: The columns of the Resolution table (its entries: ``offenc_bench.report.resolution.resolution_rows``).
+RESOLUTION_COLUMNS = [
+    *(Column(key, lambda e, key=key: e[key], lambda e: None, numeric=False)
+      for key in ("suite", "head", "better", "worse")),
+    Column("P(better > worse) [CI]", pair_cell, lambda e: e["p"]),
+    Column("seeds", lambda e: str(e["seeds"]), lambda e: e["seeds"]),
+    Column("to resolve", needed_text, lambda e: e["seeds_needed"], numeric=False),
+]
+
+
 def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float) -> list[str]:
     """The "Resolution" section: each pair once, resolved or the seeds that would resolve it."""
     if not entries:
         return []
-    lines = ["## Resolution", "", resolution_caption(confidence), "",
-             "| suite | head | better | worse | P(better > worse) [CI] | seeds | to resolve |",
-             "|---|---|---|---|---:|---:|---|"]
-    lines += [f"| {e['suite']} | {e['head']} | {e['better']} | {e['worse']} | {pair_cell(e)} | {e['seeds']} | "
-              f"{needed_text(e)} |" for e in entries]
-    return lines + [""]
+    return ["## Resolution", "", resolution_caption(confidence), "",
+            *markdown_table(entries, RESOLUTION_COLUMNS), ""]
 
 
 def to_markdown(

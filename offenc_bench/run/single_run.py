@@ -246,7 +246,6 @@ def _reads_state(suite: Suite, registry: PluginRegistry) -> bool:
     return any(registry.get("encoder", ref.name).observation == "state" for ref in refs)
 
 
-
 def _validate_algorithm_options(suite: Suite, spec: RunSpec, validate: Callable[[dict[str, Any]], Any]) -> None:
     """Check the options exactly as the runs will pass them (``TrainJob.options``): the suite's alone, then
     each head's with its ``head_options`` rules over them; a failure is blamed on the first rule that,
@@ -272,6 +271,7 @@ def _validate_algorithm_options(suite: Suite, spec: RunSpec, validate: Callable[
             problem = check(dataclasses.replace(spec, head_algorithm_options=options))
             if problem is not None:
                 raise suite.error(("algorithm", "head_options", i, "options"), f"for head {head!r}: {problem}")
+
 
 def check_suite(
     suite: Suite, registry: PluginRegistry, plans: dict[int, PretrainPlan] | None = None
