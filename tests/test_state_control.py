@@ -208,6 +208,18 @@ def test_the_report_marks_controls_normalises_auc_and_gives_the_verdict(tmp_path
     assert "Valid board: board: valid" in markdown and "| state (control) | fc_s |" in markdown
 
 
+def test_the_verdict_names_the_weakest_of_several_random_rows_once(tmp_path):
+    runs = write_board(tmp_path / "runs")
+    for encoder in ("random", "moco"):  # a head board: one random row per head
+        for seed in (0, 1, 2):
+            write_run(tmp_path / "runs", "board", encoder, "pro1d_s", seed, schema=2, episodes=120)
+    report = build_report([runs], tmp_path / "report", settings=Settings(resamples=200))
+    (verdict,) = report.verdicts
+    assert verdict.valid is True
+    assert "over all 2 random rows (weakest: P(state/fc_s > random/" in verdict.text
+    assert verdict.text.count("P(state/fc_s > random/") == 1
+
+
 def test_a_state_control_that_does_not_beat_random_makes_the_board_invalid(tmp_path):
     runs = write_board(tmp_path / "runs", state_curves=("random", "avg2d_s"))
     report = build_report([runs], tmp_path / "report", settings=Settings(resamples=200))

@@ -335,12 +335,13 @@ def board_verdicts(entries: Sequence[Entry], settings: Settings) -> list[Verdict
             facts.append(f"{state.name} reaches {reward:.2f}")
             if not reward >= VALID_REWARD:
                 problems.append(f"{state.name} reaches only {reward:.2f} < {VALID_REWARD:g}")
-            for random in randoms:
-                p = improvement(state, random, settings)
-                facts.append(f"P({state.name} > {random.name}) = {p.value:.2f} [{p.low:.2f}, {p.high:.2f}]")
+            pairs = [(random, improvement(state, random, settings)) for random in randoms]
+            for random, p in pairs:
                 if not p.low > SEPARATED_P:  # NaN (a single run per route) fails too
                     problems.append(f"{state.name} is not separated from {random.name} "
                                     f"(P = {p.value:.2f} [{p.low:.2f}, {p.high:.2f}])")
+            if pairs:
+                facts.append(_separation_fact(state, pairs, settings))
         if not randoms:
             problems.append("no `random` row to separate the state control from")
         rule = (f"the state control's reward must reach {VALID_REWARD:g} and P(state > random) be above "
@@ -350,6 +351,19 @@ def board_verdicts(entries: Sequence[Entry], settings: Settings) -> list[Verdict
         else:
             out.append(Verdict(suite, True, f"{suite}: valid: {'; '.join(facts)} ({rule})"))
     return out
+
+
+def _separation_fact(state: Entry, pairs: Sequence[tuple[Entry, Interval]], settings: Settings) -> str:
+    """How far ``state`` is above the ``random`` rows: the one P, or with several (a head board has one
+    ``random`` row per head) the weakest of them, so the verdict stays a line however many heads there are."""
+    def text(random: Entry, p: Interval) -> str:
+        return f"P({state.name} > {random.name}) = {p.value:.2f} [{p.low:.2f}, {p.high:.2f}]"
+
+    if len(pairs) == 1:
+        return text(*pairs[0])
+    random, p = min(pairs, key=lambda pair: pair[1].low)
+    return (f"P({state.name} > random) at the lower end of its {settings.confidence:.0%} interval >= "
+            f"{p.low:.2f} over all {len(pairs)} random rows (weakest: {text(random, p)})")
 
 
 def _curve_key(run: RunResult) -> str:
