@@ -93,3 +93,30 @@ def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp
     assert "warning: this machine is busy (1-minute load 1.5 on 2 cores" in out and "plan again on an idle machine" in out
     assert main(["plan", str(path), "--nodes", "0"]) == 2
     assert "--nodes 0: must be at least 1" in capsys.readouterr().err
+
+
+def test_encoders_are_timed_on_the_runs_own_thread_count(tmp_path, monkeypatch):
+    import torch
+
+    from offenc_bench.run import plan
+
+    seen: list[int] = []
+    real = plan._timed
+
+    def spy(fn, repeats):
+        seen.append(torch.get_num_threads())
+        return real(fn, repeats)
+
+    monkeypatch.setattr(plan, "_timed", spy)
+    path = tmp_path / "suite.yaml"
+    path.write_text(SUITE)  # resources.cpus: 1
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(2)  # a machine with more threads than the run has cores
+    try:
+        result = plan_suite(load_suite(path, registry=get_registry()), get_registry(), Machine(gpus=0, cpus=4))
+        threads_after = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(threads_before)
+    assert seen and set(seen) == {1}  # a one-core run's encoder, timed on one thread, not on both
+    assert threads_after == 2  # and the machine's setting is given back
+    assert result.measured_here["encoders timed on"] == "1 thread(s)"

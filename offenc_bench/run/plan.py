@@ -7,7 +7,8 @@ The model (every number it uses is printed as its basis):
   is CPU work on the run's own cores and is assumed to run at this machine's per-core speed elsewhere.
 - **encoder**: FLOPs per clip, counted by :class:`torch.utils.flop_counter.FlopCounterMode` on the suite's
   encoder at the env's image size. On the CPU it runs at the FLOP rate timed here (a batch of ``num_envs``
-  clips on this machine's threads, scaled by the run's CPUs over them); on a GPU at ``gpu_tflops``
+  clips on as many threads as the run has CPUs, at most this machine's; scaled by the run's CPUs over
+  those threads when the run has more); on a GPU at ``gpu_tflops``
   (an assumption, default :data:`GPU_TFLOPS`: "a few thousand paper-size clips/s on one modern GPU"),
   shared by the runs on that GPU in proportion to their ``resources.gpus``.
 - **update**: PPO's epochs x (forward + backward, 3x a forward) of the head, plus of the encoder for
@@ -155,8 +156,11 @@ def flops_of(module: torch.nn.Module, inputs: torch.Tensor) -> float:
 class Measurer:
     """Measures each distinct env and (encoder, head) once, caching by configuration."""
 
-    def __init__(self, registry: PluginRegistry, console: Any = None) -> None:
+    def __init__(self, registry: PluginRegistry, console: Any = None, threads: int | None = None) -> None:
         self.registry, self.console = registry, console
+        #: torch threads the encoders are timed on: the run's own count, since a run on one core timed on
+        #: all of a machine's threads and scaled down is off by their (far from linear) speed-up
+        self.threads = threads or torch.get_num_threads()
         self.env_cache: dict[str, EnvTiming] = {}
         self.encoder_cache: dict[str, tuple[float, float, dict, bool]] = {}
         self.cpu_flops: list[float] = []
@@ -186,15 +190,21 @@ class Measurer:
                 height, width, channels = frame_shape
                 clips = torch.rand(spec.num_envs, channels, CLIP_FRAMES, height, width)
             gflop = flops_of(encoder, clips[:1]) / 1e9
-            with torch.inference_mode():
-                seconds = _timed(lambda: encoder(clips), repeats=2) / spec.num_envs
+            before = torch.get_num_threads()
+            torch.set_num_threads(self.threads)
+            try:
+                with torch.inference_mode():
+                    seconds = _timed(lambda: encoder(clips), repeats=2) / spec.num_envs
+            finally:
+                torch.set_num_threads(before)
             if gflop > 0.01:
                 self.cpu_flops.append(gflop * 1e9 / seconds)
             self.encoder_cache[key] = (gflop, seconds, shapes, encoder_spec.trainable)
         return self.encoder_cache[key]
 
     def cpu_rate(self) -> float:
-        """The FLOP/s this machine's encoders reached (all threads), the CPU's rate for every part."""
+        """The FLOP/s this machine's encoders reached on :attr:`threads` threads, the CPU's rate for every
+        part."""
         return max(self.cpu_flops) if self.cpu_flops else 5e10
 
 
@@ -232,8 +242,9 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
     if machine.gpus == 0 and resources.gpus > 0:
         # a CPU-only machine runs them on the CPU
         resources = resources.model_copy(update={"gpus": 0.0, "pretrain_gpus": 0.0})
-    measurer = Measurer(registry, console)
     threads_here = torch.get_num_threads()
+    timing_threads = max(1, min(threads_here, math.ceil(resources.cpus)))
+    measurer = Measurer(registry, console, threads=timing_threads)
     chosen = list(runs if runs is not None else suite.runs())
     measured = []  # measure everything first: the CPU's rate is the fastest encoder's, known only then
     head_cache: dict[str, float] = {}
@@ -244,7 +255,7 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
         if head_key not in head_cache:
             head_cache[head_key] = _head_gflop(registry, spec, shapes)
         measured.append((spec, env.seconds, gflop, seconds_here, head_cache[head_key], trainable, env.interval))
-    cpu_rate = measurer.cpu_rate() * max(1.0, resources.cpus) / max(1, threads_here)
+    cpu_rate = measurer.cpu_rate() * max(1.0, resources.cpus) / timing_threads
     plans = []
     for spec, env_s, gflop, seconds_here, head_gflop, trainable, interval in measured:
         epochs = int(spec.run_algorithm_options.get("num_learning_epochs", EPOCHS))
@@ -255,7 +266,7 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
             encoder_s = gflop * 1e9 / rate
         else:
             # this encoder's own rate here, scaled to the run's cores
-            scale = max(1, threads_here) / max(1.0, resources.cpus)
+            scale = timing_threads / max(1.0, resources.cpus)
             encoder_s = seconds_here * scale if gflop > 0.01 else 0.0
             rate = gflop * 1e9 / encoder_s if encoder_s > 0 else cpu_rate
             where = f"{resources.cpus:g} CPU core(s) at this machine's speed"
@@ -292,7 +303,9 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
         tasks.append(Task(run.seconds, resources.cpus, resources.gpus, needs))
     seconds = schedule(tasks, machine)
     here = {"torch threads here": str(threads_here),
-            "CPU rate here": f"{measurer.cpu_rate() / 1e9:.1f} GFLOP/s (the fastest encoder forward)"}
+            "encoders timed on": f"{timing_threads} thread(s)",
+            "CPU rate here": f"{measurer.cpu_rate() / 1e9:.1f} GFLOP/s (the fastest encoder forward on "
+                             f"{timing_threads} thread(s))"}
     return SuitePlan(plans, pretrainings, machine, slots, seconds, here)
 
 
