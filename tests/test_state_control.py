@@ -218,6 +218,10 @@ def test_the_verdict_names_the_weakest_of_several_random_rows_once(tmp_path):
     assert verdict.valid is True
     assert "over all 2 random rows (weakest: P(state/fc_s > random/" in verdict.text
     assert verdict.text.count("P(state/fc_s > random/") == 1
+    # the head board's ranking metric as a grid, beside the paper's min-max heatmap
+    auc = {f.name: f for f in report.figures}["heads-auc"]
+    assert auc.png.stat().st_size > 0 and "random row (0)" in auc.caption
+    assert "heads-auc" in (tmp_path / "report" / "index.html").read_text()
 
 
 def test_a_state_control_that_does_not_beat_random_makes_the_board_invalid(tmp_path):

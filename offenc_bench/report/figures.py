@@ -3,6 +3,7 @@
 * ``curves[-<head>]``: learning curves per encoder (reward, steps and lane invasions per episode; the
   median over seeds of each run's moving average, with the min-max band over seeds: the paper's Fig. 5);
 * ``heads-heatmap``: encoder x head of the normalised best smoothed reward (the paper's Fig. 4);
+* ``heads-auc``: encoder x head of the normalised AUC with its interval, on the fixed random-to-state scale;
 * ``e2e-vs-frozen``: the end-to-end encoder's reward curve against the frozen ones, per head (Fig. 6);
 * ``reward-iqm``: each entry's reward IQM with its stratified-bootstrap interval (the robust view);
 * ``probe-vs-score``: paper-view reward against linear-probe R^2, when results have probes.
@@ -170,13 +171,37 @@ def reward_vs_env_steps(entries: Sequence[Entry], out: Path, settings: Settings)
     return figures
 
 
+def _grid(group: Sequence[Entry]) -> tuple[list[str], list[str]]:
+    """The encoders (rows) and heads (columns) of a heatmap over ``group``."""
+    return sorted({e.encoder for e in group}), sorted({e.head for e in group})
+
+
+def _draw_heatmap(colour: np.ndarray, text: np.ndarray, encoders: list[str], heads: list[str], title: str,
+                  label: str) -> plt.Figure:
+    """An encoder x head grid coloured by ``colour`` (0..1; NaN: no runs), each cell captioned by ``text``."""
+    fig, ax = plt.subplots(figsize=(1.6 + 1.25 * len(heads), 1.2 + 0.55 * len(encoders)), layout="constrained")
+    image = ax.imshow(np.ma.masked_invalid(colour), cmap="viridis", vmin=0, vmax=1, aspect="auto")
+    for i in range(len(encoders)):
+        for j in range(len(heads)):
+            light = not np.isnan(colour[i, j]) and colour[i, j] < 0.6
+            ax.text(j, i, text[i, j] or "no runs", ha="center", va="center", fontsize=8,
+                    color="white" if light else "black")
+    ax.set_xticks(range(len(heads)), heads, rotation=30, ha="right")
+    ax.set_yticks(range(len(encoders)), encoders)
+    ax.set_xlabel("head")
+    ax.set_ylabel("encoder")
+    fig.colorbar(image, ax=ax, label=label)
+    ax.set_title(title)
+    return fig
+
+
 def heads_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -> list[Figure]:
     """Encoder x head of the best smoothed reward, normalised to 0..1 over the suite (the paper's Fig. 4)."""
     figures = []
     suites = sorted({e.suite for e in entries})
     for suite in suites:
         group = [e for e in entries if e.suite == suite and not e.control]
-        encoders, heads = sorted({e.encoder for e in group}), sorted({e.head for e in group})
+        encoders, heads = _grid(group)
         if len(encoders) * len(heads) < 2:
             continue
         best = np.full((len(encoders), len(heads)), np.nan)
@@ -187,21 +212,12 @@ def heads_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -> li
             )
         low, high = np.nanmin(best), np.nanmax(best)
         norm = (best - low) / (high - low) if high > low else np.where(np.isnan(best), np.nan, 1.0)
-        fig, ax = plt.subplots(
-            figsize=(1.6 + 1.25 * len(heads), 1.2 + 0.55 * len(encoders)), layout="constrained"
-        )
-        image = ax.imshow(np.ma.masked_invalid(norm), cmap="viridis", vmin=0, vmax=1, aspect="auto")
-        for i in range(len(encoders)):
-            for j in range(len(heads)):
-                text = "no runs" if np.isnan(best[i, j]) else f"{norm[i, j]:.2f}\n({best[i, j]:.1f})"
-                light = not np.isnan(norm[i, j]) and norm[i, j] < 0.6
-                ax.text(j, i, text, ha="center", va="center", fontsize=8, color="white" if light else "black")
-        ax.set_xticks(range(len(heads)), heads, rotation=30, ha="right")
-        ax.set_yticks(range(len(encoders)), encoders)
-        ax.set_xlabel("head")
-        ax.set_ylabel("encoder")
-        fig.colorbar(image, ax=ax, label="normalised best reward")
-        ax.set_title("Best smoothed reward" + (f" ({suite})" if len(suites) > 1 else ""))
+        text = np.full(best.shape, "", dtype=object)
+        for (i, j), value in np.ndenumerate(best):
+            if not np.isnan(value):
+                text[i, j] = f"{norm[i, j]:.2f}\n({value:.1f})"
+        fig = _draw_heatmap(norm, text, encoders, heads, "Best smoothed reward" + (
+            f" ({suite})" if len(suites) > 1 else ""), "normalised best reward")
         name = "heads-heatmap" + (f"-{_slug(suite)}" if len(suites) > 1 else "")
         figures.append(
             _save(
@@ -213,6 +229,46 @@ def heads_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -> li
                 "windows only (the curve's first points average a handful of episodes), min-max "
                 "normalised over the suite (1 = best cell; raw reward in brackets). The paper's "
                 "Fig. 4.",
+            )
+        )
+    return figures
+
+
+def heads_auc_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -> list[Figure]:
+    """Encoder x head of the normalised AUC (the board's ranking metric) on the fixed scale random 0, state
+    1, with each cell's interval: unlike the min-max heatmap, a grid of cells that all sit at the floor
+    stays dark."""
+    figures = []
+    suites = sorted({e.suite for e in entries})
+    for suite in suites:
+        group = [e for e in entries if e.suite == suite and not e.control]
+        encoders, heads = _grid(group)
+        if len(encoders) * len(heads) < 2 or not any(e.auc is not None for e in group):
+            continue
+        value = np.full((len(encoders), len(heads)), np.nan)
+        text = np.full(value.shape, "", dtype=object)
+        for entry in group:
+            i, j = encoders.index(entry.encoder), heads.index(entry.head)
+            if entry.auc is None:
+                text[i, j] = "no AUC"
+                continue
+            value[i, j] = entry.auc.value
+            band = "" if np.isnan(entry.auc.low) else f"\n[{entry.auc.low:.2f}, {entry.auc.high:.2f}]"
+            text[i, j] = f"{entry.auc.value:.2f}{band}"
+        fig = _draw_heatmap(np.clip(value, 0, 1), text, encoders, heads, "Normalised AUC" + (
+            f" ({suite})" if len(suites) > 1 else ""), "normalised AUC (random 0, state 1)")
+        name = "heads-auc" + (f"-{_slug(suite)}" if len(suites) > 1 else "")
+        figures.append(
+            _save(
+                fig,
+                out,
+                name,
+                "Head ablation: normalised AUC",
+                "Per encoder x head: the area under the reward-vs-env-steps curve, normalised per route "
+                "between the suite's random row (0) and its state control of the same head size (1); IQM "
+                f"over runs x routes with its {settings.confidence:.0%} stratified-bootstrap interval in "
+                "brackets. Colours on that fixed scale (clipped to 0..1), not min-max: the board's ranking "
+                "metric, beside the paper's Fig. 4.",
             )
         )
     return figures
@@ -364,7 +420,7 @@ def write_figures(entries: Sequence[Entry], out: Path, settings: Settings) -> li
     """Every figure the entries support, written under ``out``."""
     with plt.rc_context(_RC):
         figures = []
-        for make in (learning_curves, reward_vs_env_steps, heads_heatmap, e2e_vs_frozen, reward_iqm,
-                     probe_vs_score):
+        for make in (learning_curves, reward_vs_env_steps, heads_heatmap, heads_auc_heatmap, e2e_vs_frozen,
+                     reward_iqm, probe_vs_score):
             figures.extend(make(entries, out, settings))
     return figures
