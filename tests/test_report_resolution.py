@@ -98,3 +98,40 @@ def test_no_pair_is_dropped():
     assert out[frozenset("ab")]["status"] == "no estimate"
     assert (out[frozenset("ac")]["status"], out[frozenset("ac")]["seeds"]) == ("too few seeds", 1)
     assert (out[frozenset("ad")]["better"], out[frozenset("ad")]["status"]) == ("a", "tie")
+
+
+def test_head_pairs_are_counted_with_each_heads_seeds():
+    # head pairs share the encoder: better/worse are heads, and the seeds are those of (head, encoder)
+    pairs = [{"suite": "s", "encoder": "moco", "x": "avg2d_s", "y": "pro1d_s", "p": 0.7, "low": 0.4, "high": 0.9},
+             {"suite": "s", "encoder": "moco", "x": "pro1d_s", "y": "avg2d_s", "p": 0.3, "low": 0.1, "high": 0.6}]
+    rows = [row("moco", 5, head="avg2d_s"), row("moco", 3, head="pro1d_s"), row("random", 9, head="pro1d_s")]
+    (entry,) = resolution_rows(pairs, rows, within="encoder")
+    assert (entry["encoder"], entry["better"], entry["worse"], entry["seeds"]) == ("moco", "avg2d_s", "pro1d_s", 3)
+    assert "head" not in entry and entry["status"] == "open"
+
+
+def test_report_compares_the_heads_of_each_encoder(tmp_path):
+    runs = tmp_path / "runs"
+    # the synthetic heads differ in skill: avg2d_s > avg1d_s > pro1d_s (tests/report_synthetic.py)
+    write_matrix(runs, encoders=("random", "moco"), heads=("avg2d_s", "avg1d_s", "pro1d_s"), seeds=(0, 1, 2),
+                 episodes=60)
+    out = tmp_path / "report"
+    build_report([runs], out, settings=Settings(resamples=200))
+    document = json.loads((out / "leaderboard.json").read_text())
+    head_pairs = document["head_probability_of_improvement"]
+    assert len(head_pairs) == 2 * 3 * 2  # 2 encoders x 3 heads x the 2 others
+    assert {(p["encoder"], p["x"]) for p in head_pairs} >= {("moco", "avg2d_s"), ("random", "pro1d_s")}
+    entries = document["metadata"]["head_resolution"]
+    assert len(entries) == 2 * 3  # 3 unordered pairs of heads per encoder
+    best = {(e["encoder"], frozenset((e["better"], e["worse"]))): e for e in entries}
+    assert best[("moco", frozenset(("avg2d_s", "pro1d_s")))]["better"] == "avg2d_s"
+    md = (out / "leaderboard.md").read_text()
+    assert "## Probability of improvement between heads" in md and "### synthetic, encoder moco" in md
+    assert "## Head resolution" in md and "| suite | encoder | better | worse |" in md
+    for e in entries:
+        assert f"| {e['suite']} | {e['encoder']} | {e['better']} | {e['worse']} | {e['p']:.2f} [" in md
+    html = (out / "index.html").read_text()
+    section = html[html.index("<h2>Head resolution</h2>"):].split("</table>")[0]
+    assert "<th>encoder</th>" in section and section.count("<tr>") == 1 + len(entries)
+    # encoder pairs keep their own section, per head
+    assert len(document["metadata"]["resolution"]) == 3  # 1 pair of encoders x 3 heads

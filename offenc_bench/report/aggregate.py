@@ -429,31 +429,34 @@ def improvement(a: Entry, b: Entry, settings: Settings) -> Interval:
     return Interval(p, low, high)
 
 
-def pairwise_improvements(entries: Sequence[Entry], settings: Settings) -> list[dict[str, Any]]:
-    """P(row > column) for every ordered pair of encoders with the same suite and head."""
+def _pairwise(entries: Sequence[Entry], settings: Settings, fixed: str, varied: str) -> list[dict[str, Any]]:
+    """P(x > y) for every ordered pair of non-control entries that share ``suite`` and the attribute
+    ``fixed``, differing in ``varied`` ("encoder" or "head")."""
     out = []
     groups: dict[tuple[str, str], list[Entry]] = defaultdict(list)
     for entry in entries:
-        groups[(entry.suite, entry.head)].append(entry)
-    for (suite, head), group in sorted(groups.items()):
-        group = [e for e in group if not e.control]  # controls are not compared with the entries
+        if not entry.control:  # controls are not compared with the entries
+            groups[(entry.suite, getattr(entry, fixed))].append(entry)
+    for (suite, value), group in sorted(groups.items()):
         for a in group:
             for b in group:
                 if a is b:
                     continue
-                value = improvement(a, b, settings)
-                out.append(
-                    {
-                        "suite": suite,
-                        "head": head,
-                        "x": a.encoder,
-                        "y": b.encoder,
-                        "p": value.value,
-                        "low": value.low,
-                        "high": value.high,
-                    }
-                )
+                p = improvement(a, b, settings)
+                out.append({"suite": suite, fixed: value, "x": getattr(a, varied), "y": getattr(b, varied),
+                            "p": p.value, "low": p.low, "high": p.high})
     return out
+
+
+def pairwise_improvements(entries: Sequence[Entry], settings: Settings) -> list[dict[str, Any]]:
+    """P(row > column) for every ordered pair of encoders with the same suite and head."""
+    return _pairwise(entries, settings, fixed="head", varied="encoder")
+
+
+def pairwise_head_improvements(entries: Sequence[Entry], settings: Settings) -> list[dict[str, Any]]:
+    """P(row > column) for every ordered pair of heads with the same suite and encoder: the head board's
+    question (the paper's "avg2D >= avg1D > Pro1D", read per encoder). ``x`` and ``y`` are heads."""
+    return _pairwise(entries, settings, fixed="encoder", varied="head")
 
 
 def _sortable(value: float) -> float:
@@ -488,7 +491,9 @@ def rules(settings: Settings) -> dict[str, str]:
             "P(X > Y): per route, the Mann-Whitney U statistic over n*m of X's and "
             "Y's per-route rewards (ties count 1/2), averaged over the routes both "
             f"have, with the same stratified bootstrap {pct} interval. 'vs' is the "
-            f"first of {', '.join(settings.baselines)} (other than the row's own encoder) with the same head."
+            f"first of {', '.join(settings.baselines)} (other than the row's own encoder) with the same head. "
+            "Computed between the encoders of each head and, where an encoder has several heads, between the "
+            "heads of each encoder (the head ablation)."
         ),
         "evaluation_scores": (
             "With schema-2 evaluation records (the CARLA leaderboard 1.0 scores of the final "

@@ -13,6 +13,7 @@ from offenc_bench.report.aggregate import (
     board_verdicts,
     build_entries,
     identical_curve_warnings,
+    pairwise_head_improvements,
     pairwise_improvements,
 )
 from offenc_bench.report.figures import Figure, write_figures
@@ -79,16 +80,17 @@ def build_report(
     verdicts = board_verdicts(entries, settings)
     meta["verdicts"] = [{"suite": v.suite, "valid": v.valid, "text": v.text} for v in verdicts]
     meta["probe_table"], meta["probe_units"] = probe_rows(entries), probe_units(entries)
-    pairs = pairwise_improvements(entries, settings)
+    pairs, head_pairs = pairwise_improvements(entries, settings), pairwise_head_improvements(entries, settings)
     meta["resolution"] = resolution_rows(pairs, rows)
+    meta["head_resolution"] = resolution_rows(head_pairs, rows, within="encoder")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     figures = write_figures(entries, out / FIGURES_DIR, settings)
     outputs = {
-        "leaderboard.md": to_markdown(rows, columns, meta, pairs),
+        "leaderboard.md": to_markdown(rows, columns, meta, pairs, head_pairs),
         "leaderboard.csv": to_csv(rows, meta),
-        "leaderboard.json": to_json(rows, meta, pairs),
-        "index.html": to_html(rows, columns, meta, pairs, figures),
+        "leaderboard.json": to_json(rows, meta, pairs, head_pairs),
+        "index.html": to_html(rows, columns, meta, pairs, figures, head_pairs),
     }
     files = []
     for name, text in outputs.items():

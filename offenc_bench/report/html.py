@@ -16,7 +16,7 @@ from typing import Any
 from offenc_bench.report.figures import Figure
 from offenc_bench.report.probe_table import probe_html
 from offenc_bench.report.resolution import needed_text, resolution_caption
-from offenc_bench.report.tables import Column, improvement_matrices, pair_cell
+from offenc_bench.report.tables import COMPARISONS, Column, improvement_matrices, pair_cell
 
 _CSS = """
 body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; margin: 24px auto; max-width: 1500px;
@@ -115,9 +115,9 @@ def _figure_html(figure: Figure) -> str:
     )
 
 
-def _matrices_html(pairs: Sequence[dict[str, Any]]) -> str:
+def _matrices_html(pairs: Sequence[dict[str, Any]], within: str) -> str:
     parts = []
-    for title, encoders, table in improvement_matrices(pairs):
+    for title, encoders, table in improvement_matrices(pairs, within):
         head = "".join(f'<th class="num">{html.escape(e)}</th>' for e in encoders)
         rows = []
         for x in encoders:
@@ -135,18 +135,34 @@ def _matrices_html(pairs: Sequence[dict[str, Any]]) -> str:
     return "".join(parts)
 
 
-def _resolution_html(entries: Sequence[dict[str, Any]], confidence: float) -> str:
+def _resolution_html(entries: Sequence[dict[str, Any]], confidence: float, within: str, title: str) -> str:
     if not entries:
         return ""
     body = "".join(
-        f"<tr><td>{html.escape(e['suite'])}</td><td>{html.escape(e['head'])}</td><td>{html.escape(e['better'])}</td>"
+        f"<tr><td>{html.escape(e['suite'])}</td><td>{html.escape(e[within])}</td><td>{html.escape(e['better'])}</td>"
         f"<td>{html.escape(e['worse'])}</td><td class=\"num\">{_cell(pair_cell(e))}</td>"
         f"<td class=\"num\">{e['seeds']}</td><td>{html.escape(needed_text(e))}</td></tr>"
         for e in entries
     )
-    return (f"<h2>Resolution</h2><p>{html.escape(resolution_caption(confidence))}</p><table><thead><tr>"
-            "<th>suite</th><th>head</th><th>better</th><th>worse</th><th class=\"num\">P(better &gt; worse)</th>"
+    return (f"<h2>{html.escape(title)}</h2><p>{html.escape(resolution_caption(confidence, within))}</p><table>"
+            f"<thead><tr><th>suite</th><th>{within}</th><th>better</th><th>worse</th>"
+            "<th class=\"num\">P(better &gt; worse)</th>"
             f"<th class=\"num\">seeds</th><th>to resolve</th></tr></thead><tbody>{body}</tbody></table>")
+
+
+def _comparisons_html(pairs: Sequence[dict[str, Any]], head_pairs: Sequence[dict[str, Any]],
+                      meta: dict[str, Any]) -> str:
+    """The P(improvement) matrices and resolution table of each kind of comparison (see COMPARISONS)."""
+    parts = []
+    for (within, compared, title, key), group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
+        matrices = _matrices_html(group, within)
+        if matrices:
+            heading = "Probability of improvement" + ("" if within == "head" else " between heads")
+            parts.append(f"<h2>{heading}</h2><p>P(row &gt; column): the chance that a run of the row's "
+                         f"{compared} beats a run of the column's, with the same {within}, on the same "
+                         f"route.</p>{matrices}")
+        parts.append(_resolution_html(meta.get(key) or [], meta["settings"]["confidence"], within, title))
+    return "".join(parts)
 
 
 def to_html(
@@ -155,6 +171,7 @@ def to_html(
     meta: dict[str, Any],
     pairs: Sequence[dict[str, Any]],
     figures: Sequence[Figure],
+    head_pairs: Sequence[dict[str, Any]] = (),
 ) -> str:
     """The self-contained report page."""
     issues = ""
@@ -178,7 +195,6 @@ def to_html(
         f'<td class="num">{i["schema_version"]}</td><td>{html.escape(str(i["file"]))}</td></tr>'
         for i in meta["inputs"]
     )
-    matrices = _matrices_html(pairs)
     title = "offenc-bench leaderboard: " + ", ".join(meta["suites"])
     versions = ", ".join(str(v) for v in meta["schema_versions"])
     return f"""<!DOCTYPE html>
@@ -195,8 +211,7 @@ Click a column title to sort.</p>
 {probe_html(meta.get("probe_table") or [], meta.get("probe_units"))}
 <h2>Figures</h2>
 {"".join(_figure_html(f) for f in figures)}
-{"<h2>Probability of improvement</h2>" + matrices if matrices else ""}
-{_resolution_html(meta.get("resolution") or [], meta["settings"]["confidence"])}
+{_comparisons_html(pairs, head_pairs, meta)}
 <h2>Rules</h2><ul class="rules">{rules}</ul>
 <p class="meta">Settings: <code>{html.escape(json.dumps(meta["settings"]))}</code></p>
 <h2>Inputs</h2><details><summary>{len(meta["inputs"])} result files</summary>

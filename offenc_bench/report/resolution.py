@@ -41,24 +41,31 @@ def _p(pair: dict[str, Any]) -> float:
     return -math.inf if _missing(pair["p"]) else pair["p"]
 
 
-def resolution_rows(pairs: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One entry per unordered pair of ``pairs`` (``pairwise_improvements``), oriented so that ``better``
-    is the side with the larger P, with its status and, for an open pair, the seeds per row that would
-    resolve it. ``seeds`` is the fewer of the two rows'. Statuses: resolved; open; tie (P, as printed,
-    within :data:`TIE` of 1/2); too few seeds (a row with one seed: its spread is not in the interval);
-    no interval; no estimate (P undefined, e.g. no route in common). Resolved pairs come first, then open
-    ones by the seeds they need, then the rest."""
+def resolution_rows(pairs: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]],
+                    within: str = "head") -> list[dict[str, Any]]:
+    """One entry per unordered pair of ``pairs``, oriented so that ``better`` is the side with the larger
+    P, with its status and, for an open pair, the seeds per row that would resolve it. ``within`` is what
+    the two sides of a pair share: "head" for ``pairwise_improvements`` (``better``/``worse`` are encoders),
+    "encoder" for ``pairwise_head_improvements`` (they are heads). ``seeds`` is the fewer of the two rows'.
+    Statuses: resolved; open; tie (P, as printed, within :data:`TIE` of 1/2); too few seeds (a row with
+    one seed: its spread is not in the interval); no interval; no estimate (P undefined, e.g. no route in
+    common). Resolved pairs come first, then open ones by the seeds they need, then the rest."""
     seeds = {(r["suite"], r["head"], r["encoder"]): int(r["seeds"]) for r in rows if not r.get("control")}
+
+    def seeds_of(pair: dict[str, Any], name: str) -> int:
+        head, encoder = (pair["head"], name) if within == "head" else (name, pair["encoder"])
+        return seeds.get((pair["suite"], head, encoder), 0)
+
     sides: dict[tuple[str, str, frozenset[str]], dict[str, Any]] = {}
     for pair in pairs:  # each pair once, from the side with the larger P (the first listed on a tie)
-        key = (pair["suite"], pair["head"], frozenset((pair["x"], pair["y"])))
+        key = (pair["suite"], pair[within], frozenset((pair["x"], pair["y"])))
         if key not in sides or _p(pair) > _p(sides[key]):
             sides[key] = pair
     out = []
     for pair in sides.values():
         p, low, high = pair["p"], pair["low"], pair["high"]
-        now = min(seeds.get((pair["suite"], pair["head"], name), 0) for name in (pair["x"], pair["y"]))
-        entry = {"suite": pair["suite"], "head": pair["head"], "better": pair["x"], "worse": pair["y"],
+        now = min(seeds_of(pair, name) for name in (pair["x"], pair["y"]))
+        entry = {"suite": pair["suite"], within: pair[within], "better": pair["x"], "worse": pair["y"],
                  "p": p, "low": low, "high": high, "seeds": now, "seeds_needed": None}
         if _missing(p):
             entry["status"] = "no estimate"
@@ -73,7 +80,7 @@ def resolution_rows(pairs: Sequence[dict[str, Any]], rows: Sequence[dict[str, An
             entry["status"] = "tie" if entry["seeds_needed"] is None else "open"
         out.append(entry)
     order = {"resolved": 0, "open": 1, "tie": 2, "too few seeds": 3, "no interval": 4, "no estimate": 5}
-    out.sort(key=lambda e: (e["suite"], e["head"], order[e["status"]], e["seeds_needed"] or 0, -_p(e)))
+    out.sort(key=lambda e: (e["suite"], e[within], order[e["status"]], e["seeds_needed"] or 0, -_p(e)))
     return out
 
 
@@ -92,8 +99,10 @@ def needed_text(entry: dict[str, Any]) -> str:
     }[status]
 
 
-def resolution_caption(confidence: float) -> str:
-    return (f"Each pair of rows once, the better first; seeds: the fewer of the two rows'. Resolved: the "
+def resolution_caption(confidence: float, within: str = "head") -> str:
+    """The caption of a resolution table over pairs that share ``within`` (see :func:`resolution_rows`)."""
+    return (f"Each pair of rows with the same {within} once, the better first; seeds: the fewer of the two "
+            f"rows'. Resolved: the "
             f"{confidence:.0%} interval of P(better > worse) lies above 1/2. Otherwise: the seeds per row that "
             "would resolve it if P stayed where it is and its interval narrowed as 1/sqrt(seeds) (a rough guide, "
             f"not a power analysis: P moves as seeds are added); tie: P, as printed, within {TIE:g} of 1/2, "

@@ -245,13 +245,16 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def to_json(rows: Sequence[dict[str, Any]], meta: dict[str, Any], pairs: Sequence[dict[str, Any]]) -> str:
-    """``leaderboard.json``: metadata, the column keys, the rows and every pairwise P(improvement)."""
+def to_json(rows: Sequence[dict[str, Any]], meta: dict[str, Any], pairs: Sequence[dict[str, Any]],
+            head_pairs: Sequence[dict[str, Any]] = ()) -> str:
+    """``leaderboard.json``: metadata, the column keys, the rows and every pairwise P(improvement), between
+    encoders of one head (``x``, ``y``: encoders) and between heads of one encoder (``x``, ``y``: heads)."""
     document = {
         "metadata": meta,
         "columns": list(rows[0]) if rows else [],
         "rows": list(rows),
         "probability_of_improvement": list(pairs),
+        "head_probability_of_improvement": list(head_pairs),
     }
     return json.dumps(_json_safe(document), indent=2, allow_nan=False) + "\n"
 
@@ -288,35 +291,70 @@ def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[Column]) ->
 
 
 def improvement_matrices(
-    pairs: Sequence[dict[str, Any]],
+    pairs: Sequence[dict[str, Any]], within: str = "head"
 ) -> list[tuple[str, list[str], dict[tuple[str, str], dict]]]:
-    """Per suite and head: (title, encoders, {(x, y): pair}) for the P(X > Y) matrices."""
+    """Per suite and ``within`` value (a head for encoder pairs, an encoder for head pairs): (title, the
+    compared names, {(x, y): pair}) for the P(X > Y) matrices."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for pair in pairs:
-        groups.setdefault((pair["suite"], pair["head"]), []).append(pair)
+        groups.setdefault((pair["suite"], pair[within]), []).append(pair)
     out = []
-    for (suite, head), group in sorted(groups.items()):
-        encoders = sorted({p["x"] for p in group} | {p["y"] for p in group})
-        out.append((f"{suite}, head {head}", encoders, {(p["x"], p["y"]): p for p in group}))
+    for (suite, value), group in sorted(groups.items()):
+        names = sorted({p["x"] for p in group} | {p["y"] for p in group})
+        out.append((f"{suite}, {within} {value}", names, {(p["x"], p["y"]): p for p in group}))
     return out
 
 
-#: The columns of the Resolution table (its entries: ``offenc_bench.report.resolution.resolution_rows``).
-RESOLUTION_COLUMNS = [
-    *(Column(key, lambda e, key=key: e[key], lambda e: None, numeric=False)
-      for key in ("suite", "head", "better", "worse")),
-    Column("P(better > worse) [CI]", pair_cell, lambda e: e["p"]),
-    Column("seeds", lambda e: str(e["seeds"]), lambda e: e["seeds"]),
-    Column("to resolve", needed_text, lambda e: e["seeds_needed"], numeric=False),
-]
+def resolution_columns(within: str = "head") -> list[Column]:
+    """The columns of a resolution table (its entries: ``offenc_bench.report.resolution.resolution_rows``)."""
+    return [
+        *(Column(key, lambda e, key=key: e[key], lambda e: None, numeric=False)
+          for key in ("suite", within, "better", "worse")),
+        Column("P(better > worse) [CI]", pair_cell, lambda e: e["p"]),
+        Column("seeds", lambda e: str(e["seeds"]), lambda e: e["seeds"]),
+        Column("to resolve", needed_text, lambda e: e["seeds_needed"], numeric=False),
+    ]
 
 
-def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float) -> list[str]:
-    """The "Resolution" section: each pair once, resolved or the seeds that would resolve it."""
+#: The report's two kinds of pairwise comparison: (what the two rows of a pair share, what they compare,
+#: the title of its resolution section, the metadata key of its resolution rows). Encoder pairs come from
+#: ``pairwise_improvements``, head pairs from ``pairwise_head_improvements``.
+COMPARISONS = (("head", "encoder", "Resolution", "resolution"),
+               ("encoder", "head", "Head resolution", "head_resolution"))
+
+
+def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float, within: str = "head",
+                        title: str = "Resolution") -> list[str]:
+    """A resolution section: each pair once, resolved or the seeds that would resolve it."""
     if not entries:
         return []
-    return ["## Resolution", "", resolution_caption(confidence), "",
-            *markdown_table(entries, RESOLUTION_COLUMNS), ""]
+    return [f"## {title}", "", resolution_caption(confidence, within), "",
+            *markdown_table(entries, resolution_columns(within)), ""]
+
+
+def _matrices_markdown(pairs: Sequence[dict[str, Any]], within: str, compared: str) -> list[str]:
+    matrices = improvement_matrices(pairs, within)
+    if not matrices:
+        return []
+    lines = [
+        "## Probability of improvement" + ("" if within == "head" else " between heads"),
+        "",
+        f"P(row > column): the chance that a run of the row's {compared} beats a run of the column's, with "
+        f"the same {within}, on the same route (see the rules).",
+        "",
+    ]
+    for title, names, table in matrices:
+        lines += [
+            f"### {title}",
+            "",
+            "| P(row > column) | " + " | ".join(names) + " |",
+            "|---|" + "|".join("---:" for _ in names) + "|",
+        ]
+        for x in names:
+            cells = ["-" if x == y else pair_cell(table[(x, y)]) for y in names]
+            lines.append(f"| {x} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def to_markdown(
@@ -324,8 +362,10 @@ def to_markdown(
     columns: Sequence[Column],
     meta: dict[str, Any],
     pairs: Sequence[dict[str, Any]],
+    head_pairs: Sequence[dict[str, Any]] = (),
 ) -> str:
-    """``leaderboard.md``: the table, the rules it was built with, the P(improvement) matrices, inputs."""
+    """``leaderboard.md``: the table, the rules it was built with, the P(improvement) matrices between
+    encoders (``pairs``) and between heads (``head_pairs``) with their resolution tables, inputs."""
     lines = [
         "# Leaderboard",
         "",
@@ -350,27 +390,9 @@ def to_markdown(
     lines += ["## Rules", ""]
     lines += [f"- **{name.replace('_', ' ')}**: {text}" for name, text in meta["rules"].items()]
     lines += ["", f"Settings: `{json.dumps(meta['settings'])}`", ""]
-    matrices = improvement_matrices(pairs)
-    if matrices:
-        lines += [
-            "## Probability of improvement",
-            "",
-            "P(row > column): the chance that a run of the row's encoder beats a run of the column's "
-            "on the same route (see the rules).",
-            "",
-        ]
-        for title, encoders, table in matrices:
-            lines += [
-                f"### {title}",
-                "",
-                "| P(row > column) | " + " | ".join(encoders) + " |",
-                "|---|" + "|".join("---:" for _ in encoders) + "|",
-            ]
-            for x in encoders:
-                cells = ["-" if x == y else pair_cell(table[(x, y)]) for y in encoders]
-                lines.append(f"| {x} | " + " | ".join(cells) + " |")
-            lines.append("")
-    lines += resolution_markdown(meta.get("resolution") or [], meta["settings"]["confidence"])
+    for (within, compared, title, key), group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
+        lines += _matrices_markdown(group, within, compared)
+        lines += resolution_markdown(meta.get(key) or [], meta["settings"]["confidence"], within, title)
     lines += [
         "## Inputs",
         "",
