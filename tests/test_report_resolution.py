@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 from report_synthetic import write_matrix
 
@@ -135,3 +136,30 @@ def test_report_compares_the_heads_of_each_encoder(tmp_path):
     assert "<th>encoder</th>" in section and section.count("<tr>") == 1 + len(entries)
     # encoder pairs keep their own section, per head
     assert len(document["metadata"]["resolution"]) == 3  # 1 pair of encoders x 3 heads
+
+
+def test_identical_rows_are_rarely_called_resolved():
+    """The interval's calibration under the null: two rows drawn from one distribution (3 routes, a route
+    effect and run noise) are called resolved about as often as the confidence level says (nominal 0.05).
+    Measured with 400 draws and 1,000 resamples: 0.085 at 3 seeds, 0.060 at 5 and 10: the percentile
+    bootstrap of a few runs a route is somewhat optimistic, as leaderboard/README.md states beside the
+    head board. Here: 5 seeds, 500 resamples (0.07 to 0.105 over three draw seeds)."""
+    from offenc_bench.report.stats import probability_of_improvement
+
+    rng = np.random.default_rng(7)
+    routes = ("31", "35", "46")
+    called, draws = 0, 400
+    for _ in range(draws):
+        effect = {r: rng.normal(-34.0, 1.0) for r in routes}
+        x = {r: list(effect[r] + rng.normal(0.0, 1.0, 5)) for r in routes}
+        y = {r: list(effect[r] + rng.normal(0.0, 1.0, 5)) for r in routes}
+        _, low, high = probability_of_improvement(x, y, n_resamples=500, seed=0)
+        called += low > 0.5 or high < 0.5
+    assert called / draws < 0.13
+    # and a real difference of 1.5 run-noise sd is resolved nearly always at the same seeds
+    resolved = 0
+    for _ in range(20):
+        x = {r: list(rng.normal(-32.5, 1.0, 5)) for r in routes}
+        y = {r: list(rng.normal(-34.0, 1.0, 5)) for r in routes}
+        resolved += probability_of_improvement(x, y, n_resamples=500, seed=0)[1] > 0.5
+    assert resolved >= 18
