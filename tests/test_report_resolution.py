@@ -11,7 +11,14 @@ import pytest
 from report_synthetic import write_matrix
 
 from offenc_bench.report.build import Settings, build_report
-from offenc_bench.report.resolution import MAX_SEEDS, needed_text, resolution_rows, seeds_to_resolve
+from offenc_bench.report.resolution import (
+    MAX_SEEDS,
+    NULL_RESOLVED_AT_3_SEEDS,
+    chance_text,
+    needed_text,
+    resolution_rows,
+    seeds_to_resolve,
+)
 
 
 def pair(x, y, p, low, high, suite="s", head="avg2d_s"):
@@ -68,6 +75,8 @@ def test_report_writes_the_section_in_every_format(tmp_path):
     assert all(e["p"] >= 0.5 and e["status"] in {"resolved", "open", "tie"} for e in entries)
     md = (out / "leaderboard.md").read_text()
     assert "## Resolution" in md and "1/sqrt(seeds)" in md
+    resolved = sum(e["status"] == "resolved" for e in entries)
+    assert f"{resolved} of these 3 pairs are resolved; were every row alike, about {3 * 0.05:.1f} would be" in md
     for e in entries:
         assert f"| {e['suite']} | avg2d_s | {e['better']} | {e['worse']} | {e['p']:.2f} [" in md
     html = (out / "index.html").read_text()
@@ -163,3 +172,11 @@ def test_identical_rows_are_rarely_called_resolved():
         y = {r: list(rng.normal(-34.0, 1.0, 5)) for r in routes}
         resolved += probability_of_improvement(x, y, n_resamples=500, seed=0)[1] > 0.5
     assert resolved >= 18
+
+
+def test_the_caption_says_how_many_resolved_pairs_chance_would_give():
+    entries = [{"status": "resolved", "seeds": 5}] * 3 + [{"status": "open", "seeds": 5}] * 17
+    assert chance_text(entries, 0.95) == ("3 of these 20 pairs are resolved; were every row alike, about 1.0 "
+                                          "would be by chance at 95%.")
+    few = chance_text([{"status": "open", "seeds": 3}] * 20, 0.95)
+    assert few.startswith("0 of these 20 pairs") and f"about {20 * NULL_RESOLVED_AT_3_SEEDS:.1f} here" in few

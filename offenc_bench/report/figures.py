@@ -265,10 +265,13 @@ def heads_auc_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -
                 name,
                 "Head ablation: normalised AUC",
                 "Per encoder x head: the area under the reward-vs-env-steps curve, normalised per route "
-                "between the suite's random row (0) and its state control of the same head size (1); IQM "
-                f"over runs x routes with its {settings.confidence:.0%} stratified-bootstrap interval in "
-                "brackets. Colours on that fixed scale (clipped to 0..1), not min-max: the board's ranking "
-                "metric, beside the paper's Fig. 4.",
+                "between the suite's random row (0) with the same head, where there is one, and its state "
+                "control of the same head size (1); IQM over runs x routes with its "
+                f"{settings.confidence:.0%} stratified-bootstrap interval in brackets. Colours on that fixed "
+                "scale (clipped to 0..1), not min-max: the board's ranking metric, beside the paper's "
+                "Fig. 4. With a random row per head, a column compares encoders and a row says how much "
+                "each head gains over the random encoder; the Head resolution table compares the heads "
+                "themselves, on their rewards.",
             )
         )
     return figures

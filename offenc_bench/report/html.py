@@ -144,7 +144,7 @@ def _resolution_html(entries: Sequence[dict[str, Any]], confidence: float, withi
         f"<td class=\"num\">{e['seeds']}</td><td>{html.escape(needed_text(e))}</td></tr>"
         for e in entries
     )
-    return (f"<h2>{html.escape(title)}</h2><p>{html.escape(resolution_caption(confidence, within))}</p><table>"
+    return (f"<h2>{html.escape(title)}</h2><p>{html.escape(resolution_caption(confidence, within, entries))}</p><table>"
             f"<thead><tr><th>suite</th><th>{within}</th><th>better</th><th>worse</th>"
             "<th class=\"num\">P(better &gt; worse)</th>"
             f"<th class=\"num\">seeds</th><th>to resolve</th></tr></thead><tbody>{body}</tbody></table>")

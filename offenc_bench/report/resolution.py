@@ -99,12 +99,34 @@ def needed_text(entry: dict[str, Any]) -> str:
     }[status]
 
 
-def resolution_caption(confidence: float, within: str = "head") -> str:
-    """The caption of a resolution table over pairs that share ``within`` (see :func:`resolution_rows`)."""
+#: Measured share of pairs of identical rows (3 routes, a route effect and run noise) whose interval
+#: excludes 1/2, at 3 seeds a row, 1,000 resamples (0.060 at 5 and 10 seeds): see
+#: tests/test_report_resolution.py::test_identical_rows_are_rarely_called_resolved.
+NULL_RESOLVED_AT_3_SEEDS = 0.085
+
+
+def chance_text(entries: Sequence[dict[str, Any]], confidence: float) -> str:
+    """How many of a table's resolved pairs chance alone would give: the reader's guard against reading
+    one resolved pair among many as a finding."""
+    count, resolved = len(entries), sum(e["status"] == "resolved" for e in entries)
+    expected = count * (1 - confidence)
+    few = any(2 <= e["seeds"] <= 3 for e in entries)
+    return (f"{resolved} of these {count} pairs are resolved; were every row alike, about {expected:.1f} would "
+            f"be by chance at {confidence:.0%}" + (
+                f" (more with 3 seeds a row, where the interval is optimistic: measured "
+                f"{NULL_RESOLVED_AT_3_SEEDS:.3f} of identical pairs resolved, about "
+                f"{count * NULL_RESOLVED_AT_3_SEEDS:.1f} here)" if few else "") + ".")
+
+
+def resolution_caption(confidence: float, within: str = "head",
+                       entries: Sequence[dict[str, Any]] = ()) -> str:
+    """The caption of a resolution table over pairs that share ``within`` (see :func:`resolution_rows`),
+    with :func:`chance_text` when its ``entries`` are given."""
+    chance = f" {chance_text(entries, confidence)}" if entries else ""
     return (f"Each pair of rows with the same {within} once, the better first; seeds: the fewer of the two "
             f"rows'. Resolved: the "
             f"{confidence:.0%} interval of P(better > worse) lies above 1/2. Otherwise: the seeds per row that "
             "would resolve it if P stayed where it is and its interval narrowed as 1/sqrt(seeds) (a rough guide, "
             f"not a power analysis: P moves as seeds are added); tie: P, as printed, within {TIE:g} of 1/2, "
             "where that rule gives no useful number: this board does not tell the rows apart, and only a P "
-            "that moves away from 1/2 with more seeds would.")
+            "that moves away from 1/2 with more seeds would." + chance)

@@ -328,7 +328,7 @@ def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float, wi
     """A resolution section: each pair once, resolved or the seeds that would resolve it."""
     if not entries:
         return []
-    return [f"## {title}", "", resolution_caption(confidence, within), "",
+    return [f"## {title}", "", resolution_caption(confidence, within, entries), "",
             *markdown_table(entries, resolution_columns(within)), ""]
 
 
