@@ -13,9 +13,11 @@ from report_synthetic import write_matrix
 from offenc_bench.report.build import Settings, build_report
 from offenc_bench.report.resolution import (
     MAX_SEEDS,
-    NULL_RESOLVED_AT_3_SEEDS,
+    NULL_RESOLVED_95,
     chance_text,
     needed_text,
+    null_rate,
+    null_resolved_rate,
     resolution_rows,
     seeds_to_resolve,
 )
@@ -76,7 +78,8 @@ def test_report_writes_the_section_in_every_format(tmp_path):
     md = (out / "leaderboard.md").read_text()
     assert "## Resolution" in md and "1/sqrt(seeds)" in md
     resolved = sum(e["status"] == "resolved" for e in entries)
-    assert f"{resolved} of these 3 pairs are resolved; were every row alike, about {3 * 0.05:.1f} would be" in md
+    expected = 3 * NULL_RESOLVED_95[3]  # 3 seeds a row
+    assert f"{resolved} of these 3 decidable pairs are resolved; were every row alike, about {expected:.1f}" in md
     for e in entries:
         assert f"| {e['suite']} | avg2d_s | {e['better']} | {e['worse']} | {e['p']:.2f} [" in md
     html = (out / "index.html").read_text()
@@ -147,25 +150,18 @@ def test_report_compares_the_heads_of_each_encoder(tmp_path):
     assert len(document["metadata"]["resolution"]) == 3  # 1 pair of encoders x 3 heads
 
 
-def test_identical_rows_are_rarely_called_resolved():
-    """The interval's calibration under the null: two rows drawn from one distribution (3 routes, a route
-    effect and run noise) are called resolved about as often as the confidence level says (nominal 0.05).
-    Measured with 400 draws and 1,000 resamples: 0.085 at 3 seeds, 0.060 at 5 and 10: the percentile
-    bootstrap of a few runs a route is somewhat optimistic, as leaderboard/README.md states beside the
-    head board. Here: 5 seeds, 500 resamples (0.07 to 0.105 over three draw seeds)."""
+def test_identical_rows_are_called_resolved_at_about_the_measured_rate():
+    """The interval's calibration under the null: two rows from one distribution are called resolved
+    more often than the nominal 5% with few seeds, less so with more (the rates the captions use were
+    measured with 2,000 draws; here 400, whose noise is +-0.012)."""
+    few, more = null_resolved_rate(2, draws=400, resamples=500), null_resolved_rate(10, draws=400, resamples=500)
+    assert few == pytest.approx(NULL_RESOLVED_95[2], abs=0.05)
+    assert more == pytest.approx(NULL_RESOLVED_95[10], abs=0.03) and more < few
+    # and a real difference of 1.5 run-noise sd is resolved nearly always at 5 seeds
     from offenc_bench.report.stats import probability_of_improvement
 
     rng = np.random.default_rng(7)
     routes = ("31", "35", "46")
-    called, draws = 0, 400
-    for _ in range(draws):
-        effect = {r: rng.normal(-34.0, 1.0) for r in routes}
-        x = {r: list(effect[r] + rng.normal(0.0, 1.0, 5)) for r in routes}
-        y = {r: list(effect[r] + rng.normal(0.0, 1.0, 5)) for r in routes}
-        _, low, high = probability_of_improvement(x, y, n_resamples=500, seed=0)
-        called += low > 0.5 or high < 0.5
-    assert called / draws < 0.13
-    # and a real difference of 1.5 run-noise sd is resolved nearly always at the same seeds
     resolved = 0
     for _ in range(20):
         x = {r: list(rng.normal(-32.5, 1.0, 5)) for r in routes}
@@ -175,8 +171,12 @@ def test_identical_rows_are_rarely_called_resolved():
 
 
 def test_the_caption_says_how_many_resolved_pairs_chance_would_give():
-    entries = [{"status": "resolved", "seeds": 5}] * 3 + [{"status": "open", "seeds": 5}] * 17
-    assert chance_text(entries, 0.95) == ("3 of these 20 pairs are resolved; were every row alike, about 1.0 "
-                                          "would be by chance at 95%.")
-    few = chance_text([{"status": "open", "seeds": 3}] * 20, 0.95)
-    assert few.startswith("0 of these 20 pairs") and f"about {20 * NULL_RESOLVED_AT_3_SEEDS:.1f} here" in few
+    entries = ([{"status": "resolved", "seeds": 20}] * 3 + [{"status": "open", "seeds": 20}] * 17
+               + [{"status": "too few seeds", "seeds": 1}] * 4)  # never decidable: not counted
+    assert chance_text(entries, 0.90) == ("3 of these 20 decidable pairs are resolved; were every row alike, "
+                                          "about 2.0 would be by chance at 90%.")
+    few = chance_text([{"status": "open", "seeds": 3}] * 20 + [{"status": "tie", "seeds": 4}] * 10, 0.95)
+    assert few.startswith("0 of these 30 decidable pairs")
+    assert f"about {30 * NULL_RESOLVED_95[3]:.1f} would be by chance at 95%" in few  # 4 seeds: 3's rate
+    assert f"{NULL_RESOLVED_95[3]:.3f} at 3 seeds, {NULL_RESOLVED_95[3]:.3f} at 4 seeds" in few
+    assert null_rate(3, 0.90) == pytest.approx(0.10) and null_rate(1, 0.95) == pytest.approx(0.05)

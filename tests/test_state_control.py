@@ -18,6 +18,7 @@ from test_vecenv import LaneToyEnv
 from offenc_bench import RewardCoefficients
 from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS
 from offenc_bench.plugins import get_registry
+from offenc_bench.report.aggregate import improvement
 from offenc_bench.report.build import Settings, build_report
 from offenc_bench.rl.vecenv import EncodedVecEnv
 from offenc_bench.run.single_run import check_suite, probe_shapes, reduced_shape
@@ -216,11 +217,15 @@ def test_the_verdict_names_the_weakest_of_several_random_rows_once(tmp_path):
     report = build_report([runs], tmp_path / "report", settings=Settings(resamples=200))
     (verdict,) = report.verdicts
     assert verdict.valid is True
-    assert "over all 2 random rows (weakest: P(state/fc_s > random/" in verdict.text
+    state = next(e for e in report.entries if e.control)
+    randoms = [e for e in report.entries if e.encoder == "random"]
+    weakest = min(randoms, key=lambda r: improvement(state, r, Settings(resamples=200)).low)
+    assert "the lowest lower bound of P(state/fc_s > random) over the 2 random rows is" in verdict.text
+    assert f"(weakest: P(state/fc_s > {weakest.name}) = " in verdict.text
     assert verdict.text.count("P(state/fc_s > random/") == 1
     # the head board's ranking metric as a grid, beside the paper's min-max heatmap
     auc = {f.name: f for f in report.figures}["heads-auc"]
-    assert auc.png.stat().st_size > 0 and "random row (0)" in auc.caption
+    assert auc.png.stat().st_size > 0 and "random row with the same head (0" in auc.caption
     assert "heads-auc" in (tmp_path / "report" / "index.html").read_text()
 
 

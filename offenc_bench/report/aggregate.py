@@ -341,7 +341,7 @@ def board_verdicts(entries: Sequence[Entry], settings: Settings) -> list[Verdict
                     problems.append(f"{state.name} is not separated from {random.name} "
                                     f"(P = {p.value:.2f} [{p.low:.2f}, {p.high:.2f}])")
             if pairs:
-                facts.append(_separation_fact(state, pairs, settings))
+                facts.append(_separation_fact(state, pairs))
         if not randoms:
             problems.append("no `random` row to separate the state control from")
         rule = (f"the state control's reward must reach {VALID_REWARD:g} and P(state > random) be above "
@@ -353,7 +353,7 @@ def board_verdicts(entries: Sequence[Entry], settings: Settings) -> list[Verdict
     return out
 
 
-def _separation_fact(state: Entry, pairs: Sequence[tuple[Entry, Interval]], settings: Settings) -> str:
+def _separation_fact(state: Entry, pairs: Sequence[tuple[Entry, Interval]]) -> str:
     """How far ``state`` is above the ``random`` rows: the one P, or with several (a head board has one
     ``random`` row per head) the weakest of them, so the verdict stays a line however many heads there are."""
     def text(random: Entry, p: Interval) -> str:
@@ -362,8 +362,8 @@ def _separation_fact(state: Entry, pairs: Sequence[tuple[Entry, Interval]], sett
     if len(pairs) == 1:
         return text(*pairs[0])
     random, p = min(pairs, key=lambda pair: pair[1].low)
-    return (f"P({state.name} > random) at the lower end of its {settings.confidence:.0%} interval >= "
-            f"{p.low:.2f} over all {len(pairs)} random rows (weakest: {text(random, p)})")
+    return (f"the lowest lower bound of P({state.name} > random) over the {len(pairs)} random rows is "
+            f"{p.low:.2f} (weakest: {text(random, p)})")
 
 
 def _curve_key(run: RunResult) -> str:

@@ -265,13 +265,14 @@ def heads_auc_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -
                 name,
                 "Head ablation: normalised AUC",
                 "Per encoder x head: the area under the reward-vs-env-steps curve, normalised per route "
-                "between the suite's random row (0) with the same head, where there is one, and its state "
-                "control of the same head size (1); IQM over runs x routes with its "
-                f"{settings.confidence:.0%} stratified-bootstrap interval in brackets. Colours on that fixed "
-                "scale (clipped to 0..1), not min-max: the board's ranking metric, beside the paper's "
-                "Fig. 4. With a random row per head, a column compares encoders and a row says how much "
-                "each head gains over the random encoder; the Head resolution table compares the heads "
-                "themselves, on their rewards.",
+                "between the suite's random row with the same head (0; the first random row where that "
+                "head has none) and its state control of the same head size (1); IQM over runs x routes "
+                f"with its {settings.confidence:.0%} stratified-bootstrap interval in brackets. Colours on "
+                "that fixed scale (clipped to 0..1), not min-max: the board's ranking metric, beside the "
+                "paper's Fig. 4. With a random row per head each column has its own zero, so a column "
+                "compares encoders and a cell says how far the encoder lifts that head above the random "
+                "encoder; cells of a row are not on one scale. The Head resolution table compares the "
+                "heads themselves, on their rewards.",
             )
         )
     return figures

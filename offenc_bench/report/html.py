@@ -16,7 +16,7 @@ from typing import Any
 from offenc_bench.report.figures import Figure
 from offenc_bench.report.probe_table import probe_html
 from offenc_bench.report.resolution import needed_text, resolution_caption
-from offenc_bench.report.tables import COMPARISONS, Column, improvement_matrices, pair_cell
+from offenc_bench.report.tables import COMPARISONS, Column, improvement_matrices, matrices_caption, pair_cell
 
 _CSS = """
 body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; margin: 24px auto; max-width: 1500px;
@@ -154,14 +154,13 @@ def _comparisons_html(pairs: Sequence[dict[str, Any]], head_pairs: Sequence[dict
                       meta: dict[str, Any]) -> str:
     """The P(improvement) matrices and resolution table of each kind of comparison (see COMPARISONS)."""
     parts = []
-    for (within, compared, title, key), group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
-        matrices = _matrices_html(group, within)
+    for kind, group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
+        matrices = _matrices_html(group, kind.within)
         if matrices:
-            heading = "Probability of improvement" + ("" if within == "head" else " between heads")
-            parts.append(f"<h2>{heading}</h2><p>P(row &gt; column): the chance that a run of the row's "
-                         f"{compared} beats a run of the column's, with the same {within}, on the same "
-                         f"route.</p>{matrices}")
-        parts.append(_resolution_html(meta.get(key) or [], meta["settings"]["confidence"], within, title))
+            parts.append(f"<h2>{html.escape(kind.matrices_title)}</h2><p>{html.escape(matrices_caption(kind))}</p>"
+                         f"{matrices}")
+        parts.append(_resolution_html(meta.get(kind.key) or [], meta["settings"]["confidence"], kind.within,
+                                      kind.resolution_title))
     return "".join(parts)
 
 
@@ -171,7 +170,7 @@ def to_html(
     meta: dict[str, Any],
     pairs: Sequence[dict[str, Any]],
     figures: Sequence[Figure],
-    head_pairs: Sequence[dict[str, Any]] = (),
+    head_pairs: Sequence[dict[str, Any]],
 ) -> str:
     """The self-contained report page."""
     issues = ""

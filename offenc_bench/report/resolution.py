@@ -99,23 +99,59 @@ def needed_text(entry: dict[str, Any]) -> str:
     }[status]
 
 
-#: Measured share of pairs of identical rows (3 routes, a route effect and run noise) whose interval
-#: excludes 1/2, at 3 seeds a row, 1,000 resamples (0.060 at 5 and 10 seeds): see
-#: tests/test_report_resolution.py::test_identical_rows_are_rarely_called_resolved.
-NULL_RESOLVED_AT_3_SEEDS = 0.085
+#: Share of pairs of identical rows whose 95% interval excludes 1/2, by seeds a row, measured with
+#: ``null_resolved_rate(seeds, draws=2000, resamples=1000)`` (+-0.006): the nominal rate is 0.05, and a
+#: percentile bootstrap of a few runs a route is too narrow, the more so the fewer runs. A seed count
+#: between two measured ones takes the rate of the smaller (the larger rate).
+NULL_RESOLVED_95 = {2: 0.157, 3: 0.103, 5: 0.069, 10: 0.059}
+#: The statuses of pairs that could have been called resolved (the others have no usable interval).
+_DECIDABLE = ("resolved", "open", "tie")
+
+
+def null_resolved_rate(seeds: int, draws: int, resamples: int, seed: int = 0, confidence: float = 0.95,
+                       routes: int = 3) -> float:
+    """The share of ``draws`` pairs of rows from one distribution (``routes`` routes, a route effect of
+    one unit and run noise of one unit, ``seeds`` runs a route each) whose P(X > Y) interval excludes
+    1/2: how often the report calls identical rows resolved (the nominal rate is ``1 - confidence``)."""
+    import numpy as np
+
+    from offenc_bench.report.stats import probability_of_improvement
+
+    rng = np.random.default_rng(seed)
+    called = 0
+    for _ in range(draws):
+        effect = {str(r): rng.normal(0.0, 1.0) for r in range(routes)}
+        x = {r: list(mean + rng.normal(0.0, 1.0, seeds)) for r, mean in effect.items()}
+        y = {r: list(mean + rng.normal(0.0, 1.0, seeds)) for r, mean in effect.items()}
+        _, low, high = probability_of_improvement(x, y, confidence=confidence, n_resamples=resamples, seed=0)
+        called += low > 0.5 or high < 0.5
+    return called / draws
+
+
+def null_rate(seeds: int, confidence: float) -> float:
+    """The share of identical pairs at ``seeds`` a row that the report calls resolved: measured at 95%
+    (:data:`NULL_RESOLVED_95`), else the nominal ``1 - confidence``."""
+    measured = [n for n in NULL_RESOLVED_95 if n <= seeds]
+    if round(confidence, 4) != 0.95 or not measured:
+        return 1 - confidence
+    return NULL_RESOLVED_95[max(measured)]
 
 
 def chance_text(entries: Sequence[dict[str, Any]], confidence: float) -> str:
-    """How many of a table's resolved pairs chance alone would give: the reader's guard against reading
-    one resolved pair among many as a finding."""
-    count, resolved = len(entries), sum(e["status"] == "resolved" for e in entries)
-    expected = count * (1 - confidence)
-    few = any(2 <= e["seeds"] <= 3 for e in entries)
-    return (f"{resolved} of these {count} pairs are resolved; were every row alike, about {expected:.1f} would "
-            f"be by chance at {confidence:.0%}" + (
-                f" (more with 3 seeds a row, where the interval is optimistic: measured "
-                f"{NULL_RESOLVED_AT_3_SEEDS:.3f} of identical pairs resolved, about "
-                f"{count * NULL_RESOLVED_AT_3_SEEDS:.1f} here)" if few else "") + ".")
+    """How many of a table's resolved pairs chance alone would give, were every row alike: the reader's
+    guard against reading one resolved pair among many as a finding. Counts the pairs that could be
+    resolved (not those without a usable interval), each at :func:`null_rate` of its seeds."""
+    decidable = [e for e in entries if e["status"] in _DECIDABLE]
+    resolved = sum(e["status"] == "resolved" for e in decidable)
+    expected = sum(null_rate(e["seeds"], confidence) for e in decidable)
+    rates = sorted({(e["seeds"], null_rate(e["seeds"], confidence)) for e in decidable})
+    note = ""
+    if any(rate != 1 - confidence for _, rate in rates):
+        listed = ", ".join(f"{rate:.3f} at {seeds} seeds" for seeds, rate in rates)
+        note = (f", at the rate measured for identical rows ({listed}; nominal {1 - confidence:.2f}: a "
+                "bootstrap of a few runs is too narrow)")
+    return (f"{resolved} of these {len(decidable)} decidable pairs are resolved; were every row alike, about "
+            f"{expected:.1f} would be by chance at {confidence:.0%}{note}.")
 
 
 def resolution_caption(confidence: float, within: str = "head",

@@ -14,7 +14,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from offenc_bench.report.aggregate import Entry, Interval, Settings, rules
 from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
@@ -246,7 +246,7 @@ def _json_safe(value: Any) -> Any:
 
 
 def to_json(rows: Sequence[dict[str, Any]], meta: dict[str, Any], pairs: Sequence[dict[str, Any]],
-            head_pairs: Sequence[dict[str, Any]] = ()) -> str:
+            head_pairs: Sequence[dict[str, Any]]) -> str:
     """``leaderboard.json``: metadata, the column keys, the rows and every pairwise P(improvement), between
     encoders of one head (``x``, ``y``: encoders) and between heads of one encoder (``x``, ``y``: heads)."""
     document = {
@@ -316,11 +316,23 @@ def resolution_columns(within: str = "head") -> list[Column]:
     ]
 
 
-#: The report's two kinds of pairwise comparison: (what the two rows of a pair share, what they compare,
-#: the title of its resolution section, the metadata key of its resolution rows). Encoder pairs come from
-#: ``pairwise_improvements``, head pairs from ``pairwise_head_improvements``.
-COMPARISONS = (("head", "encoder", "Resolution", "resolution"),
-               ("encoder", "head", "Head resolution", "head_resolution"))
+class Comparison(NamedTuple):
+    """One kind of pairwise comparison of the report: rows that share ``within`` compared on ``compared``."""
+
+    within: str  #: what the two rows of a pair share ("head" or "encoder")
+    compared: str  #: what they differ in
+    matrices_title: str  #: the heading of its P(improvement) matrices
+    resolution_title: str  #: the heading of its resolution table
+    key: str  #: the metadata key of its resolution rows
+
+
+#: Encoder pairs (``pairwise_improvements``) and head pairs (``pairwise_head_improvements``), in the order
+#: the page shows them and the order of the ``(pairs, head_pairs)`` the writers take.
+COMPARISONS = (
+    Comparison("head", "encoder", "Probability of improvement", "Resolution", "resolution"),
+    Comparison("encoder", "head", "Probability of improvement between heads", "Head resolution",
+               "head_resolution"),
+)
 
 
 def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float, within: str = "head",
@@ -332,17 +344,17 @@ def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float, wi
             *markdown_table(entries, resolution_columns(within)), ""]
 
 
-def _matrices_markdown(pairs: Sequence[dict[str, Any]], within: str, compared: str) -> list[str]:
-    matrices = improvement_matrices(pairs, within)
+def matrices_caption(kind: Comparison) -> str:
+    """The sentence above a kind's P(improvement) matrices."""
+    return (f"P(row > column): the chance that a run of the row's {kind.compared} beats a run of the column's, "
+            f"with the same {kind.within}, on the same route (see the rules).")
+
+
+def _matrices_markdown(pairs: Sequence[dict[str, Any]], kind: Comparison) -> list[str]:
+    matrices = improvement_matrices(pairs, kind.within)
     if not matrices:
         return []
-    lines = [
-        "## Probability of improvement" + ("" if within == "head" else " between heads"),
-        "",
-        f"P(row > column): the chance that a run of the row's {compared} beats a run of the column's, with "
-        f"the same {within}, on the same route (see the rules).",
-        "",
-    ]
+    lines = [f"## {kind.matrices_title}", "", matrices_caption(kind), ""]
     for title, names, table in matrices:
         lines += [
             f"### {title}",
@@ -362,7 +374,7 @@ def to_markdown(
     columns: Sequence[Column],
     meta: dict[str, Any],
     pairs: Sequence[dict[str, Any]],
-    head_pairs: Sequence[dict[str, Any]] = (),
+    head_pairs: Sequence[dict[str, Any]],
 ) -> str:
     """``leaderboard.md``: the table, the rules it was built with, the P(improvement) matrices between
     encoders (``pairs``) and between heads (``head_pairs``) with their resolution tables, inputs."""
@@ -390,9 +402,10 @@ def to_markdown(
     lines += ["## Rules", ""]
     lines += [f"- **{name.replace('_', ' ')}**: {text}" for name, text in meta["rules"].items()]
     lines += ["", f"Settings: `{json.dumps(meta['settings'])}`", ""]
-    for (within, compared, title, key), group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
-        lines += _matrices_markdown(group, within, compared)
-        lines += resolution_markdown(meta.get(key) or [], meta["settings"]["confidence"], within, title)
+    for kind, group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
+        lines += _matrices_markdown(group, kind)
+        lines += resolution_markdown(meta.get(kind.key) or [], meta["settings"]["confidence"], kind.within,
+                                     kind.resolution_title)
     lines += [
         "## Inputs",
         "",

@@ -7,8 +7,9 @@ The model (every number it uses is printed as its basis):
   is CPU work on the run's own cores and is assumed to run at this machine's per-core speed elsewhere.
 - **encoder**: FLOPs per clip, counted by :class:`torch.utils.flop_counter.FlopCounterMode` on the suite's
   encoder at the env's image size. On the CPU it runs at the FLOP rate timed here (a batch of ``num_envs``
-  clips on as many threads as the run has CPUs, at most this machine's; scaled by the run's CPUs over
-  those threads when the run has more); on a GPU at ``gpu_tflops``
+  clips on as many threads as the run has CPUs, rounded up and at most this machine's; scaled by the
+  run's CPUs over those threads, so by more than 1 when the run has more CPUs than this machine's threads
+  and by less for a fractional share, e.g. 1.5 CPUs timed on 2 threads); on a GPU at ``gpu_tflops``
   (an assumption, default :data:`GPU_TFLOPS`: "a few thousand paper-size clips/s on one modern GPU"),
   shared by the runs on that GPU in proportion to their ``resources.gpus``.
 - **update**: PPO's epochs x (forward + backward, 3x a forward) of the head, plus of the encoder for
