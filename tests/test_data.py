@@ -714,3 +714,20 @@ def test_labelled_render_draws_the_same_picture():
     assert np.array_equal(a, b) and labelled.labels.drivable.any() and plain.labels is None
     state = labelled.driving_state()
     assert set(state) >= {"lateral_offset", "heading_error", "gap_ahead", "lane", "speed"}
+
+
+def test_labels_stay_decoded_within_the_cache_budget(corpus, monkeypatch):
+    """Labelled sampling decodes each video's labels once while they fit the byte budget; over it, the
+    least recently used are dropped (a cache that misses on every draw cost 21 s of a quick run)."""
+    from offenc_bench.data import clips
+
+    loads = []
+    real_load = np.load
+    monkeypatch.setattr(clips.np, "load", lambda path, *a, **k: loads.append(path) or real_load(path, *a, **k))
+    first_batch(open_source(corpus), "labelled", batch_size=32, split="all")
+    assert len(loads) == 2  # 32 labelled samples of 2 videos: each labels file read once
+    loads.clear()
+    monkeypatch.setattr(clips, "LABEL_CACHE_BYTES", 1)  # room for the labels in use only
+    batch = first_batch(open_source(corpus), "labelled", batch_size=32, split="all", targets=True)
+    switches = 1 + int((batch["video"][1:] != batch["video"][:-1]).sum())
+    assert len(loads) == switches  # each change of video reads its labels again

@@ -58,8 +58,11 @@ from offenc_bench.data.sources import (
 #: under a horizontal flip).
 TARGETS = {"lateral_offset": -1.0, "heading_error": -1.0, "gap_ahead": 1.0, "probe_lateral_offset": -1.0,
            "probe_heading_error": -1.0, "probe_gap_ahead": 1.0, "probe_road_offset": -1.0}
-#: Labels files kept decoded per worker (a corpus video's labels are a few MB).
-LABEL_CACHE = 6
+#: Bytes of decoded labels kept per worker, least recently used dropped first: a whole small corpus (the
+#: quick suite's 87 videos take ~10 MB) stays decoded, where a cache of 6 files missed on nearly every
+#: random draw (5,440 loads for 5,440 samples, 21 s of a 5-minute quick run); a full-size corpus' video
+#: labels are a few MB each.
+LABEL_CACHE_BYTES = 256 * 2**20
 
 
 class NoUsableVideoError(ValueError):
@@ -186,6 +189,7 @@ class ClipDataset(IterableDataset):
         self._epoch = 0
         self._reader: FrameReader | None = None
         self._labels: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._label_bytes = 0
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         info = get_worker_info()
@@ -311,10 +315,16 @@ class ClipDataset(IterableDataset):
                     labels = {key: npz[key] for key in npz.files}
             except Exception as error:
                 raise DecodeError(f"labels {video.labels}: {type(error).__name__}: {error}") from error
-            if len(self._labels) >= LABEL_CACHE:
-                self._labels.popitem(last=False)
+            self._label_bytes += _nbytes(labels)
+            while self._labels and self._label_bytes > LABEL_CACHE_BYTES:
+                _, dropped = self._labels.popitem(last=False)
+                self._label_bytes -= _nbytes(dropped)
         self._labels[video.name] = labels
         return labels
+
+
+def _nbytes(labels: dict[str, np.ndarray]) -> int:
+    return sum(array.nbytes for array in labels.values())
 
 
 @contextmanager
