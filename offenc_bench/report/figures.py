@@ -171,9 +171,33 @@ def reward_vs_env_steps(entries: Sequence[Entry], out: Path, settings: Settings)
     return figures
 
 
-def _grid(group: Sequence[Entry]) -> tuple[list[str], list[str]]:
-    """The encoders (rows) and heads (columns) of a heatmap over ``group``."""
-    return sorted({e.encoder for e in group}), sorted({e.head for e in group})
+@dataclass(frozen=True)
+class _Grid:
+    """One suite's encoder x head heatmap: its entries (controls left out), rows, columns and the suffixes
+    its title and file name carry when the report holds several suites."""
+
+    group: list[Entry]
+    encoders: list[str]
+    heads: list[str]
+    title_suffix: str
+    name_suffix: str
+
+    def cell(self, entry: Entry) -> tuple[int, int]:
+        return self.encoders.index(entry.encoder), self.heads.index(entry.head)
+
+
+def _grids(entries: Sequence[Entry]) -> list[_Grid]:
+    """Per suite with at least two encoder x head cells, its :class:`_Grid`."""
+    suites = sorted({e.suite for e in entries})
+    out = []
+    for suite in suites:
+        group = [e for e in entries if e.suite == suite and not e.control]
+        encoders, heads = sorted({e.encoder for e in group}), sorted({e.head for e in group})
+        if len(encoders) * len(heads) >= 2:
+            several = len(suites) > 1
+            out.append(_Grid(group, encoders, heads, f" ({suite})" if several else "",
+                             f"-{_slug(suite)}" if several else ""))
+    return out
 
 
 def _draw_heatmap(colour: np.ndarray, text: np.ndarray, encoders: list[str], heads: list[str], title: str,
@@ -198,32 +222,24 @@ def _draw_heatmap(colour: np.ndarray, text: np.ndarray, encoders: list[str], hea
 def heads_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -> list[Figure]:
     """Encoder x head of the best smoothed reward, normalised to 0..1 over the suite (the paper's Fig. 4)."""
     figures = []
-    suites = sorted({e.suite for e in entries})
-    for suite in suites:
-        group = [e for e in entries if e.suite == suite and not e.control]
-        encoders, heads = _grid(group)
-        if len(encoders) * len(heads) < 2:
-            continue
-        best = np.full((len(encoders), len(heads)), np.nan)
-        for entry in group:
+    for grid in _grids(entries):
+        best = np.full((len(grid.encoders), len(grid.heads)), np.nan)
+        for entry in grid.group:
             curve = _curve(entry, "reward", settings)["median"]
-            best[encoders.index(entry.encoder), heads.index(entry.head)] = best_smoothed(
-                curve, _window(entry, settings)
-            )
+            best[grid.cell(entry)] = best_smoothed(curve, _window(entry, settings))
         low, high = np.nanmin(best), np.nanmax(best)
         norm = (best - low) / (high - low) if high > low else np.where(np.isnan(best), np.nan, 1.0)
         text = np.full(best.shape, "", dtype=object)
         for (i, j), value in np.ndenumerate(best):
             if not np.isnan(value):
                 text[i, j] = f"{norm[i, j]:.2f}\n({value:.1f})"
-        fig = _draw_heatmap(norm, text, encoders, heads, "Best smoothed reward" + (
-            f" ({suite})" if len(suites) > 1 else ""), "normalised best reward")
-        name = "heads-heatmap" + (f"-{_slug(suite)}" if len(suites) > 1 else "")
+        fig = _draw_heatmap(norm, text, grid.encoders, grid.heads, "Best smoothed reward" + grid.title_suffix,
+                            "normalised best reward")
         figures.append(
             _save(
                 fig,
                 out,
-                name,
+                "heads-heatmap" + grid.name_suffix,
                 "Head ablation: normalised best reward",
                 "Per encoder x head: the maximum of the median smoothed reward curve over full "
                 "windows only (the curve's first points average a handful of episodes), min-max "
@@ -239,30 +255,26 @@ def heads_auc_heatmap(entries: Sequence[Entry], out: Path, settings: Settings) -
     1, with each cell's interval: unlike the min-max heatmap, a grid of cells that all sit at the floor
     stays dark."""
     figures = []
-    suites = sorted({e.suite for e in entries})
-    for suite in suites:
-        group = [e for e in entries if e.suite == suite and not e.control]
-        encoders, heads = _grid(group)
-        if len(encoders) * len(heads) < 2 or not any(e.auc is not None for e in group):
+    for grid in _grids(entries):
+        if not any(e.auc is not None for e in grid.group):
             continue
-        value = np.full((len(encoders), len(heads)), np.nan)
+        value = np.full((len(grid.encoders), len(grid.heads)), np.nan)
         text = np.full(value.shape, "", dtype=object)
-        for entry in group:
-            i, j = encoders.index(entry.encoder), heads.index(entry.head)
+        for entry in grid.group:
+            cell = grid.cell(entry)
             if entry.auc is None:
-                text[i, j] = "no AUC"
+                text[cell] = "no AUC"
                 continue
-            value[i, j] = entry.auc.value
+            value[cell] = entry.auc.value
             band = "" if np.isnan(entry.auc.low) else f"\n[{entry.auc.low:.2f}, {entry.auc.high:.2f}]"
-            text[i, j] = f"{entry.auc.value:.2f}{band}"
-        fig = _draw_heatmap(np.clip(value, 0, 1), text, encoders, heads, "Normalised AUC" + (
-            f" ({suite})" if len(suites) > 1 else ""), "normalised AUC (random 0, state 1)")
-        name = "heads-auc" + (f"-{_slug(suite)}" if len(suites) > 1 else "")
+            text[cell] = f"{entry.auc.value:.2f}{band}"
+        fig = _draw_heatmap(np.clip(value, 0, 1), text, grid.encoders, grid.heads,
+                            "Normalised AUC" + grid.title_suffix, "normalised AUC (random 0, state 1)")
         figures.append(
             _save(
                 fig,
                 out,
-                name,
+                "heads-auc" + grid.name_suffix,
                 "Head ablation: normalised AUC",
                 "Per encoder x head: the area under the reward-vs-env-steps curve, normalised per route "
                 "between the suite's random row with the same head (0; the first random row where that "
