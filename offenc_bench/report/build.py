@@ -28,7 +28,15 @@ from offenc_bench.report.load import (
 )
 from offenc_bench.report.probe_table import probe_rows, probe_units
 from offenc_bench.report.resolution import resolution_rows
-from offenc_bench.report.tables import display_columns, flat_rows, metadata, to_csv, to_json, to_markdown
+from offenc_bench.report.tables import (
+    COMPARISONS,
+    display_columns,
+    flat_rows,
+    metadata,
+    to_csv,
+    to_json,
+    to_markdown,
+)
 from offenc_bench.run.identity import write_atomic
 
 __all__ = [
@@ -81,8 +89,8 @@ def build_report(
     meta["verdicts"] = [{"suite": v.suite, "valid": v.valid, "text": v.text} for v in verdicts]
     meta["probe_table"], meta["probe_units"] = probe_rows(entries), probe_units(entries)
     pairs, head_pairs = pairwise_improvements(entries, settings), pairwise_head_improvements(entries, settings)
-    meta["resolution"] = resolution_rows(pairs, rows)
-    meta["head_resolution"] = resolution_rows(head_pairs, rows, within="encoder")
+    for kind, group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
+        meta[kind.key] = resolution_rows(group, rows, within=kind.within)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     figures = write_figures(entries, out / FIGURES_DIR, settings)

@@ -16,7 +16,14 @@ from typing import Any
 from offenc_bench.report.figures import Figure
 from offenc_bench.report.probe_table import probe_html
 from offenc_bench.report.resolution import needed_text, resolution_caption
-from offenc_bench.report.tables import COMPARISONS, Column, improvement_matrices, matrices_caption, pair_cell
+from offenc_bench.report.tables import (
+    COMPARISONS,
+    Column,
+    Comparison,
+    improvement_matrices,
+    matrices_caption,
+    pair_cell,
+)
 
 _CSS = """
 body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; margin: 24px auto; max-width: 1500px;
@@ -135,9 +142,10 @@ def _matrices_html(pairs: Sequence[dict[str, Any]], within: str) -> str:
     return "".join(parts)
 
 
-def _resolution_html(entries: Sequence[dict[str, Any]], confidence: float, within: str, title: str) -> str:
+def _resolution_html(entries: Sequence[dict[str, Any]], confidence: float, kind: Comparison) -> str:
     if not entries:
         return ""
+    within, title = kind.within, kind.resolution_title
     body = "".join(
         f"<tr><td>{html.escape(e['suite'])}</td><td>{html.escape(e[within])}</td><td>{html.escape(e['better'])}</td>"
         f"<td>{html.escape(e['worse'])}</td><td class=\"num\">{_cell(pair_cell(e))}</td>"
@@ -159,8 +167,7 @@ def _comparisons_html(pairs: Sequence[dict[str, Any]], head_pairs: Sequence[dict
         if matrices:
             parts.append(f"<h2>{html.escape(kind.matrices_title)}</h2><p>{html.escape(matrices_caption(kind))}</p>"
                          f"{matrices}")
-        parts.append(_resolution_html(meta.get(kind.key) or [], meta["settings"]["confidence"], kind.within,
-                                      kind.resolution_title))
+        parts.append(_resolution_html(meta.get(kind.key) or [], meta["settings"]["confidence"], kind))
     return "".join(parts)
 
 

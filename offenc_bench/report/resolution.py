@@ -17,6 +17,10 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
+from offenc_bench.report.stats import probability_of_improvement
+
 #: |P - 1/2| below this: a tie, no seed count is given.
 TIE = 0.05
 #: Estimates above this many seeds per row are reported as "more than".
@@ -113,10 +117,6 @@ def null_resolved_rate(seeds: int, draws: int, resamples: int, seed: int = 0, co
     """The share of ``draws`` pairs of rows from one distribution (``routes`` routes, a route effect of
     one unit and run noise of one unit, ``seeds`` runs a route each) whose P(X > Y) interval excludes
     1/2: how often the report calls identical rows resolved (the nominal rate is ``1 - confidence``)."""
-    import numpy as np
-
-    from offenc_bench.report.stats import probability_of_improvement
-
     rng = np.random.default_rng(seed)
     called = 0
     for _ in range(draws):
@@ -143,11 +143,11 @@ def chance_text(entries: Sequence[dict[str, Any]], confidence: float) -> str:
     resolved (not those without a usable interval), each at :func:`null_rate` of its seeds."""
     decidable = [e for e in entries if e["status"] in _DECIDABLE]
     resolved = sum(e["status"] == "resolved" for e in decidable)
-    expected = sum(null_rate(e["seeds"], confidence) for e in decidable)
-    rates = sorted({(e["seeds"], null_rate(e["seeds"], confidence)) for e in decidable})
+    rates = {e["seeds"]: null_rate(e["seeds"], confidence) for e in decidable}
+    expected = sum(rates[e["seeds"]] for e in decidable)
     note = ""
-    if any(rate != 1 - confidence for _, rate in rates):
-        listed = ", ".join(f"{rate:.3f} at {seeds} seeds" for seeds, rate in rates)
+    if any(rate != 1 - confidence for rate in rates.values()):
+        listed = ", ".join(f"{rates[seeds]:.3f} at {seeds} seeds" for seeds in sorted(rates))
         note = (f", at the rate measured for identical rows ({listed}; nominal {1 - confidence:.2f}: a "
                 "bootstrap of a few runs is too narrow)")
     return (f"{resolved} of these {len(decidable)} decidable pairs are resolved; were every row alike, about "

@@ -335,13 +335,12 @@ COMPARISONS = (
 )
 
 
-def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float, within: str = "head",
-                        title: str = "Resolution") -> list[str]:
-    """A resolution section: each pair once, resolved or the seeds that would resolve it."""
+def resolution_markdown(entries: Sequence[dict[str, Any]], confidence: float, kind: Comparison) -> list[str]:
+    """A kind's resolution section: each pair once, resolved or the seeds that would resolve it."""
     if not entries:
         return []
-    return [f"## {title}", "", resolution_caption(confidence, within, entries), "",
-            *markdown_table(entries, resolution_columns(within)), ""]
+    return [f"## {kind.resolution_title}", "", resolution_caption(confidence, kind.within, entries), "",
+            *markdown_table(entries, resolution_columns(kind.within)), ""]
 
 
 def matrices_caption(kind: Comparison) -> str:
@@ -404,8 +403,7 @@ def to_markdown(
     lines += ["", f"Settings: `{json.dumps(meta['settings'])}`", ""]
     for kind, group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
         lines += _matrices_markdown(group, kind)
-        lines += resolution_markdown(meta.get(kind.key) or [], meta["settings"]["confidence"], kind.within,
-                                     kind.resolution_title)
+        lines += resolution_markdown(meta.get(kind.key) or [], meta["settings"]["confidence"], kind)
     lines += [
         "## Inputs",
         "",
