@@ -16,7 +16,8 @@
 # runs/leaderboard/<suite>/runs.txt: result.json and curves.csv of each) and its page is rebuilt over them.
 # --partial copies every finished run of the board and builds its page with --allow-mixed, so a board that
 # takes several stretches of background compute can be committed as it lands; the page then says which
-# seeds are missing.
+# seeds are missing. The boards' corpus (suites/data/corpus-bullet-cpu/) is rendered on a fresh clone and given
+# the manifest their checkpoints were trained with, so the published checkpoint and run ids are found again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 partial=0
@@ -49,6 +50,8 @@ for suite in "${boards[@]}"; do
   if [ -d "$published" ]; then
     mkdir -p "runs/leaderboard/$suite" && cp -rn "$published/." "runs/leaderboard/$suite/"
   fi
+  # the corpus with the manifest the published checkpoints were trained with (why: leaderboard/corpus/pin.py)
+  .venv/bin/python leaderboard/corpus/pin.py "suites/$suite.yaml"
   .venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard
   # the pretraining loss curves of the boards' checkpoints (the checkpoints themselves stay in runs/)
   mkdir -p leaderboard/pretraining
