@@ -25,7 +25,7 @@ from pathlib import Path
 
 from offenc_bench.data.sources import open_source
 from offenc_bench.plugins import get_registry
-from offenc_bench.suite.config import load_suite
+from offenc_bench.suite.config import SuiteError, load_suite
 from offenc_bench.suite.corpus import corpus_dir, ensure_corpus
 
 PINNED = Path(__file__).with_name("corpus-bullet-cpu.json")
@@ -36,11 +36,14 @@ DESCRIPTIVE = ("appearance_note", "rl_appearance")  # the fields no pretraining 
 
 def pin(suite_file: str) -> Path:
     """Render the suite's corpus unless it exists and give it the pinned manifest; returns its folder."""
-    suite = load_suite(suite_file, registry=get_registry())
-    folder = corpus_dir(suite)
-    if folder is None:
-        raise SystemExit(f"{suite_file}: the suite has no corpus block, so there is nothing to pin")
-    ensure_corpus(suite)
+    try:
+        suite = load_suite(suite_file, registry=get_registry())
+        folder = corpus_dir(suite)
+        if folder is None:
+            raise SystemExit(f"{suite_file}: the suite has no corpus block, so there is nothing to pin")
+        ensure_corpus(suite)
+    except SuiteError as err:  # a corpus folder rendered with other settings, a bad suite: one line
+        raise SystemExit(str(err)) from None
     manifest = folder / "corpus.json"
     rendered, pinned = json.loads(manifest.read_text()), json.loads(PINNED.read_text())
     changed = sorted(k for k in set(rendered) | set(pinned)
