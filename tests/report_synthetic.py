@@ -140,11 +140,13 @@ def write_run(
     exclude: list[dict[str, str]] | None = None,
     control: bool = False,
     config_extra: dict[str, Any] | None = None,
+    weights: str | None = None,
 ) -> Path:
     """Write one run directory ``root/<suite>/<encoder>-<head>-s<seed>`` with the real writer.
 
     ``curves_of=(encoder, head)`` gives it exactly the episodes that entry's run of this seed gets;
-    ``config_extra`` adds keys to its resolved config (e.g. ``head_algorithm_options``).
+    ``config_extra`` adds keys to its resolved config (e.g. ``head_algorithm_options``); ``weights`` is the
+    SHA-256 of the encoder checkpoint it records having loaded.
     """
     skill = SKILL.get(encoder, 0.5) * HEAD_SKILL.get(head, 0.8)
     run_id = f"{encoder}-{head}-s{seed}"
@@ -166,6 +168,7 @@ def write_run(
         records=records(skill, seed) if schema == 2 else (),
         exclude=exclude or (),
         control=control,
+        encoder_checkpoint_sha256=weights,
     )
     if schema == 2:
         write_result(directory, result, history)

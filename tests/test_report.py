@@ -211,6 +211,28 @@ def test_runs_of_one_suite_from_several_machines_merge(tmp_path):
     assert [e.seeds for e in report.entries] == [[0, 1, 2]]
 
 
+def test_an_encoder_on_two_sets_of_weights_is_mixed_input(tmp_path):
+    # a pretraining redone on a re-rendered corpus: the same checkpoint id, other weights
+    runs = tmp_path / "runs"
+    old, new = "a" * 64, "b" * 64
+    for head in ("avg2d_s", "pro1d_s"):
+        for seed in (0, 1, 2):
+            write_run(runs, "heads", "moco", head, seed, episodes=20, schema=2,
+                      weights=new if (head, seed) == ("avg2d_s", 1) else old)
+            write_run(runs, "heads", "random", head, seed, episodes=20, schema=2)
+    with pytest.raises(ReportError) as caught:
+        build_report([runs], tmp_path / "out")
+    assert ("suite 'heads': encoder moco ran on 2 different weights (sha256 aaaaaaaaaaaa: avg2d_s seeds 0, 2, "
+            "pro1d_s seeds 0, 1, 2; sha256 bbbbbbbbbbbb: avg2d_s seeds 1); rerun its runs on one checkpoint "
+            "file") in str(caught.value)
+    assert "encoder random" not in str(caught.value)  # runs without a checkpoint are not compared
+    report = build_report([runs], tmp_path / "out", allow_mixed=True, settings=FAST)
+    assert [issue.kind for issue in report.issues] == ["weights"]
+    # one set of weights for every run of the encoder: one table
+    write_run(runs, "heads", "moco", "avg2d_s", 1, episodes=20, schema=2, weights=old)
+    build_report([runs], tmp_path / "out2", settings=FAST)
+
+
 def test_missing_seeds_are_reported(tmp_path):
     runs = tmp_path / "runs"
     write_matrix(runs, encoders=("random", "moco"), heads=("avg1d_s",), seeds=(0, 1, 2), episodes=20)

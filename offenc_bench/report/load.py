@@ -106,7 +106,7 @@ class RunResult:
 
 @dataclass(frozen=True)
 class Issue:
-    """Why some runs do not belong in one table: ``kind`` is schema, suite, seeds or duplicate."""
+    """Why some runs do not belong in one table: ``kind`` is schema, suite, seeds, duplicate or weights."""
 
     kind: str
     message: str
@@ -569,6 +569,38 @@ def find_inconsistencies(runs: Sequence[RunResult]) -> list[Issue]:
                             f"{_seeds(seeds)}; its runs: {runs_text})",
                         )
                     )
+        issues += _mixed_weights(key, suite_runs)
+    return issues
+
+
+def _mixed_weights(suite: str, runs: Sequence[RunResult]) -> list[Issue]:
+    """One issue per encoder whose runs loaded different weights (``provenance.encoder_checkpoint_sha256``).
+
+    A checkpoint's id hashes its recipe and its corpus' fingerprint, not the videos' bytes, so pretraining
+    again on a re-rendered corpus can give other weights under the same id; rows of one encoder (seeds of
+    an entry, or its heads, which the head comparison sets side by side) must share one set of weights.
+    """
+    by_encoder: dict[str, dict[str, list[RunResult]]] = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        digest = (run.data.get("provenance") or {}).get("encoder_checkpoint_sha256")
+        if digest:
+            by_encoder[run.encoder_label][digest].append(run)
+    issues = []
+    for encoder, weights in sorted(by_encoder.items()):
+        if len(weights) < 2:
+            continue
+        parts = "; ".join(
+            f"sha256 {digest[:12]}: " + ", ".join(
+                f"{head} seeds {_seeds(sorted(r.seed for r in same if r.head_label == head))}"
+                for head in sorted({r.head_label for r in same})
+            )
+            for digest, same in sorted(weights.items(), key=lambda item: min(r.seed for r in item[1]))
+        )
+        issues.append(Issue(
+            "weights",
+            f"suite {suite!r}: encoder {encoder} ran on {len(weights)} different weights ({parts}); "
+            "rerun its runs on one checkpoint file",
+        ))
     return issues
 
 
