@@ -9,9 +9,10 @@
 # Board -> leaderboard directory: suites/encoder-board.yaml -> leaderboard/encoders/, suites/head-board.yaml ->
 # leaderboard/heads/. Each holds its runs (runs/<suite>/), accepted submissions (submissions/, see
 # `offenc-bench submit --leaderboard leaderboard/encoders`) and the report built over both.
-# Runs go to runs/leaderboard/ (not committed: checkpoints, corpus, logs; both boards share its corpus and
-# pretrained checkpoints); a rerun skips every finished run, so an interrupted update resumes where it
-# stopped, also from the runs already published in leaderboard/*/runs/ (copied back in first). When a board
+# Runs go to runs/leaderboard/ (not committed: corpus, logs, resume states; both boards share its corpus and
+# pretrained checkpoints, whose weights are published in leaderboard/checkpoints/ and loaded from there on a
+# fresh clone); a rerun skips every finished run, so an interrupted update resumes where it stopped, also
+# from the runs already published in leaderboard/*/runs/ (copied back in first). When a board
 # has run to the end, its runs/<suite>/ is made to hold exactly its current runs (the ids in
 # runs/leaderboard/<suite>/runs.txt: result.json and curves.csv of each) and its page is rebuilt over them.
 # --partial copies every finished run of the board and builds its page with --allow-mixed, so a board that
@@ -31,6 +32,18 @@ page() {
     *) echo "unknown board '$1' (boards: encoder-board, head-board)" >&2; exit 2 ;;
   esac
 }
+# the boards' finished checkpoints (weights, not resume states) and their pretraining loss curves
+publish_checkpoints() {
+  mkdir -p leaderboard/pretraining leaderboard/checkpoints
+  for curve in runs/leaderboard/checkpoints/*.losses.csv runs/leaderboard/checkpoints/*.losses.png; do
+    [ -f "$curve" ] && cp "$curve" leaderboard/pretraining/
+  done
+  for weights in runs/leaderboard/checkpoints/*.pt; do
+    case "$weights" in *.state.pt) continue ;; esac
+    [ -f "$weights" ] && cp -n "$weights" leaderboard/checkpoints/
+  done
+  return 0
+}
 for suite in "${boards[@]}"; do
   out=$(page "$suite")
   published="$out/runs/$suite"
@@ -43,6 +56,7 @@ for suite in "${boards[@]}"; do
       id=$(basename "$dir")
       mkdir -p "$published/$id" && cp "$dir/result.json" "$dir/curves.csv" "$published/$id/"
     done
+    publish_checkpoints
     .venv/bin/offenc-bench report "${places[@]}" --out "$out" --allow-mixed
     continue
   fi
@@ -50,14 +64,17 @@ for suite in "${boards[@]}"; do
   if [ -d "$published" ]; then
     mkdir -p "runs/leaderboard/$suite" && cp -rn "$published/." "runs/leaderboard/$suite/"
   fi
-  # the corpus with the manifest the published checkpoints were trained with (why: leaderboard/corpus/pin.py)
+  # the corpus with the manifest the published checkpoints were trained with (why: leaderboard/corpus/pin.py),
+  # and those checkpoints themselves: pretraining again on a fresh render gives other weights under the same
+  # ids (its H.264 files can differ from the first render's by a few pixel levels), so the published runs'
+  # weights are kept in leaderboard/checkpoints/ and loaded, not retrained
   .venv/bin/python leaderboard/corpus/pin.py "suites/$suite.yaml"
-  .venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard
-  # the pretraining loss curves of the boards' checkpoints (the checkpoints themselves stay in runs/)
-  mkdir -p leaderboard/pretraining
-  for curve in runs/leaderboard/checkpoints/*.losses.csv runs/leaderboard/checkpoints/*.losses.png; do
-    [ -f "$curve" ] && cp "$curve" leaderboard/pretraining/
+  mkdir -p runs/leaderboard/checkpoints
+  for weights in leaderboard/checkpoints/*.pt; do
+    [ -f "$weights" ] && cp -n "$weights" runs/leaderboard/checkpoints/
   done
+  .venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard
+  publish_checkpoints
   fresh="$published.new"
   rm -rf "$fresh" && mkdir -p "$fresh"
   while read -r id; do

@@ -3,18 +3,23 @@
     .venv/bin/python leaderboard/corpus/pin.py suites/encoder-board.yaml   (leaderboard/update.sh runs it)
 
 Why: a pretrained checkpoint's id hashes its corpus' fingerprint, which covers the bytes of
-``corpus.json``, and every run id of a pretrained entry contains its checkpoint's id. The boards' corpus
-was rendered by the recorder of commit 2302702. Today's ``make-videos`` gives the same corpus: every
-decoded frame of all 91 videos and every labels file are byte-identical (checked on 2026-12-22). Only two
-descriptive fields of ``corpus.json`` changed: ``appearance_note`` and ``rl_appearance``, which say what the
-RL env looks like, a look the corpus must avoid. At 2302702 the bullet recorder filled them with the
-highway env's colours; since 0719c8a they name bullet's own look. No pretraining or probe reads either
-field, but the fingerprint changes with them. So a fresh clone would pretrain under new ids and rerun
-every published pretrained run instead of resuming the board.
+``corpus.json`` and of every labels file, and every run id of a pretrained entry contains its checkpoint's
+id. The boards' corpus was rendered with the recorder of commit 2302702 (or earlier). Rendered again on
+2026-12-22, by that commit and by today's code, the two renders agree in every decoded frame of all 91
+videos and every labels file; their ``corpus.json`` files differ in two descriptive fields only,
+``appearance_note`` and ``rl_appearance``, which say what the RL env looks like (a look the corpus must
+avoid). At 2302702 the bullet recorder filled them with the highway env's colours; since 0719c8a they name
+bullet's own look. No pretraining or probe reads either field, but the fingerprint changes with them, so a
+fresh clone would pretrain under new ids and rerun every published pretrained run instead of resuming the
+board. With the old manifest back, the fingerprint is the one behind the published checkpoint ids.
+
+The ids are then found again, but pretraining on a fresh render need not give the published weights
+(the fingerprint leaves out the H.264 files, whose decoded pixels can differ between renders): the
+published weights are in ``leaderboard/checkpoints/``, which ``update.sh`` loads instead of pretraining.
 
 This script puts back the boards' manifest (``corpus-bullet-cpu.json`` beside it). It refuses when any
-other field differs, because then the corpus itself has changed and the published checkpoints cannot be
-reproduced. It then checks the fingerprint that the published checkpoint ids were made from.
+other field differs, because then the corpus itself has changed and is not the boards' corpus. It then
+checks the fingerprint that the published checkpoint ids were made from.
 """
 from __future__ import annotations
 
@@ -52,7 +57,7 @@ def pin(suite_file: str) -> Path:
         raise SystemExit(
             f"{manifest}: differs from the boards' corpus ({PINNED}) in {', '.join(changed)}, not only in "
             f"the descriptive {' and '.join(DESCRIPTIVE)}: this render is another corpus, so the published "
-            "checkpoints cannot be reproduced from it; a board on it is a new board (new checkpoint and run ids)")
+            "checkpoints were not trained on it; a board on it is a new board (new checkpoint and run ids)")
     if manifest.read_bytes() != PINNED.read_bytes():
         shutil.copyfile(PINNED, manifest)
         print(f"corpus: {manifest} given the boards' manifest ({PINNED.name}; differs in "
