@@ -515,7 +515,11 @@ def _verify(registry, args) -> int:
         console.print(f"[red]verify: FAIL[/]: {len(failed)} of {len(checks)} numbers differ from the {source} "
                       "beyond their tolerance (lines marked FAIL)", highlight=False)
         return 1
-    console.print(f"[green]verify: PASS[/]: {len(checks)} numbers within tolerance of the {source}",
+    equal = sum(c.reference == c.measured for c in checks)
+    how = ("every one equal to it: this install computes the reference's path" if equal == len(checks) else
+           f"{equal} equal to it, {len(checks) - equal} not (another CPU type rounds floats differently and "
+           "takes another path, which the tolerances absorb)")
+    console.print(f"[green]verify: PASS[/]: {len(checks)} numbers within tolerance of the {source}; {how}",
                   highlight=False)
     return 0
 

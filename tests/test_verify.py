@@ -15,6 +15,7 @@ from offenc_bench.run.verify import (
     compare,
     load_reference,
     packaged,
+    run_mean_reward,
     run_numbers,
 )
 from offenc_bench.suite.config import load_suite
@@ -32,8 +33,10 @@ REFERENCE = {"suite": "verify", "commit": "abc", "tolerances": TOLERANCES, "runs
 def test_identical_numbers_pass_and_each_kind_of_difference_fails():
     assert all(c.passed for c in compare(REFERENCE, {"random/avg2d_s/s0": NUMBERS}))
     for change, quantity in [
-        (lambda n: n["curve"].__setitem__(2, -20.0), "reward, quarter 3 of the episodes"),
-        (lambda n: n.__setitem__("episodes", 80), "episodes"),
+        (lambda n: n["curve"].__setitem__(2, -15.0), "reward, quarter 3 of the episodes"),
+        # every quarter a little better: each inside its tolerance, the run's mean reward beyond its own
+        (lambda n: n.__setitem__("curve", [q + 5.0 for q in n["curve"]]), "mean reward per episode"),
+        (lambda n: n.__setitem__("episodes", 90), "episodes"),
         (lambda n: n.__setitem__("collisions", 90), "collisions (sum)"),
         (lambda n: n["records"]["RouteScenario_31"].__setitem__("score_composed", 30.0),
          "route RouteScenario_31 score_composed"),
@@ -48,6 +51,13 @@ def test_identical_numbers_pass_and_each_kind_of_difference_fails():
     missing = compare(REFERENCE, {"other/avg2d_s/s0": NUMBERS})
     assert [(c.run, c.quantity, c.passed) for c in missing] == [
         ("random/avg2d_s/s0", "run present", False), ("other/avg2d_s/s0", "run in the reference", False)]
+
+
+def test_the_run_mean_reward_weights_the_quarters_by_their_sizes():
+    episodes = [{"reward": float(-i), "lane_invasions": 0, "collisions": 0} for i in range(10)]  # blocks 2, 3, 2, 3
+    numbers = run_numbers({"episodes": episodes, "records": []})
+    assert run_mean_reward(numbers) == pytest.approx(-4.5)  # the mean of 0..-9, not of the quarter means
+    assert run_mean_reward({"episodes": 0, "curve": [None] * 4}) is None
 
 
 def test_run_numbers_cut_the_curve_into_quarters():
@@ -70,11 +80,21 @@ def test_verify_passes_on_its_own_reference_and_fails_on_a_hand_edited_result(tm
     out, reference = tmp_path / "verify", tmp_path / "reference.json"
     assert main(["verify", "--out", str(out), "--write-reference", str(reference)]) == 0
     assert main(["verify", "--out", str(out), "--reference", str(reference)]) == 0
-    assert "verify: PASS" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "verify: PASS" in err and "every one equal to it" in err
+
+    # a number moved inside its tolerance passes, and the summary says not every number is equal
+    nudged = json.loads(reference.read_text())
+    nudged["runs"]["random/avg2d_s/s0"]["curve"][0] += 1.0
+    nudged_file = tmp_path / "nudged.json"
+    nudged_file.write_text(json.dumps(nudged))
+    assert main(["verify", "--out", str(out), "--reference", str(nudged_file)]) == 0
+    err = capsys.readouterr().err
+    assert "verify: PASS" in err and "equal to it, 2 not (another CPU type" in " ".join(err.split())
 
     # a number moved beyond its tolerance fails the comparison
     moved = json.loads(reference.read_text())
-    moved["runs"]["random/avg2d_s/s0"]["curve"][0] += 10.0
+    moved["runs"]["random/avg2d_s/s0"]["curve"][0] += 12.0
     reference.write_text(json.dumps(moved))
     assert main(["verify", "--out", str(out), "--reference", str(reference)]) == 1
     assert "FAIL random/avg2d_s/s0 reward, quarter 1 of the episodes" in capsys.readouterr().out

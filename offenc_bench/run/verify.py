@@ -7,14 +7,18 @@ report's checks (so a ``result.json`` edited by hand fails its digest), and comp
 ``assets/verify/reference.json`` within the tolerances written there:
 
 * the number of training episodes (relative tolerance);
+* the mean reward per episode over the whole run (absolute tolerance, reward points);
 * the reward curve: the mean reward of each quarter of the run's episodes (absolute tolerance, reward points);
 * the lane invasions and collisions summed over the run (relative tolerance);
 * each evaluation route record's ``score_route``, ``score_penalty`` and ``score_composed``.
 
 On the machine that made the reference every difference is 0: the suite is seeded and PPO is deterministic
 on one CPU type. Another CPU type (another vector instruction set) may round a float differently and send
-the runs down another path, which the tolerances are sized to absorb; a broken install (another
-highway-env, black frames, a changed reward) moves numbers far beyond them.
+the runs down another path, as far from the reference as another seed's; the tolerances are sized from the
+suite's own seeds to absorb that (see ``TOLERANCES``). What they still catch is a change of the task or the
+scoring: a collision penalty of -20 instead of -30 moves the run's mean reward by twice its tolerance. A
+smaller change hides in the path noise of another CPU type; on the reference's CPU type any change shows,
+since every difference there is 0 (``verify`` says so when it is).
 
 ``--write-reference`` writes the reference from the current results (for maintainers, after a change that is
 meant to move the numbers; commit it with the change).
@@ -38,13 +42,22 @@ CURVE_BLOCKS = 4
 SCORES = ("score_route", "score_penalty", "score_composed")
 #: What a fresh install may differ by (written into the reference, and read back from it).
 TOLERANCES: dict[str, float] = {
-    "episodes_rel": 0.15,
-    "curve_reward_abs": 6.0,
-    "events_rel": 0.35,
+    "episodes_rel": 0.40,
+    "mean_reward_abs": 4.0,
+    "curve_reward_abs": 11.0,
+    "events_rel": 0.65,
     "score_route_abs": 15.0,
-    "score_penalty_abs": 0.25,
-    "score_composed_abs": 15.0,
+    "score_penalty_abs": 0.65,
+    "score_composed_abs": 16.0,
 }
+# How they were sized (2026-12-22): another CPU type's rounding sends a run down another path, and after 10 PPO
+# iterations that path is as far from the reference as another seed's. Seeds 1-5 of both rows, and seed 0 of
+# `random` on a second CPU type (AMD EPYC; the state control was bit-identical there), deviate from the
+# reference by at most: episodes 27%, a quarter's mean reward 7.4, events 44%, score_route 8.2,
+# score_penalty 0.42, score_composed 10.2, the whole run's mean reward 2.7. Each tolerance is 1.5 times
+# that (route scores: at least the earlier 15). The mean reward over the run is the sharp check: a
+# collision penalty of -20 instead of -30 moves it by 8.7 and 8.9 (random, state), while its quarters, each
+# a quarter of the episodes, move by 7-10 and are noisier.
 
 
 def packaged(name: str) -> Path:
@@ -65,6 +78,16 @@ def run_numbers(result: dict[str, Any]) -> dict[str, Any]:
         "records": {str(r["route_id"]): {k: round(float(r["scores"][k]), 4) for k in SCORES}
                     for r in result.get("records") or []},
     }
+
+
+def run_mean_reward(numbers: dict[str, Any]) -> float | None:
+    """The run's mean episode reward, from its quarters (:func:`run_numbers`' blocks) weighted by their sizes,
+    so a reference that stores only the quarters gives it too (to the quarters' 4 decimals)."""
+    n, curve = numbers["episodes"], numbers["curve"]
+    sizes = [(i + 1) * n // CURVE_BLOCKS - i * n // CURVE_BLOCKS for i in range(CURVE_BLOCKS)]
+    if n == 0 or any(q is None for q, size in zip(curve, sizes, strict=True) if size):
+        return None
+    return round(sum(q * size for q, size in zip(curve, sizes, strict=True) if size) / n, 4)
 
 
 def run_key(result: dict[str, Any]) -> str:
@@ -102,6 +125,9 @@ def compare(reference: dict[str, Any], measured: dict[str, dict[str, Any]]) -> l
             continue
         checks.append(Check(key, "episodes", ref["episodes"], got["episodes"], f"±{tol['episodes_rel']:.0%}",
                             _within_rel(ref["episodes"], got["episodes"], tol["episodes_rel"])))
+        mean_ref, mean_got = run_mean_reward(ref), run_mean_reward(got)
+        checks.append(Check(key, "mean reward per episode", mean_ref, mean_got, f"±{tol['mean_reward_abs']:g}",
+                            _within_abs(mean_ref, mean_got, tol["mean_reward_abs"])))
         for i, (r, g) in enumerate(zip(ref["curve"], got["curve"], strict=True)):
             checks.append(Check(key, f"reward, quarter {i + 1} of the episodes", r, g,
                                 f"±{tol['curve_reward_abs']:g}", _within_abs(r, g, tol["curve_reward_abs"])))
