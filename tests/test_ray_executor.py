@@ -90,12 +90,36 @@ def test_ray_shared_and_driver_results_equal_the_local_executors(tmp_path):
     assert code == 0 and log.count("finished earlier, skipped") == 3, log
 
 
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (its Ray's raylet and workers), from /proc."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended meanwhile
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    found, todo = [], [pid]
+    while todo:
+        kids = children.get(todo.pop(), [])
+        found += kids
+        todo += kids
+    return found
+
+
 def _kill_one_run_task(process: subprocess.Popen, deadline_s: float = 240) -> int:
-    """kill -9 the first Ray worker that is executing a run (its process title is ``ray::run_task``)."""
+    """kill -9 the first worker of this test's Ray that is executing a run (process title ``ray::run_task``).
+
+    Only the CLI's own descendants: a Ray of another job on the machine (a board) keeps its workers."""
     end = time.monotonic() + deadline_s
     while time.monotonic() < end and process.poll() is None:
-        found = subprocess.run(["pgrep", "-f", "^ray::run_task"], capture_output=True, text=True,
-                               check=False).stdout.split()
+        found = []
+        for pid in _descendants(process.pid):
+            try:
+                if Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::run_task"):
+                    found.append(pid)
+            except OSError:
+                continue
         if found:
             time.sleep(2)  # inside the run, not at its first line
             os.kill(int(found[0]), signal.SIGKILL)
