@@ -5,6 +5,8 @@
 #                                              # after the README's install line)
 #   leaderboard/update.sh head-board           # one board
 #   leaderboard/update.sh --partial [BOARD..]  # publish what has finished so far, without running anything
+#   leaderboard/update.sh head-board -- --executor ray --num-cpus 2   # arguments after -- go to `offenc-bench
+#                                              # run` (here: two runs at once on a 2-core machine)
 #
 # Board -> leaderboard directory: suites/encoder-board.yaml -> leaderboard/encoders/, suites/head-board.yaml ->
 # leaderboard/heads/. Each holds its runs (runs/<suite>/), accepted submissions (submissions/, see
@@ -23,7 +25,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 partial=0
 if [ "${1:-}" = "--partial" ]; then partial=1; shift; fi
-boards=("$@")
+boards=()
+while [ $# -gt 0 ] && [ "$1" != "--" ]; do boards+=("$1"); shift; done
+[ "${1:-}" = "--" ] && shift
+run_args=("$@")
 [ ${#boards[@]} -eq 0 ] && boards=(encoder-board head-board)
 page() {
   case "$1" in
@@ -73,7 +78,7 @@ for suite in "${boards[@]}"; do
   for weights in leaderboard/checkpoints/*.pt; do
     [ -f "$weights" ] && cp -n "$weights" runs/leaderboard/checkpoints/
   done
-  .venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard
+  .venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard "${run_args[@]}"
   publish_checkpoints
   fresh="$published.new"
   rm -rf "$fresh" && mkdir -p "$fresh"
