@@ -267,3 +267,26 @@ def test_the_probe_table_puts_encoders_between_the_references_and_marks_grid_edg
     assert "| *supervised (reference)* | fmap | 0.900 [0.800, 0.950] | 0.900 |" in lines
     assert "| new | fmap | 0.400 [0.200, 0.500] | 0.400 [0.000, 1.000] (ridge max) |" in lines
     assert "| old | fmap | -0.200 (ridge max) | -0.200 (ridge max) |" in lines
+
+
+def test_reference_rows_of_two_renders_are_named_by_the_encoders_that_carry_them():
+    # the same corpus recipe rendered twice (the head board's first and second stretch): two supervised
+    # rows of one width, told apart by the encoders whose probes ran on each
+    from types import SimpleNamespace
+
+    from offenc_bench.report.probe_table import probe_rows
+
+    def probe(value, reference_value, width=8):
+        reference = {"r2": {"fmap": {"ridge": 1.0, "lateral_offset": reference_value}}, "width": width}
+        return {"r2": {"fmap": {"ridge": 1.0, "lateral_offset": value}}, "references": {"supervised": reference}}
+
+    entries = [SimpleNamespace(suite="s", encoder=name, runs=[SimpleNamespace(probe=p)])
+               for name, p in (("random", probe(0.1, 0.45)), ("moco", probe(0.0, 0.56)),
+                               ("byol", probe(0.05, 0.56)))]
+    names = [r["row"] for r in probe_rows(entries) if r["kind"] == "reference"]
+    assert sorted(names) == ["supervised (reference) (for byol, moco)", "supervised (reference) (for random)"]
+    # one reference for every encoder: no suffix; two widths: the width tells them apart
+    assert [r["row"] for r in probe_rows(entries[1:]) if r["kind"] == "reference"] == ["supervised (reference)"]
+    wide = [SimpleNamespace(suite="s", encoder="wide", runs=[SimpleNamespace(probe=probe(0.2, 0.6, width=16))])]
+    assert sorted(r["row"] for r in probe_rows(entries[:1] + wide) if r["kind"] == "reference") == [
+        "supervised (reference) w16", "supervised (reference) w8"]

@@ -68,7 +68,8 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
         by_encoder: dict[str, list[dict[str, Any]]] = {}
         for entry in (e for e in entries if e.suite == suite):
             by_encoder.setdefault(entry.encoder, []).extend(r.probe for r in entry.runs if r.probe)
-        references: dict[str, list[dict[str, Any]]] = {}
+        # reference key -> its distinct values -> (the value, the encoders whose probes carry it)
+        references: dict[str, dict[str, tuple[dict[str, Any], set[str]]]] = {}
         encoder_rows = []
         for encoder, probes in sorted(by_encoder.items()):
             probes = _distinct([{k: v for k, v in p.items() if k != "references"} for p in probes])
@@ -76,7 +77,8 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
                 continue
             for p in by_encoder[encoder]:
                 for key, reference in (p.get("references") or {}).items():
-                    references.setdefault(key, []).append(reference)
+                    found = references.setdefault(key, {})
+                    found.setdefault(json.dumps(reference, sort_keys=True), (reference, set()))[1].add(encoder)
             taps = sorted({tap for p in probes for tap in p["r2"]}, key=lambda t: (t != "proj", t))
             encoder_rows += [_row(suite, encoder, tap, "encoder", [p for p in probes if tap in p["r2"]])
                              for tap in taps]
@@ -86,9 +88,15 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
         top, bottom = [], []
         for key, found in references.items():
             name, place = REFERENCES.get(key, (f"{key} (reference)", 2))
-            for reference in _distinct(found):
-                width = f" w{reference['width']}" if len(_distinct(found)) > 1 and "width" in reference else ""
-                made = [_row(suite, name + width, tap, "reference", [reference]) for tap in reference["r2"]]
+            widths = {reference.get("width") for reference, _ in found.values()}
+            for reference, encoders in found.values():
+                # several rows of one reference: name what tells them apart (the backbone's width, else the
+                # encoders whose probes ran on them, e.g. the same corpus recipe rendered twice)
+                label = ""
+                if len(found) > 1:
+                    label = (f" w{reference['width']}" if len(widths) > 1 and "width" in reference
+                             else f" (for {', '.join(sorted(encoders))})")
+                made = [_row(suite, name + label, tap, "reference", [reference]) for tap in reference["r2"]]
                 (top if place == 0 else bottom).extend(made)
         for row in top + encoder_rows + bottom:
             row["counted"] = counted
