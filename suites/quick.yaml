@@ -15,8 +15,10 @@
 #   corpus that `run` renders first into suites/data/corpus-quick (87 videos of 5 s, 64 px, each with
 #   its own look, none the RL env's); the paper trained for days on BDD100K. The linear probe (R^2 of
 #   lateral offset, heading error, gap ahead and road offset in pixels, on the corpus' 21 held-out
-#   videos) runs on both encoders, between its reference rows (raw pixels; the backbone trained 150
-#   steps on the targets, 600 in the other suites: a smoke-run size).
+#   videos) runs on both encoders beside the raw-pixel reference row only. The other suites also train
+#   a backbone on the targets for 600 steps as a ceiling; at this size 150 steps read the heading error
+#   at R^2 -11 and the road offset at -0.36, below the training mean and below random's features (0.70
+#   on the road offset), so here that row would mislead, and it cost ~3 of the run's CPU minutes.
 # - evaluation (the CARLA-style route records): one 400-step drive from the start of each route instead
 #   of the whole 2.4-2.9 km route.
 # - as in suites/paper.yaml: PPO with RLlib's semantics (the ppo plugin's defaults) and clips one env step
@@ -41,7 +43,7 @@ encoders:
 heads: [avg2d_s]
 controls:
   - {encoder: state, head: fc_s}
-probe: {data: data/corpus-quick, clips: 256, supervised_steps: 150}
+probe: {data: data/corpus-quick, clips: 256, supervised_steps: 0}
 algorithm:
   name: ppo
   options:

@@ -112,6 +112,17 @@ def test_the_supervised_reference_beats_random_features_and_raw_pixels(synthetic
     assert set(references["pixels"]["ci"]["pixels"]) == set(PROBE_TARGETS)
 
 
+def test_zero_supervised_steps_leave_the_pixel_reference_alone(synthetic):
+    from offenc_bench.run.probe_references import reference_probes
+
+    def no_batches():
+        raise AssertionError("nothing is trained with steps=0")
+        yield
+
+    references = reference_probes("synthetic", synthetic, width=8, image_size=32, steps=0, batches=no_batches())
+    assert set(references) == {"pixels"} and set(references["pixels"]["r2"]) == {"pixels"}
+
+
 def noise_target_data():
     """Features with three linear targets and a pure-noise road_offset; 30 train and 10 test videos."""
     rng = np.random.default_rng(3)
@@ -290,3 +301,17 @@ def test_reference_rows_of_two_renders_are_named_by_the_encoders_that_carry_them
     wide = [SimpleNamespace(suite="s", encoder="wide", runs=[SimpleNamespace(probe=probe(0.2, 0.6, width=16))])]
     assert sorted(r["row"] for r in probe_rows(entries[:1] + wide) if r["kind"] == "reference") == [
         "supervised (reference) w16", "supervised (reference) w8"]
+
+
+def test_the_probe_caption_names_the_reference_rows_the_table_has():
+    from types import SimpleNamespace
+
+    from offenc_bench.report.probe_table import probe_markdown, probe_rows
+
+    scores = {"fmap": {"ridge": 1.0, "lateral_offset": 0.2}}
+    pixels = {"r2": {"pixels": {"ridge": 1.0, "lateral_offset": 0.1}}}
+    both = {"r2": scores, "references": {"pixels": pixels, "supervised": {"r2": scores, "width": 8}}}
+    alone = {"r2": scores, "references": {"pixels": pixels}}
+    for probe, says in ((both, "between two reference rows"), (alone, "probe.supervised_steps is 0")):
+        rows = probe_rows([SimpleNamespace(suite="s", encoder="e", runs=[SimpleNamespace(probe=probe)])])
+        assert says in probe_markdown(rows)[2]

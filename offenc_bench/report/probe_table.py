@@ -125,13 +125,22 @@ def _header(rows: Sequence[dict[str, Any]], units: dict[str, str]) -> tuple[list
     return targets, titles
 
 
-NOTE = ("Held-out R^2 [95% bootstrap interval over the held-out videos] per feature tap and target (unit in "
-        "brackets), between two reference rows on the same clips: the backbone trained on the targets "
-        "(above) and raw pixels (below); an encoder reads as well as its row sits between them. "
-        "(ridge max): the penalty chosen for that target is the grid's largest, so the probe predicts about "
-        "the training mean and the R^2 says nothing about the features; (ridge min): the grid's smallest. "
-        "Targets marked (not counted) are left out of the mean R^2 columns of the leaderboard by the suite's "
-        "probe.targets (its header says why).")
+_NOTE = ("Held-out R^2 [95% bootstrap interval over the held-out videos] per feature tap and target (unit in "
+         "brackets), {references} "
+         "(ridge max): the penalty chosen for that target is the grid's largest, so the probe predicts about "
+         "the training mean and the R^2 says nothing about the features; (ridge min): the grid's smallest. "
+         "Targets marked (not counted) are left out of the mean R^2 columns of the leaderboard by the suite's "
+         "probe.targets (its header says why).")
+_BOTH = ("between two reference rows on the same clips: the backbone trained on the targets (above) and raw "
+         "pixels (below); an encoder reads as well as its row sits between them.")
+_PIXELS = ("beside the raw-pixel reference row on the same clips (below; no backbone was trained on the targets: "
+           "the suite's probe.supervised_steps is 0); an encoder's features should read more than the pixels do.")
+
+
+def probe_note(rows: Sequence[dict[str, Any]]) -> str:
+    """The table's caption, naming the reference rows it has."""
+    supervised = any(r["kind"] == "reference" and r["row"].startswith(REFERENCES["supervised"][0]) for r in rows)
+    return _NOTE.format(references=_BOTH if supervised else _PIXELS)
 
 
 def probe_markdown(rows: Sequence[dict[str, Any]], units: dict[str, str] | None = None) -> list[str]:
@@ -141,7 +150,7 @@ def probe_markdown(rows: Sequence[dict[str, Any]], units: dict[str, str] | None 
     targets, titles = _header(rows, units or {})
     suites = len({r["suite"] for r in rows}) > 1
     head = ["suite"] * suites + ["row", "tap", *titles]
-    lines = ["## Linear probe", "", NOTE, "", "| " + " | ".join(head) + " |",
+    lines = ["## Linear probe", "", probe_note(rows), "", "| " + " | ".join(head) + " |",
              "|" + "|".join(["---"] * (len(head) - len(titles)) + ["---:"] * len(titles)) + "|"]
     for r in rows:
         name = f"*{r['row']}*" if r["kind"] == "reference" else r["row"]
@@ -166,7 +175,8 @@ def probe_html(rows: Sequence[dict[str, Any]], units: dict[str, str] | None = No
             rest = f' <span class="ci">[{html.escape(interval)}</span>' if interval else ""
             cells += f'<td class="num">{html.escape(value)}{rest}</td>'
         body.append(f"<tr{style}>{cells}</tr>")
-    return (f'<h2>Linear probe</h2><p class="meta">{html.escape(NOTE)}</p><div class="wrap"><table id="probe">'
+    return (f'<h2>Linear probe</h2><p class="meta">{html.escape(probe_note(rows))}</p>'
+            f'<div class="wrap"><table id="probe">'
             f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div>")
 
 

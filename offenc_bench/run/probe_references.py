@@ -16,7 +16,9 @@ on the same clips:
 Both depend on the corpus, the probe's clips, the image size, the width and the supervised steps, not on
 the encoder, so
 :func:`cached_references` computes them once per combination and caches them beside the encoders'
-probes; every result's ``probe.references`` carries them.
+probes; every result's ``probe.references`` carries them. A suite whose budget cannot train the ceiling
+leaves it out (``probe.supervised_steps: 0``): the quick suite's 150 steps read the heading error at
+R^2 -11, far below the training mean, which is no ceiling at all.
 """
 
 from __future__ import annotations
@@ -130,8 +132,8 @@ def reference_probes(
 ) -> dict[str, Any]:
     """Both reference rows on ``probe``'s clips (of the corpus ``data``), each ``{"features", "r2", "ci",
     "ridges", "ridge_at_edge"}`` like an encoder's probe (the supervised one also with ``width``, ``steps``;
-    ``batches``: see :func:`train_supervised`)."""
-    steps = steps or SUPERVISED_STEPS
+    ``batches``: see :func:`train_supervised`). ``steps=0``: the raw-pixel row alone."""
+    steps = SUPERVISED_STEPS if steps is None else steps
     train_y, train_videos = probe.train_y, probe.train_videos
     test_y, test_videos = probe.test_y, probe.test_videos
     pixels = score_taps(
@@ -139,13 +141,18 @@ def reference_probes(
         train_y, {"pixels": np.concatenate([pixel_features(b) for b in probe.test_clips])}, test_y,
         train_videos, test_videos,
     )
+    references: dict[str, Any] = {
+        "pixels": {"features": f"each frame of the clip area-averaged to {PIXEL_SIZE}x{PIXEL_SIZE} px, "
+                               "flattened", **pixels},
+    }
+    if steps == 0:
+        return references
     model = train_supervised(data, probe, width, image_size, steps, batches=batches)
     train_x, test_x = encode(model, probe.train_clips), encode(model, probe.test_clips)
     supervised = score_taps("the supervised reference", {"fmap": train_x["fmap"]}, train_y,
                             {"fmap": test_x["fmap"]}, test_y, train_videos, test_videos)
     return {
-        "pixels": {"features": f"each frame of the clip area-averaged to {PIXEL_SIZE}x{PIXEL_SIZE} px, "
-                               "flattened", **pixels},
+        **references,
         "supervised": {
             "features": f"fmap (time mean) of a width-{width} 3D-ResNet18 trained on the train split to "
                         f"regress the targets ({steps} AdamW steps of {SUPERVISED_BATCH} colour-jittered "
@@ -162,7 +169,7 @@ def cached_references(
     """:func:`reference_probes` for a corpus, clip count, image size, width and supervised training steps
     (default :data:`SUPERVISED_STEPS`), computed once and cached in ``cache`` (``references-<hash>.json``)
     under the corpus' fingerprint and those settings (``frame_interval``: see :func:`load_probe_data`)."""
-    steps = steps or SUPERVISED_STEPS
+    steps = SUPERVISED_STEPS if steps is None else steps
     from offenc_bench.data import open_source
     from offenc_bench.run.identity import write_json_atomic
 
