@@ -100,7 +100,7 @@ def train_supervised(
     """The backbone of ``width`` trained to regress the targets (standardised by the probe's training
     clips) from fresh clips of the corpus' train split (see the module docstring; ``batches``: other
     labelled batches instead, with ``clips`` and ``probe_<target>``); returned in eval mode."""
-    steps = steps or SUPERVISED_STEPS
+    steps = SUPERVISED_STEPS if steps is None else steps
     mean, std = probe.train_y.mean(0), np.maximum(probe.train_y.std(0), 1e-8)
     backbone = reference_backbone(width, seed)
     with torch.no_grad():

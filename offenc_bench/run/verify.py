@@ -65,11 +65,16 @@ def packaged(name: str) -> Path:
     return Path(str(resources.files("offenc_bench").joinpath(name)))
 
 
+def _block_bounds(n: int) -> list[tuple[int, int]]:
+    """The [start, stop) episode indices of the curve's :data:`CURVE_BLOCKS` consecutive blocks of ``n``."""
+    return [(i * n // CURVE_BLOCKS, (i + 1) * n // CURVE_BLOCKS) for i in range(CURVE_BLOCKS)]
+
+
 def run_numbers(result: dict[str, Any]) -> dict[str, Any]:
     """The numbers ``verify`` compares of one result document."""
     episodes = result["episodes"]
     n = len(episodes)
-    blocks = [episodes[i * n // CURVE_BLOCKS:(i + 1) * n // CURVE_BLOCKS] for i in range(CURVE_BLOCKS)]
+    blocks = [episodes[start:stop] for start, stop in _block_bounds(n)]
     return {
         "episodes": n,
         "curve": [round(sum(e["reward"] for e in b) / len(b), 4) if b else None for b in blocks],
@@ -84,7 +89,7 @@ def run_mean_reward(numbers: dict[str, Any]) -> float | None:
     """The run's mean episode reward, from its quarters (:func:`run_numbers`' blocks) weighted by their sizes,
     so a reference that stores only the quarters gives it too (to the quarters' 4 decimals)."""
     n, curve = numbers["episodes"], numbers["curve"]
-    sizes = [(i + 1) * n // CURVE_BLOCKS - i * n // CURVE_BLOCKS for i in range(CURVE_BLOCKS)]
+    sizes = [stop - start for start, stop in _block_bounds(n)]
     if n == 0 or any(q is None for q, size in zip(curve, sizes, strict=True) if size):
         return None
     return round(sum(q * size for q, size in zip(curve, sizes, strict=True) if size) / n, 4)
