@@ -298,6 +298,14 @@ def test_reference_rows_of_two_renders_are_named_by_the_encoders_that_carry_them
     assert sorted(names) == ["supervised (reference) (for byol, moco)", "supervised (reference) (for random)"]
     # one reference for every encoder: no suffix; two widths: the width tells them apart
     assert [r["row"] for r in probe_rows(entries[1:]) if r["kind"] == "reference"] == ["supervised (reference)"]
+    # one encoder's runs on two renders (moco's seeds across two machines): the runs per encoder tell them apart
+    entries.append(SimpleNamespace(suite="s", encoder="moco", runs=[SimpleNamespace(probe=probe(0.0, 0.51)),
+                                                                    SimpleNamespace(probe=probe(0.0, 0.51))]))
+    rows = [r for r in probe_rows(entries) if r["kind"] == "reference"]
+    assert sorted((r["row"], r["lateral_offset"]) for r in rows) == [
+        ("supervised (reference) (for byol: 1 run, moco: 1 run)", 0.56),
+        ("supervised (reference) (for moco: 2 runs)", 0.51),
+        ("supervised (reference) (for random: 1 run)", 0.45)]
     wide = [SimpleNamespace(suite="s", encoder="wide", runs=[SimpleNamespace(probe=probe(0.2, 0.6, width=16))])]
     assert sorted(r["row"] for r in probe_rows(entries[:1] + wide) if r["kind"] == "reference") == [
         "supervised (reference) w16", "supervised (reference) w8"]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import html
 import json
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
@@ -68,8 +69,8 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
         by_encoder: dict[str, list[dict[str, Any]]] = {}
         for entry in (e for e in entries if e.suite == suite):
             by_encoder.setdefault(entry.encoder, []).extend(r.probe for r in entry.runs if r.probe)
-        # reference key -> its distinct values -> (the value, the encoders whose probes carry it)
-        references: dict[str, dict[str, tuple[dict[str, Any], set[str]]]] = {}
+        # reference key -> its distinct values -> (the value, how many runs of each encoder carry it)
+        references: dict[str, dict[str, tuple[dict[str, Any], Counter[str]]]] = {}
         encoder_rows = []
         for encoder, probes in sorted(by_encoder.items()):
             probes = _distinct([{k: v for k, v in p.items() if k != "references"} for p in probes])
@@ -78,7 +79,7 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
             for p in by_encoder[encoder]:
                 for key, reference in (p.get("references") or {}).items():
                     found = references.setdefault(key, {})
-                    found.setdefault(json.dumps(reference, sort_keys=True), (reference, set()))[1].add(encoder)
+                    found.setdefault(json.dumps(reference, sort_keys=True), (reference, Counter()))[1][encoder] += 1
             taps = sorted({tap for p in probes for tap in p["r2"]}, key=lambda t: (t != "proj", t))
             encoder_rows += [_row(suite, encoder, tap, "encoder", [p for p in probes if tap in p["r2"]])
                              for tap in taps]
@@ -89,19 +90,31 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
         for key, found in references.items():
             name, place = REFERENCES.get(key, (f"{key} (reference)", 2))
             widths = {reference.get("width") for reference, _ in found.values()}
-            for reference, encoders in found.values():
+            labels = _reference_labels([runs for _, runs in found.values()])
+            for (reference, _), label in zip(found.values(), labels):
                 # several rows of one reference: name what tells them apart (the backbone's width, else the
-                # encoders whose probes ran on them, e.g. the same corpus recipe rendered twice)
-                label = ""
-                if len(found) > 1:
-                    label = (f" w{reference['width']}" if len(widths) > 1 and "width" in reference
-                             else f" (for {', '.join(sorted(encoders))})")
+                # runs whose probes ran on them, e.g. the same corpus recipe rendered twice)
+                if len(widths) > 1 and "width" in reference:
+                    label = f" w{reference['width']}"
                 made = [_row(suite, name + label, tap, "reference", [reference]) for tap in reference["r2"]]
                 (top if place == 0 else bottom).extend(made)
         for row in top + encoder_rows + bottom:
             row["counted"] = counted
         rows += top + encoder_rows + bottom
     return rows
+
+
+def _reference_labels(carriers: Sequence[Counter[str]]) -> list[str]:
+    """Suffixes telling apart the rows of one reference, from the runs that carry each (encoder -> runs):
+    none for a single row; the encoders where each encoder's runs carry one row ("(for byol, moco)"); else,
+    when one encoder's runs carry several (e.g. its seeds probed on two renders of one corpus), the runs per
+    encoder ("(for moco: 12 runs)", "(for byol: 18 runs, moco: 6 runs)")."""
+    if len(carriers) < 2:
+        return [""] * len(carriers)
+    if sum(len(runs) for runs in carriers) == len(set().union(*carriers)):
+        return [f" (for {', '.join(sorted(runs))})" for runs in carriers]
+    return [" (for " + ", ".join(f"{encoder}: {n} run{'s' * (n != 1)}" for encoder, n in sorted(runs.items()))
+            + ")" for runs in carriers]
 
 
 def _targets(row: dict[str, Any]) -> list[str]:
