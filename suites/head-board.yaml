@@ -4,7 +4,8 @@
 # probe and PPO settings, but the _xl heads' learning rate, below; the same --out shares its corpus and
 # checkpoints), whose header lists every departure from the paper.
 # Compute: about 7.5 CPU-hours on 2 cores, measured (54 frozen runs of ~7.5 min and 6 state runs of ~6 min, one
-# a core; the pretraining is the encoder board's).
+# a core; the pretraining is the encoder board's). As published it took 10.7 run-hours on three machines, 7 to
+# 18 min a run (leaderboard/README.md, Head board).
 suite: head-board
 description: CPU head board - random, moco, byol (width 8) x 6 heads x 3 seeds + state controls, bullet 48 px, 100k env steps per run
 routes:
