@@ -33,11 +33,13 @@ REFERENCE = {"suite": "verify", "commit": "abc", "tolerances": TOLERANCES, "runs
 def test_identical_numbers_pass_and_each_kind_of_difference_fails():
     assert all(c.passed for c in compare(REFERENCE, {"random/avg2d_s/s0": NUMBERS}))
     for change, quantity in [
-        (lambda n: n["curve"].__setitem__(2, -15.0), "reward, quarter 3 of the episodes"),
+        (lambda n: n["curve"].__setitem__(2, -30.0 + TOLERANCES["curve_reward_abs"] + 1),
+         "reward, quarter 3 of the episodes"),
         # every quarter a little better: each inside its tolerance, the run's mean reward beyond its own
         (lambda n: n.__setitem__("curve", [q + 5.0 for q in n["curve"]]), "mean reward per episode"),
-        (lambda n: n.__setitem__("episodes", 90), "episodes"),
-        (lambda n: n.__setitem__("collisions", 90), "collisions (sum)"),
+        # counts 10 points beyond their relative tolerance
+        (lambda n: n.__setitem__("episodes", round(60 * (1.1 + TOLERANCES["episodes_rel"]))), "episodes"),
+        (lambda n: n.__setitem__("collisions", round(50 * (1.1 + TOLERANCES["events_rel"]))), "collisions (sum)"),
         (lambda n: n["records"]["RouteScenario_31"].__setitem__("score_composed", 30.0),
          "route RouteScenario_31 score_composed"),
     ]:
@@ -94,7 +96,7 @@ def test_verify_passes_on_its_own_reference_and_fails_on_a_hand_edited_result(tm
 
     # a number moved beyond its tolerance fails the comparison
     moved = json.loads(reference.read_text())
-    moved["runs"]["random/avg2d_s/s0"]["curve"][0] += 12.0
+    moved["runs"]["random/avg2d_s/s0"]["curve"][0] += TOLERANCES["curve_reward_abs"] + 1
     reference.write_text(json.dumps(moved))
     assert main(["verify", "--out", str(out), "--reference", str(reference)]) == 1
     assert "FAIL random/avg2d_s/s0 reward, quarter 1 of the episodes" in capsys.readouterr().out

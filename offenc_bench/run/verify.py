@@ -42,22 +42,24 @@ CURVE_BLOCKS = 4
 SCORES = ("score_route", "score_penalty", "score_composed")
 #: What a fresh install may differ by (written into the reference, and read back from it).
 TOLERANCES: dict[str, float] = {
-    "episodes_rel": 0.40,
+    "episodes_rel": 0.62,
     "mean_reward_abs": 4.0,
-    "curve_reward_abs": 11.0,
-    "events_rel": 0.65,
+    "curve_reward_abs": 11.5,
+    "events_rel": 0.70,
     "score_route_abs": 15.0,
     "score_penalty_abs": 0.65,
     "score_composed_abs": 16.0,
 }
-# How they were sized (2026-12-22): another CPU type's rounding sends a run down another path, and after 10 PPO
-# iterations that path is as far from the reference as another seed's. Seeds 1-5 of both rows, and seed 0 of
-# `random` on a second CPU type (AMD EPYC; the state control was bit-identical there), deviate from the
-# reference by at most: episodes 27%, a quarter's mean reward 7.4, events 44%, score_route 8.2,
-# score_penalty 0.42, score_composed 10.2, the whole run's mean reward 2.7. Each tolerance is 1.5 times
-# that (route scores: at least the earlier 15). The mean reward over the run is the sharp check: a
-# collision penalty of -20 instead of -30 moves it by 8.7 and 8.9 (random, state), while its quarters, each
-# a quarter of the episodes, move by 7-10 and are noisier.
+# How they were sized (2026-12-24): another CPU type's rounding sends a run down another path, and after 10
+# PPO iterations that path is as far from the reference as another seed's. Seeds 1-30 of both rows, and seed
+# 0 on the three CPU types seen so far, deviate from the reference by at most: episodes 49% (`random` seed 0
+# on the machine of 2026-12-24: 91 against 61; seeds 1-30 gave 50 to 90), a quarter's mean reward 9.1,
+# events 54%, score_route 9.8, score_penalty 0.42, score_composed 10.3, the whole run's mean reward 3.1 (the
+# state control's seeds; `random`'s 1.2). Each tolerance is 1.25 times that, or the earlier, wider value
+# sized on 5 seeds (1.5x; 0.40 for the episodes, which the third CPU type exceeded). The mean reward over
+# the run is the sharp check: a collision penalty of -20 instead of -30 moves it by 8.7 and 8.9 (random,
+# state; 8.5 and 8.9 on the machine of 2026-12-24), twice its tolerance, while its quarters, each a quarter
+# of the episodes, move by 7-10 and are noisier.
 
 
 def packaged(name: str) -> Path:
