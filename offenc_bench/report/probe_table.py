@@ -89,13 +89,8 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
         top, bottom = [], []
         for key, found in references.items():
             name, place = REFERENCES.get(key, (f"{key} (reference)", 2))
-            widths = {reference.get("width") for reference, _ in found.values()}
-            labels = _reference_labels([runs for _, runs in found.values()])
-            for (reference, _), label in zip(found.values(), labels):
-                # several rows of one reference: name what tells them apart (the backbone's width, else the
-                # runs whose probes ran on them, e.g. the same corpus recipe rendered twice)
-                if len(widths) > 1 and "width" in reference:
-                    label = f" w{reference['width']}"
+            rows_of_reference = list(found.values())
+            for (reference, _), label in zip(rows_of_reference, _reference_labels(rows_of_reference)):
                 made = [_row(suite, name + label, tap, "reference", [reference]) for tap in reference["r2"]]
                 (top if place == 0 else bottom).extend(made)
         for row in top + encoder_rows + bottom:
@@ -104,17 +99,24 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
     return rows
 
 
-def _reference_labels(carriers: Sequence[Counter[str]]) -> list[str]:
-    """Suffixes telling apart the rows of one reference, from the runs that carry each (encoder -> runs):
-    none for a single row; the encoders where each encoder's runs carry one row ("(for byol, moco)"); else,
-    when one encoder's runs carry several (e.g. its seeds probed on two renders of one corpus), the runs per
-    encoder ("(for moco: 12 runs)", "(for byol: 18 runs, moco: 6 runs)")."""
-    if len(carriers) < 2:
-        return [""] * len(carriers)
+def _reference_labels(rows: Sequence[tuple[dict[str, Any], Counter[str]]]) -> list[str]:
+    """Suffixes telling apart the rows of one reference, each given as (its value, encoder -> the runs that
+    carry it): none for a single row; the backbone's width where widths differ (" w16"); else the encoders
+    where each encoder's runs carry one row ("(for byol, moco)"); else, when one encoder's runs carry several
+    (e.g. its seeds probed on two renders of one corpus), the runs per encoder ("(for moco: 12 runs)",
+    "(for byol: 18 runs, moco: 6 runs)")."""
+    if len(rows) < 2:
+        return [""] * len(rows)
+    widths = {reference.get("width") for reference, _ in rows}
+    width_labels = [f" w{reference['width']}" if len(widths) > 1 and "width" in reference else None
+                    for reference, _ in rows]
+    carriers = [runs for _, runs in rows]
     if sum(len(runs) for runs in carriers) == len(set().union(*carriers)):
-        return [f" (for {', '.join(sorted(runs))})" for runs in carriers]
-    return [" (for " + ", ".join(f"{encoder}: {n} run{'s' * (n != 1)}" for encoder, n in sorted(runs.items()))
-            + ")" for runs in carriers]
+        by_runs = [f" (for {', '.join(sorted(runs))})" for runs in carriers]
+    else:
+        by_runs = [" (for " + ", ".join(f"{encoder}: {n} run{'s' * (n != 1)}"
+                                        for encoder, n in sorted(runs.items())) + ")" for runs in carriers]
+    return [width or runs for width, runs in zip(width_labels, by_runs, strict=True)]
 
 
 def _targets(row: dict[str, Any]) -> list[str]:
