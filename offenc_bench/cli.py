@@ -378,7 +378,7 @@ def _plugins(registry, as_json: bool) -> int:
 
 def _validate(registry, args) -> int:
     from offenc_bench.run.single_run import check_suite
-    from offenc_bench.suite.corpus import corpus_dir, corpus_is_rendered
+    from offenc_bench.suite.corpus import block_is_rendered, corpus_dirs
 
     suite = load_suite(args.suite, args.overrides, registry)
     found = check_suite(suite, registry)
@@ -395,10 +395,10 @@ def _validate(registry, args) -> int:
     print(f"  frame {tuple(found['frame_shape'])}")
     for name, shapes in found["encoders"].items():
         print(f"  encoder {name}: " + ", ".join(f"{k} {tuple(v)}" for k, v in shapes.items()))
-    corpus = suite.config.corpus
-    if corpus is not None:
-        state = "rendered" if corpus_is_rendered(suite) else "not rendered yet: `run` renders it first"
-        print(f"  corpus {corpus_dir(suite)}: {corpus.hours:g} h at {corpus.image_size} px from {corpus.env} "
+    for index, (corpus, folder) in enumerate(zip(suite.config.corpora, corpus_dirs(suite))):
+        state = "rendered" if block_is_rendered(suite, index) else "not rendered yet: `run` renders it first"
+        kind = "in-domain" if corpus.in_domain else "transfer"
+        print(f"  corpus {folder}: {corpus.hours:g} h at {corpus.image_size} px from {corpus.env}, {kind} "
               f"({state})")
     for name, block in found["pretrain"].items():
         videos = f"{block['videos']} videos" if block["videos"] is not None else "the suite's corpus"

@@ -95,6 +95,10 @@ class PretrainObjective(Protocol):
         """Called after every optimizer step (EMA target updates, queue pushes); may do nothing."""
         ...
 
+    # Optional: ``prepare(image_size, frames)``, called once before the optimizer is built, for layers whose
+    # size depends on the clips (a read-out of the flattened fmap). Not part of the Protocol, so objectives
+    # without it still satisfy it.
+
 
 @dataclass(frozen=True)
 class PretrainScheme:
@@ -111,12 +115,19 @@ class PretrainScheme:
         defaults: the scheme's own options (temperature, momentum, queue size, beta, ...).
         hflip: whether horizontal flips are a valid augmentation for this scheme (they swap the driving
             side, and mirror lane labels).
+        augment: the scheme's own augmentation defaults (``AugmentConfig`` fields of
+            :mod:`offenc_bench.data`, under a pretrain block's ``augment``), e.g. ``{"crop_scale": None}``
+            for a scheme whose targets a crop would move; empty: the data module's SSL defaults.
+        targets: ``"labelled"`` batches also carry each clip's ground truth (``targets=True`` of
+            :func:`offenc_bench.data.make_loader`: ``lateral_offset``, ``heading_error``, ...).
     """
 
     sampling: str
     build_objective: Callable[[torch.nn.Module, Mapping[str, Any]], PretrainObjective]
     defaults: Mapping[str, Any] = field(default_factory=dict)
     hflip: bool = True
+    augment: Mapping[str, Any] = field(default_factory=dict)
+    targets: bool = False
 
 
 @dataclass(frozen=True)

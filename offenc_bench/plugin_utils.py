@@ -22,7 +22,7 @@ Options (:mod:`offenc_bench.options`, one validator and one error wording for ev
     ``Option``, ``int_option``, ``number_option``, ``flag_option``, ``choice_option``, ``text_option``,
     ``validate_options``, ``check_value``, ``unknown_option``.
 Corpus recorders (an env's ``EnvSpec.recorder``, what ``make-videos`` renders):
-    ``CorpusRecorder``, ``VideoPlan``, ``FrameRecord``, ``Recorder``, ``PROBE_LABELS``, ``GAP_CAP``.
+    ``CorpusRecorder``, ``VideoPlan``, ``InDomain``, ``FrameRecord``, ``Recorder``, ``PROBE_LABELS``, ``GAP_CAP``.
 """
 
 from offenc_bench.contracts import (
@@ -39,6 +39,7 @@ from offenc_bench.data.recording import (
     PROBE_LABELS,
     CorpusRecorder,
     FrameRecord,
+    InDomain,
     Recorder,
     VideoPlan,
 )
@@ -82,6 +83,7 @@ __all__ = [
     "EncodedVecEnv",
     "FeatureTaps",
     "FrameRecord",
+    "InDomain",
     "OnnxRuntimeEncoder",
     "Option",
     "PretrainScheme",

@@ -198,17 +198,27 @@ def test_update_clips_the_value_change_at_value_clip_not_at_clip_param(tmp_path)
     assert alg.update()["value"] == pytest.approx(expected, rel=1e-5)
 
 
-def test_kl_coef_adapts_to_the_last_epochs_kl_not_every_epochs(tmp_path, monkeypatch):
-    """KL 0.5, 0.5 in the first two epochs, 0.001 in the last: RLlib's rule sees the last (halve the
-    coefficient); the mean over all epochs (0.33) would raise it."""
-    alg, env = build(tmp_path, num_learning_epochs=3, minibatch_size=64)  # 2 minibatches per epoch
+@pytest.mark.parametrize(("statistic", "kl", "kl_coef"), [
+    ("all_steps", (4 * 0.5 + 2 * 0.001) / 6, 0.45),  # Ray 2.9: every SGD step -> 0.334 > 2 x target
+    ("last_epoch", 0.001, 0.15),  # the last epoch's two minibatches -> under half the target
+    ("last_minibatch", 0.001, 0.15),  # Ray 2.40's new stack: the last minibatch alone
+])
+def test_kl_coef_adapts_to_the_kl_statistic_of_the_chosen_release(tmp_path, monkeypatch, statistic, kl, kl_coef):
+    """KL 0.5 in the first two epochs' minibatches, 0.001 in the last epoch's: the mean over every SGD
+    step (RLlib 2.9) raises the coefficient, the last epoch's or minibatch's halves it."""
+    alg, env = build(tmp_path, num_learning_epochs=3, minibatch_size=64, kl_statistic=statistic)  # 2 per epoch
     rollout(alg, env, steps=32)
     script = iter([0.5, 0.5, 0.5, 0.5, 0.001, 0.001])
     keys = ("surrogate", "value", "entropy", "weight_penalty", "clip_fraction")
     monkeypatch.setattr(alg, "_update_minibatch", lambda batch: {**dict.fromkeys(keys, 0.0), "kl": next(script)})
     stats = alg.update()
-    assert stats["kl"] == pytest.approx(0.001) and stats["kl_coef"] == pytest.approx(0.3)
-    assert alg.kl_coef == pytest.approx(0.15)
+    assert stats["kl"] == pytest.approx(kl) and stats["kl_coef"] == pytest.approx(0.3)
+    assert alg.kl_coef == pytest.approx(kl_coef)
+
+
+def test_kl_statistic_is_checked():
+    with pytest.raises(ValueError, match="kl_statistic"):
+        ppo.iteration_kl([[0.1]], "median")
 
 
 def test_l1_l2_penalty_on_the_head_weights_by_hand(tmp_path):

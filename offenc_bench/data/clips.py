@@ -15,8 +15,8 @@ Where a clip starts is uniform over all the frames of the split (longer videos a
 * ``"labelled"`` (make-videos corpora): ``{"clips", "drivable", "lanes", "boxes"}``, the masks uint8
   ``(H, W)`` and the boxes float32 ``(max_boxes, 5)`` (class, cx, cy, w, h in [0, 1]; class -1 pads) of
   the clip's last frame, cropped and flipped with it. ``targets=True`` adds that frame's ground truth
-  ``lateral_offset`` (m, positive left), ``heading_error`` (rad, positive left) and ``gap_ahead`` (m,
-  capped), and where the corpus has them (make-videos version 2) the probe's targets in image units
+  ``lateral_offset`` (m, positive left), ``heading_error`` (rad, positive left), ``gap_ahead`` (m,
+  capped) and, where the corpus has it (labels since 2026-12-24), ``curvature_ahead`` (1/m, positive left), and where the corpus has them (make-videos version 2) the probe's targets in image units
   ``probe_lateral_offset``, ``probe_heading_error``, ``probe_gap_ahead``, ``probe_road_offset`` (see
   ``corpus.json``'s ``probe_units``), float32 scalars, mirrored in sign by a flip, and ``video``, the
   int64 video id (so a probe can keep one video's near-duplicate clips in one cross-validation fold).
@@ -56,7 +56,8 @@ from offenc_bench.data.sources import (
 
 #: Ground-truth arrays of a corpus' labels that ``targets=True`` adds to labelled samples (and their sign
 #: under a horizontal flip).
-TARGETS = {"lateral_offset": -1.0, "heading_error": -1.0, "gap_ahead": 1.0, "probe_lateral_offset": -1.0,
+TARGETS = {"lateral_offset": -1.0, "heading_error": -1.0, "curvature_ahead": -1.0, "gap_ahead": 1.0,
+           "probe_lateral_offset": -1.0,
            "probe_heading_error": -1.0, "probe_gap_ahead": 1.0, "probe_road_offset": -1.0}
 #: Bytes of decoded labels kept per worker, least recently used dropped first: a whole small corpus (the
 #: quick suite's 87 videos take ~10 MB) stays decoded, where a cache of 6 files missed on nearly every

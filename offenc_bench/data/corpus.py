@@ -65,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from offenc_bench.data.recording import GAP_CAP, PROBE_LABELS, CorpusRecorder, FrameRecord, VideoPlan
+from offenc_bench.data.recording import GAP_CAP, PROBE_LABELS, CorpusRecorder, FrameRecord, InDomain, VideoPlan
 from offenc_bench.data.sources import CORPUS_FORMAT
 
 #: 2: the autopilot weaves, lapses, follows traffic and warms up; probe labels in image units; val 1 in 4.
@@ -135,7 +135,8 @@ def _save_labels(path: Path, records: list[FrameRecord]) -> None:
         boxes[i, : len(r.boxes)] = r.boxes
     truth = {
         key: np.array([r.truth[key] for r in records], dtype=np.float32)
-        for key in ("lateral_offset", "heading_error", "gap_ahead", "speed", "steering", "s", *PROBE_LABELS)
+        for key in ("lateral_offset", "heading_error", "curvature_ahead", "gap_ahead", "speed", "steering", "s",
+                    *PROBE_LABELS)
     }
     drivable = np.stack([r.drivable for r in records])
     np.savez_compressed(
@@ -200,6 +201,7 @@ def make_videos(
     video_seconds: float = 60.0,
     overwrite: bool = False,
     progress: bool = True,
+    in_domain: InDomain | None = None,
 ) -> CorpusSummary:
     """Render ``hours`` of labelled driving video into ``out`` (layout in the module docstring).
 
@@ -214,6 +216,8 @@ def make_videos(
         video_seconds: length of each video; a crash or the route's end cut one short.
         overwrite: replace an existing corpus in ``out`` (else that is an error).
         progress: show a progress bar with frames/s.
+        in_domain: record in the RL env's own setting (its options, look and routes) instead of a look per
+            video: an in-domain corpus (:class:`~offenc_bench.data.recording.InDomain`).
 
     Returns:
         a :class:`CorpusSummary`; open the corpus with :func:`offenc_bench.data.open_source`.
@@ -223,6 +227,9 @@ def make_videos(
     if env not in available:
         raise ValueError(f"env {env!r} offers no corpus recorder for make-videos; envs that do: "
                          f"{', '.join(sorted(available)) or 'none installed'}")
+    if in_domain is not None and not available[env].in_domain:
+        raise ValueError(f"env {env!r}'s corpus recorder cannot record in the RL env's own setting "
+                         "(in_domain); use a transfer corpus for it")
     if not (isinstance(hours, (int, float)) and math.isfinite(hours) and hours > 0):
         raise ValueError(f"hours must be a positive number, got {hours!r}")
     if (
@@ -263,7 +270,8 @@ def make_videos(
             name = f"{env}-{index:05d}"
             video_seed = np.random.SeedSequence([seed, index])
             plan = VideoPlan(
-                name, min(per_video, total - done), image_size, fps, np.random.default_rng(video_seed)
+                name, min(per_video, total - done), image_size, fps, np.random.default_rng(video_seed),
+                in_domain=in_domain,
             )
             plan.frames = max(plan.frames, min(min_frames, per_video))
             if done + plan.frames > total:  # a last video kept at its minimum length: the bar grows with it
@@ -325,6 +333,7 @@ def make_videos(
             "box_classes": list(recorder.box_classes),
             "lateral_offset": "float32 (N,) m from the lane centre, positive left",
             "heading_error": "float32 (N,) rad, body minus road heading, positive left",
+            "curvature_ahead": "float32 (N,) 1/m, the road's mean curvature over the next metres, positive left",
             "gap_ahead": f"float32 (N,) m bumper to bumper to the vehicle in the ego's path, <= {GAP_CAP:g}",
             "speed": "float32 (N,) m/s",
             "steering": "float32 (N,) command in [-1, 1]",
@@ -334,8 +343,10 @@ def make_videos(
         },
         # The unit of each probe target (offenc_bench.run.probe reads it into its results).
         "probe_units": {key.removeprefix("probe_"): unit for key, (unit, _) in recorder.probe_units.items()},
-        "appearance_note": recorder.appearance_note,
+        "appearance_note": recorder.appearance_note if in_domain is None else "in-domain: every video is an "
+                           "episode of the RL env in its own look, camera and options, on the suite's routes",
         "rl_appearance": recorder.rl_appearance() if recorder.rl_appearance else None,
+        **({} if in_domain is None else {"in_domain": in_domain.as_dict()}),
         "videos": entries,
     }
     tmp = out / "corpus.json.tmp"

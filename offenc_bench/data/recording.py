@@ -7,6 +7,12 @@ suite's ``corpus:`` block) then draws each video's random stream (:class:`VideoP
 drivable-area and lane-paint masks, its boxes and the ground truth, the probe's targets included) and
 fills ``plan.meta`` (route, options, look: written into ``corpus.json``) and ``plan.ended``. The core
 writes the videos, labels and ``corpus.json``; it knows no simulator.
+
+Two kinds of corpus: a *transfer* corpus (``plan.in_domain`` None), where every video draws its own look,
+camera and road and none is the RL env's (the paper's BDD100K-to-CARLA setting), and an *in-domain* one
+(``plan.in_domain`` an :class:`InDomain`), recorded by the RL env itself with a suite's env options, look
+and routes: what the agent will see, for the in-domain probe and the oracle control. A recorder that
+cannot record in-domain says so (``CorpusRecorder.in_domain = False``).
 """
 
 from __future__ import annotations
@@ -39,9 +45,33 @@ class FrameRecord:
     truth: dict[str, float]
 
 
+@dataclass(frozen=True)
+class InDomain:
+    """The RL env's own setting for an in-domain corpus: the suite's env options (as written there; the
+    recorder fills in the rest with the env's defaults, and sets ``image_size`` and ``dt`` from the corpus)
+    and the routes the suite drives (``route_file``: a path the recorder can open; ``route_ids``)."""
+
+    env_options: Mapping[str, Any]
+    route_file: str
+    route_ids: tuple[str, ...]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain data for ``corpus.json``: the route file by name and content hash (a path would make the
+        corpus' fingerprint depend on where the repository sits)."""
+        import hashlib
+        from pathlib import Path
+
+        path = Path(self.route_file)
+        return {"env_options": dict(self.env_options), "route_file": path.name,
+                "route_file_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                "route_ids": list(self.route_ids)}
+
+
 @dataclass
 class VideoPlan:
-    """What one video records: the recorder fills ``meta`` (route, options, appearance) and ``ended``."""
+    """What one video records: the recorder fills ``meta`` (route, options, appearance) and ``ended``.
+    ``in_domain``: record in the RL env's own setting instead of a look of the video's own (see the
+    module docstring)."""
 
     name: str
     frames: int
@@ -50,6 +80,7 @@ class VideoPlan:
     rng: np.random.Generator
     meta: dict[str, Any] = field(default_factory=dict)
     ended: str = "length"
+    in_domain: InDomain | None = None
 
 
 #: A recorder yields up to ``plan.frames`` records for one video, filling ``plan.meta`` and ``plan.ended``.
@@ -67,6 +98,7 @@ class CorpusRecorder:
         box_classes: the names of the box classes, by class index.
         rl_appearance: the RL env's own look (``corpus.json`` keeps it for comparison), or None.
         appearance_note: how the corpus' looks differ from the RL env's, in one sentence.
+        in_domain: whether ``record`` honours ``plan.in_domain`` (records in the RL env's own setting).
     """
 
     record: Recorder
@@ -74,6 +106,7 @@ class CorpusRecorder:
     box_classes: tuple[str, ...] = ("vehicle", "ego")
     rl_appearance: Callable[[], dict[str, Any]] | None = None
     appearance_note: str = ""
+    in_domain: bool = False
 
     def __post_init__(self) -> None:
         if set(self.probe_units) != set(PROBE_LABELS):

@@ -512,6 +512,8 @@ def pretrain(
         state_path.unlink(missing_ok=True)  # a state left by a crash after the checkpoint was written
         return out
 
+    if hasattr(objective, "prepare"):  # layers sized by the clips (the oracle's read-out) exist before the optimizer
+        objective.prepare(cfg.image_size, cfg.frames)
     objective.to(device)
     optimizer = _optimizer(objective, cfg)
     params = [p for group in optimizer.param_groups for p in group["params"]]
@@ -624,13 +626,14 @@ def ema_update(target: nn.Module, online: nn.Module, momentum: float) -> None:
 
 
 # ------------------------------------------------------------------------------- from a data folder
-def augment_config(cfg: LoopConfig) -> Any:
-    """The data module's ``AugmentConfig`` for ``cfg.augment`` (YAML lists become the tuples it wants)."""
+def augment_config(cfg: LoopConfig, defaults: Mapping[str, Any] | None = None) -> Any:
+    """The data module's ``AugmentConfig`` for ``cfg.augment`` over the scheme's ``defaults`` (its
+    ``PretrainScheme.augment``; YAML lists become the tuples it wants)."""
     from offenc_bench.data import AugmentConfig
 
     if cfg.augment == "none":
         return AugmentConfig.none()
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(cfg.augment).items()}
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in {**(defaults or {}), **dict(cfg.augment)}.items()}
     allowed = [f.name for f in dataclasses.fields(AugmentConfig)]
     for key in values:
         if key not in allowed:
@@ -736,7 +739,7 @@ def plan_pretraining(
 
     cfg, options, resolved = check_pretrain_options(spec, encoder_options, settings, device)
     scheme = scheme_of(spec)
-    augment = augment_config(cfg)
+    augment = augment_config(cfg, scheme.augment)
     try:
         source = open_source(data)
     except (FileNotFoundError, ValueError) as err:
@@ -752,6 +755,8 @@ def plan_pretraining(
     }
     if scheme.sampling == "sequence":
         loader_options["blocks"] = options["blocks"]
+    if scheme.targets:
+        loader_options["targets"] = True
     try:
         # make_loader checks the split and the sampling options against the source; it starts no worker
         make_loader(source, scheme.sampling, seed=cfg.seed, **loader_options)

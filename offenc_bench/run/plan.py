@@ -277,7 +277,7 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
 
     pretrainings = []
     feeds: dict[int, Any] = {}  # pretraining index -> the encoder entry it trains
-    for ref in suite.config.encoders:
+    for _, ref in suite.encoder_entries():  # the controls' too (the oracle pretrains)
         if ref.pretrain is None:
             continue
         owner = next((p for p in plans if p.spec.encoder == ref), None)

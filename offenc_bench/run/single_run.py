@@ -166,10 +166,12 @@ def _remember_frame_interval(suite: Suite, env: Any) -> None:
 
 
 def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple[Path, dict[str, Any]]:
-    """Entry ``index``'s pretrain data folder (resolved) and its other settings, ``image_size``
-    defaulting to the env's so the encoder is pretrained at the resolution it will see, and
-    ``frame_interval`` set to the env's step so it is pretrained on the time scale it will see."""
-    settings = suite.config.encoders[index].pretrain.model_dump()
+    """Entry ``index``'s (of :meth:`Suite.encoder_entries`) pretrain data folder (resolved) and its other
+    settings, ``image_size`` defaulting to the env's so the encoder is pretrained at the resolution it
+    will see, and ``frame_interval`` set to the env's step so it is pretrained on the time scale it will
+    see."""
+    at, ref = suite.encoder_entries()[index]
+    settings = ref.pretrain.model_dump()
     data = suite.resolve_path(settings.pop("data"))
     env_size = suite.config.env.options.get("image_size")
     if "image_size" not in settings and isinstance(env_size, int) and not isinstance(env_size, bool):
@@ -179,7 +181,7 @@ def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple
     given = settings["frame_interval"]
     if isinstance(given, int | float) and not isinstance(given, bool) and abs(given - frame_interval) > 1e-9:
         raise suite.error(
-            ("encoders", index, "pretrain", "frame_interval"),
+            (*at, "pretrain", "frame_interval"),
             f"{given:g} s, but the env {suite.config.env.name!r} steps every {frame_interval:g} s, so the frozen "
             "encoder would see motion at another speed than it learned; remove frame_interval (it defaults to "
             "the env's step) or change the env's dt",
@@ -190,14 +192,15 @@ def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple
 def plan_encoder_pretraining(
     suite: Suite, registry: PluginRegistry, index: int, device: str | None = None
 ) -> PretrainPlan | None:
-    """The :class:`~offenc_bench.pretrain.loop.PretrainPlan` of encoder entry ``index``'s ``pretrain`` block.
+    """The :class:`~offenc_bench.pretrain.loop.PretrainPlan` of encoder entry ``index``'s ``pretrain`` block
+    (an index of :meth:`Suite.encoder_entries`: the ``encoders``, then the controls' encoders).
 
-    ``data`` is relative to the suite file; ``image_size`` defaults to the env's. When ``data`` is the
-    suite's ``corpus:`` and not rendered yet, only the options are checked and None is returned (``run``
+    ``data`` is relative to the suite file; ``image_size`` defaults to the env's. When ``data`` is one of
+    the suite's corpora and not rendered yet, only the options are checked and None is returned (``run``
     renders the corpus first). Errors point at the block's line and field.
     """
-    ref: EncoderRef = suite.config.encoders[index]
-    loc = ("encoders", index, "pretrain")
+    at, ref = suite.encoder_entries()[index]
+    loc = (*at, "pretrain")
     if ref.pretrain is None:
         raise ValueError(f"encoder entry {index} has no pretrain block")
     spec: EncoderSpec = registry.get("encoder", ref.name)
@@ -212,16 +215,16 @@ def plan_encoder_pretraining(
     except OptionError as err:
         raise suite.error((*loc, err.key) if err.key else loc, str(err)) from None
     except (ValueError, TypeError) as err:
-        raise suite.error(("encoders", index, "options"), f"encoder {ref.name!r}: {err}") from None
+        raise suite.error((*at, "options"), f"encoder {ref.name!r}: {err}") from None
 
 
 def plan_suite_pretraining(
     suite: Suite, registry: PluginRegistry, device: str | None = None
 ) -> dict[int, PretrainPlan]:
-    """Plans of every encoder entry with a ``pretrain`` block, by entry index (those whose data is the
-    suite's not-yet-rendered corpus are checked but left out)."""
+    """Plans of every encoder entry with a ``pretrain`` block, by index of :meth:`Suite.encoder_entries`
+    (those whose data is a not-yet-rendered corpus of the suite are checked but left out)."""
     plans = {i: plan_encoder_pretraining(suite, registry, i, device)
-             for i, ref in enumerate(suite.config.encoders) if ref.pretrain is not None}
+             for i, (_, ref) in enumerate(suite.encoder_entries()) if ref.pretrain is not None}
     return {i: plan for i, plan in plans.items() if plan is not None}
 
 
@@ -299,13 +302,21 @@ def check_suite(
     except (ValueError, TypeError) as err:
         raise suite.error(("env", "options"), str(err)) from None
     interval = suite_frame_interval(suite, registry)
-    if suite.config.corpus is not None:  # the corpus `run` renders must have frames on the env's time scale
-        corpus = suite.config.corpus
+    for index, corpus in enumerate(suite.config.corpora):  # corpora `run` renders: frames on the env's time scale
+        loc = ("corpus", index, "fps") if isinstance(suite.config.corpus, list) else ("corpus", "fps")
         try:
             frame_stride(corpus.fps, interval, f"the corpus ({corpus.fps} fps) for env {suite.config.env.name!r} "
                                                f"(one step every {interval:g} s)")
         except ValueError as err:
-            raise suite.error(("corpus", "fps"), str(err)) from None
+            raise suite.error(loc, str(err)) from None
+        if corpus.in_domain:  # the RL env's own frames: its frame size, one frame per env step
+            at = loc[:-1]
+            if abs(corpus.fps * interval - 1.0) > 1e-9:
+                raise suite.error((*at, "fps"), f"an in_domain corpus records one frame per env step: fps must "
+                                                f"be {1 / interval:g} (the env steps every {interval:g} s)")
+            if corpus.image_size != frame_shape[0]:
+                raise suite.error((*at, "image_size"), f"an in_domain corpus records the env's own frames: "
+                                                       f"image_size must be {frame_shape[0]}, the env's")
     algorithm = registry.get("algorithm", spec.algorithm)
     if algorithm.validate is not None:
         _validate_algorithm_options(suite, spec, algorithm.validate)
@@ -334,20 +345,8 @@ def check_suite(
             raise suite.error(("encoders", i, "backend"), f"encoder {ref.name!r} reads the env's state vector, "
                                                           "not clips; it has no ONNX export (remove backend)")
         checkpoint = _checkpoint_file(suite, registry, i) if ref.checkpoint is not None else None
-        if i in plans:
-            plan = plans[i]
-            found["pretrain"][ref.name] = {
-                "data": str(plan.data), "videos": len(plan.source), "steps": plan.config.steps,
-                "image_size": plan.config.image_size, "checkpoint": f"{file_stem(ref.name)}-{plan.key}.pt",
-            }
-        elif ref.pretrain is not None:  # its data is the suite's corpus, rendered by `run` first
-            # plan_suite_pretraining already checked its options; only the loop settings are shown here
-            data, settings = _pretrain_settings(suite, i, suite_frame_interval(suite, registry))
-            cfg, _ = split_settings(registry.get("encoder", ref.name), settings)
-            found["pretrain"][ref.name] = {
-                "data": str(data), "videos": None, "steps": cfg.steps, "image_size": cfg.image_size,
-                "checkpoint": f"{file_stem(ref.name)}-<key once the corpus exists>.pt",
-            }
+        if ref.pretrain is not None:
+            found["pretrain"][ref.name] = _pretrain_summary(suite, registry, i, plans)
         try:
             encoder_spec, encoder = build_encoder(registry, ref, checkpoint)
             shapes = probe_shapes(encoder, frame_shape, encoder_spec.observation)
@@ -376,6 +375,9 @@ def check_suite(
             found["features"][f"{ref.name}/{head_ref.name}"] = list(shape)
     for i, control in enumerate(suite.config.controls):
         loc = ("controls", i)
+        if control.encoder.pretrain is not None:  # the oracle: pretrained, but shown and run as a control
+            found["pretrain"][control.encoder.name] = _pretrain_summary(
+                suite, registry, len(suite.config.encoders) + i, plans)
         try:
             encoder_spec, encoder = build_encoder(registry, control.encoder)
             shapes = probe_shapes(encoder, frame_shape, encoder_spec.observation)
@@ -386,6 +388,22 @@ def check_suite(
             raise suite.error(loc, f"control {control.encoder.name} x {control.head.name}: {err}") from None
         found["features"][f"{control.encoder.name}/{control.head.name}"] = list(shape)
     return found
+
+
+def _pretrain_summary(suite: Suite, registry: PluginRegistry, index: int,
+                      plans: dict[int, PretrainPlan]) -> dict[str, Any]:
+    """What ``validate`` shows of entry ``index``'s (:meth:`Suite.encoder_entries`) pretrain block."""
+    ref = suite.encoder_entries()[index][1]
+    if index in plans:
+        plan = plans[index]
+        return {"data": str(plan.data), "videos": len(plan.source), "steps": plan.config.steps,
+                "image_size": plan.config.image_size, "checkpoint": f"{file_stem(ref.name)}-{plan.key}.pt"}
+    # its data is a corpus of the suite, rendered by `run` first; plan_suite_pretraining already checked
+    # its options, so only the loop settings are shown here
+    data, settings = _pretrain_settings(suite, index, suite_frame_interval(suite, registry))
+    cfg, _ = split_settings(registry.get("encoder", ref.name), settings)
+    return {"data": str(data), "videos": None, "steps": cfg.steps, "image_size": cfg.image_size,
+            "checkpoint": f"{file_stem(ref.name)}-<key once the corpus exists>.pt"}
 
 
 def _entry_key(ref: PluginRef) -> str:
@@ -427,7 +445,7 @@ def resolve_checkpoints(
     plans = plan_suite_pretraining(suite, registry, device) if plans is None else plans
     weights: dict[str, tuple[str, str]] = {}
     pending: dict[str, tuple[PretrainPlan, Path]] = {}
-    for i, ref in enumerate(suite.config.encoders):
+    for i, (_, ref) in enumerate(suite.encoder_entries()):
         key = _entry_key(ref)
         if key in weights:
             continue

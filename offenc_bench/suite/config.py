@@ -274,6 +274,9 @@ class CorpusConfig(_Strict):
     video_seconds: float = Field(60.0, ge=5, le=3600, description="length of each video (s)")
     seed: int = Field(0, ge=0)
     env: str = Field("highway", description="simulator that renders (see `offenc-bench make-videos --help`)")
+    in_domain: bool = Field(False, description="record in the suite's own RL env (its env options, look and "
+                            "routes; env defaults to the suite's): the clips the in-domain probe and the "
+                            "oracle control read. false: every video in a look of its own (transfer)")
 
 
 class ExcludeRule(_Strict):
@@ -303,9 +306,10 @@ class ControlRef(_Strict):
 
     @model_validator(mode="after")
     def _no_weights(self) -> ControlRef:
-        if self.encoder.checkpoint is not None or self.encoder.pretrain is not None:
-            raise ValueError("a control's encoder loads no weights (no checkpoint or pretrain); a pretrained "
-                             "encoder is an entry: list it under encoders")
+        if self.encoder.checkpoint is not None:
+            raise ValueError("a control's encoder loads no checkpoint file; a pretrained encoder is an entry: "
+                             "list it under encoders (a control may pretrain, as the oracle trains on the "
+                             "targets, through its own pretrain block)")
         return self
 
 
@@ -324,7 +328,8 @@ class SuiteConfig(_Strict):
     num_envs: int = Field(10, gt=0, le=256)
     budget: BudgetConfig
     probe: ProbeConfig | None = None
-    corpus: CorpusConfig | None = None
+    corpus: CorpusConfig | list[CorpusConfig] | None = Field(
+        None, description="the corpus (or a list of corpora) `run` renders first")
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     resources: ResourcesConfig | None = Field(None, description="per-run CPUs and GPUs (the Ray executor, "
                                               "torch threads); not part of run ids")
@@ -343,6 +348,38 @@ class SuiteConfig(_Strict):
         if len(set(value)) != len(value):
             raise ValueError(f"seeds must be distinct, got {value}")
         return value
+
+    @model_validator(mode="before")
+    @classmethod
+    def _in_domain_env(cls, data: Any) -> Any:
+        """An in-domain corpus block without ``env`` is recorded by the suite's env."""
+        if not isinstance(data, dict) or not isinstance(data.get("env"), dict):
+            return data
+        blocks = data.get("corpus")
+        listed = blocks if isinstance(blocks, list) else [blocks]
+        if any(isinstance(b, dict) and b.get("in_domain") is True and "env" not in b for b in listed):
+            filled = [{**b, "env": data["env"].get("name")} if isinstance(b, dict) and b.get("in_domain") is True
+                      and "env" not in b else b for b in listed]
+            data = {**data, "corpus": filled if isinstance(blocks, list) else filled[0]}
+        return data
+
+    @model_validator(mode="after")
+    def _in_domain_corpora(self) -> SuiteConfig:
+        dirs = [block.dir for block in self.corpora]
+        if len(set(dirs)) != len(dirs):
+            raise ValueError(f"corpus: two blocks render into one folder ({dirs}); give each its own dir")
+        for block in self.corpora:
+            if block.in_domain and block.env != self.env.name:
+                raise ValueError(f"corpus {block.dir!r}: an in_domain corpus is recorded by the suite's env "
+                                 f"{self.env.name!r}, not {block.env!r}; drop its env field")
+        return self
+
+    @property
+    def corpora(self) -> list[CorpusConfig]:
+        """The ``corpus`` blocks as a list (a suite may give one block or several)."""
+        if self.corpus is None:
+            return []
+        return list(self.corpus) if isinstance(self.corpus, list) else [self.corpus]
 
     def runs_pair(self, encoder: str, head: str) -> bool:
         """False when an ``exclude`` rule removes this encoder x head cell."""
@@ -440,6 +477,14 @@ class Suite:
         """A path written in the suite, relative to the suite file's folder unless absolute."""
         path = Path(value).expanduser()
         return path if path.is_absolute() else self.path.parent / path
+
+    def encoder_entries(self) -> list[tuple[tuple[str | int, ...], EncoderRef]]:
+        """Every encoder entry with the key path it sits at: the ``encoders`` (index ``i`` of this list is
+        ``("encoders", i)``), then each control's encoder (``("controls", j, "encoder")``)."""
+        entries: list[tuple[tuple[str | int, ...], EncoderRef]] = [
+            (("encoders", i), ref) for i, ref in enumerate(self.config.encoders)]
+        entries += [(("controls", j, "encoder"), c.encoder) for j, c in enumerate(self.config.controls)]
+        return entries
 
     def head_algorithm_options(self, head: str) -> dict[str, Any]:
         """What the ``head_options`` rules matching ``head`` set, in order (a later rule wins a key both

@@ -18,9 +18,21 @@ Loss per minibatch (RLlib's PPO, which the paper's hyperparameters come from; me
            + kl_coef * KL(pi_old || pi) - entropy_coef * H(pi)
            + l1_coef * sum|w| + l2_coef * sum w^2          (w: the head networks' weights, see below)
 
-after each update, with the mean KL of the last epoch: > 2 kl_target -> kl_coef *= 1.5,
-< kl_target / 2 -> kl_coef *= 0.5. Advantages are standardised over the whole batch (rsl-rl's default, as
-RLlib does). The learning rate is fixed. Minibatches are reshuffled every epoch.
+after each iteration (all epochs), with the mean KL over every SGD step of every epoch: > 2 kl_target ->
+kl_coef *= 1.5, < kl_target / 2 -> kl_coef *= 0.5. Advantages are standardised over the whole batch
+(rsl-rl's default, as RLlib does). The learning rate is fixed. Minibatches are reshuffled every epoch.
+
+**One RLlib release in every term: Ray 2.9.0, its default (old) API stack** (wheel commit 9be5a16e;
+``rllib/algorithms/ppo/ppo.py`` ``training_step``, ``ppo_torch_policy.py``, ``policy/torch_mixins.py``
+``KLCoeffMixin.update_kl``): value loss ``clamp((V - R)^2, 0, vf_clip_param)``; KL(old || new) averaged over
+the minibatch, in the loss when ``kl_coeff > 0``; the KL statistic of the update is the mean over every
+minibatch of every epoch (``multi_gpu_train_one_step`` feeds each one to a ``LearnerInfoBuilder``, whose
+``finalize`` averages them all); the coefficient adapts once per iteration; advantages standardised over the
+train batch (``standardize_fields``). The other releases' terms stay options: Ray 1.10 clipped the value
+change around the old prediction (``value_clip_mode: ppo2``; its KL statistic is Ray 2.9's, although its
+``do_minibatch_sgd`` docstring says "the last SGD epoch"); Ray 2.40's new stack adapts on the last
+minibatch's KL (``kl_statistic: last_minibatch``, logged with ``window=1``); this plugin before 2026-12-24
+used the last epoch's mean (``kl_statistic: last_epoch``).
 
 The value loss is RLlib's (``vf_clip_param``): it clamps the *squared error* at ``value_clip``, so a sample
 whose |V - R| exceeds sqrt(value_clip) (3.16 for the paper's 10) gives the critic no gradient. RLlib's
@@ -68,6 +80,7 @@ option                  default      meaning
 ``l2_coef``             1e-4         L2 penalty (sum of squares) on the same weights (our choice); 0: off
 ``kl_coef``             0.3          initial KL-penalty coefficient (adapted after every update)
 ``kl_target``           0.03         target KL of the adaptation rule
+``kl_statistic``        all_steps    KL the rule sees: ``all_steps`` (Ray 2.9), ``last_epoch``, ``last_minibatch``
 ``gamma``               0.9          discount
 ``lam``                 0.95         GAE lambda
 ``entropy_coef``        0.0          entropy bonus
@@ -133,6 +146,10 @@ from offenc_bench.plugin_utils import (
 
 #: ``value_clip_mode`` values: RLlib's clamp of the squared error, or PPO2's clip of the value change.
 VALUE_CLIP_MODES = ("rllib", "ppo2")
+#: ``kl_statistic`` values: which minibatches' KL the adaptive rule sees after an iteration (see
+#: :func:`iteration_kl`): every SGD step of every epoch (Ray 1.10 and Ray 2.x's old API stack), the last
+#: epoch's (this plugin before 2026-12-24), or the last minibatch alone (Ray 2.40's new API stack).
+KL_STATISTICS = ("all_steps", "last_epoch", "last_minibatch")
 
 #: The paper's PPO hyperparameters plus harness settings (documented in the module docstring): what each
 #: allows, and its default.
@@ -148,6 +165,7 @@ OPTIONS: dict[str, Option] = {
     "l2_coef": number_option(1e-4, 0),
     "kl_coef": number_option(0.3, 0),
     "kl_target": number_option(0.03, above=0),
+    "kl_statistic": choice_option("all_steps", KL_STATISTICS),
     "gamma": number_option(0.9, 0, 1),
     "lam": number_option(0.95, 0, 1),
     "entropy_coef": number_option(0.0, 0),
@@ -183,6 +201,27 @@ LOG_WINDOW = 100
 
 
 # -- the PPO variant -----------------------------------------------------------------------------------------
+
+
+def iteration_kl(kls: list[list[float]], statistic: str = "all_steps") -> float:
+    """The KL the adaptive rule sees after one iteration, from ``kls[epoch][minibatch]`` (each the mean KL
+    of one minibatch before its SGD step).
+
+    ``all_steps``: the mean over every minibatch of every epoch, RLlib 2.9's old API stack
+    (``multi_gpu_train_one_step`` adds every minibatch's stats to a ``LearnerInfoBuilder``, whose
+    ``finalize`` takes their ``np.nanmean``; Ray 1.10 does the same); ``last_epoch``: the last epoch's
+    minibatches; ``last_minibatch``: the last one (Ray 2.40's new stack logs the KL with ``window=1``).
+    """
+    if statistic == "all_steps":
+        values = [kl for epoch in kls for kl in epoch]
+    elif statistic == "last_epoch":
+        values = kls[-1]
+    elif statistic == "last_minibatch":
+        values = kls[-1][-1:]
+    else:
+        check_value("ppo", "kl_statistic", OPTIONS["kl_statistic"], statistic)
+        raise AssertionError(statistic)  # unreachable
+    return sum(values) / len(values)
 
 
 def adapt_kl_coef(kl_coef: float, mean_kl: float, kl_target: float) -> float:
@@ -270,6 +309,7 @@ class KLPenaltyPPO(PPO):
         *,
         kl_coef: float = 0.3,
         kl_target: float = 0.03,
+        kl_statistic: str = "all_steps",
         value_clip: float | None = 10.0,
         value_clip_mode: str = "rllib",
         l1_coef: float = 0.0,
@@ -285,6 +325,7 @@ class KLPenaltyPPO(PPO):
         if actor.is_recurrent or critic.is_recurrent:
             raise ValueError("KLPenaltyPPO supports feed-forward models only")
         check_value("ppo", "value_clip_mode", OPTIONS["value_clip_mode"], value_clip_mode)
+        check_value("ppo", "kl_statistic", OPTIONS["kl_statistic"], kl_statistic)
         with warnings.catch_warnings():  # the base class lists a shared encoder twice; we rebuild it below
             warnings.filterwarnings("ignore", message="optimizer contains a parameter group with duplicate")
             super().__init__(
@@ -299,6 +340,7 @@ class KLPenaltyPPO(PPO):
             )
         self.kl_coef = kl_coef
         self.kl_target = kl_target
+        self.kl_statistic = kl_statistic
         self.value_clip = value_clip
         self.value_clip_mode = value_clip_mode
         self.l1_coef = l1_coef
@@ -325,22 +367,22 @@ class KLPenaltyPPO(PPO):
     def update(self) -> dict[str, float]:
         """Optimise on the stored rollout, adapt ``kl_coef``, clear the storage; return mean statistics.
 
-        ``kl`` is the mean KL over the last epoch's minibatches (what RLlib's rule sees); ``kl_coef`` is the
+        ``kl`` is the KL the adaptive rule saw (:func:`iteration_kl` of ``kl_statistic``); ``kl_coef`` is the
         coefficient this update used (the adapted one is ``self.kl_coef``).
         """
         totals = {"surrogate": 0.0, "value": 0.0, "entropy": 0.0, "weight_penalty": 0.0, "clip_fraction": 0.0}
         updates = 0
-        last_epoch_kls: list[float] = []
+        kls: list[list[float]] = []
         for _ in range(self.num_learning_epochs):
-            last_epoch_kls = []
+            kls.append([])
             # One generator call per epoch draws a fresh permutation, so minibatches differ between epochs.
             for batch in self.storage.mini_batch_generator(self.num_mini_batches, num_epochs=1):
                 stats = self._update_minibatch(batch)
                 for key in totals:
                     totals[key] += stats[key]
-                last_epoch_kls.append(stats["kl"])
+                kls[-1].append(stats["kl"])
                 updates += 1
-        mean_kl = sum(last_epoch_kls) / len(last_epoch_kls)
+        mean_kl = iteration_kl(kls, self.kl_statistic)
         used_kl_coef = self.kl_coef
         self.kl_coef = adapt_kl_coef(self.kl_coef, mean_kl, self.kl_target)
         self.storage.clear()
@@ -444,6 +486,7 @@ def rsl_rl_config(opts: Mapping[str, Any], num_envs: int) -> dict[str, Any]:
             "l2_coef": opts["l2_coef"],
             "kl_coef": opts["kl_coef"],
             "kl_target": opts["kl_target"],
+            "kl_statistic": opts["kl_statistic"],
             "gamma": opts["gamma"],
             "lam": opts["lam"],
             "entropy_coef": opts["entropy_coef"],

@@ -11,7 +11,14 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.plugin_utils import GAP_CAP, CorpusRecorder, FrameRecord, VideoPlan
-from offenc_bench_plugins.envs.corpus_recording import corpus_routes, drive, sample_road, warmup_steps
+from offenc_bench_plugins.envs.corpus_recording import (
+    corpus_routes,
+    drive,
+    in_domain_options,
+    in_domain_route,
+    sample_road,
+    warmup_steps,
+)
 
 
 def sample_bullet_options(rng: np.random.Generator, image_size: int, fps: int) -> dict[str, Any]:
@@ -35,7 +42,9 @@ def sample_bullet_options(rng: np.random.Generator, image_size: int, fps: int) -
 
 def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
     """The first-person ``bullet`` env driven by :class:`LaneKeepingAutopilot` with a random look
-    (:func:`offenc_bench_plugins.envs.bullet_look.sample_appearance`: never the RL env's default).
+    (:func:`offenc_bench_plugins.envs.bullet_look.sample_appearance`: never the RL env's default), or, for
+    an in-domain plan, in the suite's options and routes and the env's own look (``appearance`` None in
+    the video's entry: the default one, or the env's per-episode draw with ``randomize_appearance``).
 
     Labels as :func:`record_highway`'s: drivable area and lane paint of the visible ground, and the
     visible vehicles' image boxes (class 0; the first-person camera never shows the ego).
@@ -44,16 +53,20 @@ def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
     from offenc_bench_plugins.envs.bullet_look import sample_appearance as sample_bullet_appearance
 
     rng = plan.rng
-    routes = corpus_routes()
-    route_file, route = routes[int(rng.integers(len(routes)))]
-    options = sample_bullet_options(rng, plan.image_size, plan.fps)
-    look = sample_bullet_appearance(rng)
+    if plan.in_domain is not None:  # the RL env itself: the suite's options and routes, its own look
+        route_file, route = in_domain_route(plan.in_domain, rng)
+        options, look = in_domain_options(plan.in_domain, plan), None
+    else:
+        routes = corpus_routes()
+        route_file, route = routes[int(rng.integers(len(routes)))]
+        options = sample_bullet_options(rng, plan.image_size, plan.fps)
+        look = sample_bullet_appearance(rng)
     plan.meta.update(
         route_file=route_file,
         route_id=route.route_id,
         town=route.town,
         env_options=options,
-        appearance=look.as_dict(),
+        appearance=None if look is None else look.as_dict(),
     )
     warmup = warmup_steps(plan)
     env = BulletDrivingEnv(routes=[route], max_steps=plan.frames + warmup, appearance=look, labels=True,
@@ -121,7 +134,7 @@ def _recorder() -> CorpusRecorder:
     from offenc_bench_plugins.envs.topdown_render import BOX_CLASSES
 
     return CorpusRecorder(record=record_bullet, probe_units=PROBE_UNITS, box_classes=tuple(BOX_CLASSES),
-                          rl_appearance=_rl_appearance,
+                          rl_appearance=_rl_appearance, in_domain=True,
                           appearance_note="every video draws its own look and camera mount (height, field "
                                           "of view, pitch), none the RL env's (rl_appearance; camera 1.6 m "
                                           "high, 90 degrees, pitched 4 degrees down)")

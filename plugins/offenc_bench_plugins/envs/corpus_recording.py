@@ -9,12 +9,20 @@ from __future__ import annotations
 
 import functools
 import math
+from pathlib import Path
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
 
-from offenc_bench.plugin_utils import GAP_CAP, FrameRecord, VideoPlan, load_routes, packaged_route_file
+from offenc_bench.plugin_utils import (
+    GAP_CAP,
+    FrameRecord,
+    InDomain,
+    VideoPlan,
+    load_routes,
+    packaged_route_file,
+)
 
 #: Route files whose routes the corpus drives (all of them: the look, not the road, is what differs).
 ROUTE_FILES = ("routes_training.xml", "routes_devtest.xml")
@@ -198,6 +206,30 @@ def _vehicles(env) -> list:
 def corpus_routes() -> list:
     """``(route file, Route)`` of every packaged route, parsed once per process."""
     return [(f, r) for f in ROUTE_FILES for r in load_routes(packaged_route_file(f)).values()]
+
+
+def in_domain_route(setting: InDomain, rng: np.random.Generator) -> tuple[str, Any]:
+    """``(route file name, Route)``: one of the suite's routes, drawn from ``rng``, for an in-domain video
+    (the file by name: a path would make ``corpus.json`` depend on where the repository sits)."""
+    routes = load_routes(setting.route_file)
+    missing = [r for r in setting.route_ids if r not in routes]
+    if missing:
+        raise ValueError(f"in-domain corpus: route ids {missing} are not in {setting.route_file}")
+    route_id = setting.route_ids[int(rng.integers(len(setting.route_ids)))]
+    return Path(setting.route_file).name, routes[route_id]
+
+
+def in_domain_options(setting: InDomain, plan: VideoPlan) -> dict[str, Any]:
+    """The suite's env options for an in-domain video, with the corpus' frame size and frame interval
+    (an env option of the suite that disagrees with them is an error: the frames would not be the RL
+    env's)."""
+    options = dict(setting.env_options)
+    for key, value in (("image_size", plan.image_size), ("dt", 1.0 / plan.fps)):
+        if key in options and not math.isclose(float(options[key]), value):
+            raise ValueError(f"in-domain corpus: the suite's env option {key} is {options[key]!r}, the corpus' "
+                             f"{value!r} (image_size, and dt = 1/fps); set the corpus block to match")
+        options[key] = value
+    return options
 
 
 def warmup_steps(plan: VideoPlan) -> int:

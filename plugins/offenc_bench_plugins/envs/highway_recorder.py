@@ -15,6 +15,8 @@ from offenc_bench_plugins.envs.corpus_recording import (
     corpus_routes,
     drive,
     hsv_colour,
+    in_domain_options,
+    in_domain_route,
     jitter,
     sample_road,
     warmup_steps,
@@ -111,21 +113,26 @@ def sample_highway_options(rng: np.random.Generator, image_size: int, fps: int) 
 
 
 def record_highway(plan: VideoPlan) -> Iterator[FrameRecord]:
-    """The ``highway`` env driven by :class:`LaneKeepingAutopilot` with a corpus appearance."""
+    """The ``highway`` env driven by :class:`LaneKeepingAutopilot` with a corpus appearance, or, for an
+    in-domain plan, in the suite's options and routes and the env's own look."""
     from offenc_bench_plugins.envs.highway import HighwayDrivingEnv
 
     rng = plan.rng
-    routes = corpus_routes()
-    route_file, route = routes[int(rng.integers(len(routes)))]
-    options = sample_highway_options(rng, plan.image_size, plan.fps)
-    biome, look = sample_appearance(rng)
+    if plan.in_domain is not None:  # the RL env itself: the suite's options and routes, its own look
+        route_file, route = in_domain_route(plan.in_domain, rng)
+        options, (biome, look) = in_domain_options(plan.in_domain, plan), (None, None)
+    else:
+        routes = corpus_routes()
+        route_file, route = routes[int(rng.integers(len(routes)))]
+        options = sample_highway_options(rng, plan.image_size, plan.fps)
+        biome, look = sample_appearance(rng)
     plan.meta.update(
         route_file=route_file,
         route_id=route.route_id,
         town=route.town,
         biome=biome,
         env_options=options,
-        appearance=look.as_dict(),
+        appearance=None if look is None else look.as_dict(),
     )
     warmup = warmup_steps(plan)
     env = HighwayDrivingEnv(routes=[route], max_steps=plan.frames + warmup, appearance=look, labels=True,
@@ -183,7 +190,7 @@ def _recorder() -> CorpusRecorder:
     from offenc_bench_plugins.envs.topdown_render import BOX_CLASSES
 
     return CorpusRecorder(record=record_highway, probe_units=PROBE_UNITS, box_classes=tuple(BOX_CLASSES),
-                          rl_appearance=_rl_appearance,
+                          rl_appearance=_rl_appearance, in_domain=True,
                           appearance_note="every video draws its own look and camera range, none the RL env's "
                                           "(rl_appearance, view 28 m ahead / 12 m behind)")
 
