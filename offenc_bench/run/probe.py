@@ -378,17 +378,23 @@ def run_probe(
     Returns the result's ``probe`` entry: the rule, the corpus, the targets' units, the clip and video
     counts, the bootstrap settings and per tap and target the held-out R^2 (``r2``, with the largest
     chosen ``ridge`` per tap), its interval (``ci``), the chosen strengths (``ridges``) and those at an end
-    of the grid (``ridge_at_edge``).
+    of the grid (``ridge_at_edge``); and ``diagnostics``, per tap the encoder returns, the feature
+    diagnostics of :mod:`offenc_bench.run.diagnostics` on the same clips (train and val together).
     """
+    from offenc_bench.run.diagnostics import tap_diagnostics
+
     probe = probe or load_probe_data(data, clips, image_size, frame_interval)
     train_x, test_x = encode(encoder, probe.train_clips), encode(encoder, probe.test_clips)
+    n, m = len(probe.train_y), len(probe.test_y)
+    # every tap, not only the probed one: a collapsed proj matters even on a board of fmap heads
+    diagnostics = tap_diagnostics({k: np.concatenate([train_x[k][:n], test_x[k][:m]]) for k in train_x},
+                                  np.concatenate([probe.train_videos, probe.test_videos]))
     if taps is not None:
         missing = sorted(set(taps) - set(train_x))
         if missing:
             raise ValueError(f"cannot probe taps {missing}: the encoder's probe features are {sorted(train_x)}")
         train_x, test_x = ({k: v for k, v in x.items() if k in taps} for x in (train_x, test_x))
-    n, m = len(probe.train_y), len(probe.test_y)
     scores = score_taps(label or f"encoder {type(encoder).__name__}", {k: v[:n] for k, v in train_x.items()},
                         probe.train_y, {k: v[:m] for k, v in test_x.items()}, probe.test_y, probe.train_videos,
                         probe.test_videos, counted=targets)
-    return probe_entry(data, probe, scores)
+    return {**probe_entry(data, probe, scores), "diagnostics": diagnostics}

@@ -46,8 +46,9 @@ SUPERVISED_LR = 2e-3
 SUPERVISED_SEED = 0
 #: The backbone width when neither the suite's encoder options nor the encoder say (a third-party encoder).
 DEFAULT_WIDTH = 16
-#: Bumped when what the references compute changes (a cache key field).
-VERSION = 1
+#: Bumped when what the references compute changes (a cache key field). 2: the untrained backbone's
+#: feature diagnostics (``untrained``).
+VERSION = 2
 
 
 def pixel_features(clips: torch.Tensor, size: int = PIXEL_SIZE) -> np.ndarray:
@@ -141,9 +142,19 @@ def reference_probes(
         train_y, {"pixels": np.concatenate([pixel_features(b) for b in probe.test_clips])}, test_y,
         train_videos, test_videos,
     )
+    from offenc_bench.plugins import get_registry
+    from offenc_bench.run.diagnostics import tap_diagnostics
+
+    untrained = get_registry().get("encoder", "random").build(width=width)
+    n, m = len(train_y), len(test_y)
+    train_f, test_f = encode(untrained, probe.train_clips), encode(untrained, probe.test_clips)
+    features = {k: np.concatenate([train_f[k][:n], test_f[k][:m]]) for k in train_f}
     references: dict[str, Any] = {
         "pixels": {"features": f"each frame of the clip area-averaged to {PIXEL_SIZE}x{PIXEL_SIZE} px, "
                                "flattened", **pixels},
+        "untrained": {"features": f"the `random` encoder of width {width} (seed 0, no training): the floor of "
+                                  "the feature diagnostics' collapse test",
+                      "diagnostics": tap_diagnostics(features, np.concatenate([train_videos, test_videos]))},
     }
     if steps == 0:
         return references

@@ -601,6 +601,7 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     ``frame_interval`` seconds apart: the env's step, the RL frame stack's time scale.
     """
     from offenc_bench.data import open_source
+    from offenc_bench.run.diagnostics import VERSION as DIAGNOSTICS_VERSION
     from offenc_bench.run.probe import PROBE_TARGETS, RESAMPLES, RIDGES, RULE, run_probe
     from offenc_bench.run.probe_references import cached_references, encoder_width
 
@@ -618,7 +619,7 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
                       "probe": spec.probe.model_dump(exclude={"supervised_steps"}, exclude_none=True), "rule": RULE,
                       "ridges": list(RIDGES), "targets": list(PROBE_TARGETS), "resamples": RESAMPLES,
-                      "data": fingerprint,
+                      "data": fingerprint, "diagnostics": DIAGNOSTICS_VERSION,
                       "image_size": image_size, "frame_interval": frame_interval, "tap": tap}, sort_keys=True)
     file = cache / f"{file_stem(spec.encoder.name)}-{tap}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():

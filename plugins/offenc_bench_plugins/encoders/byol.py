@@ -3,7 +3,9 @@
 Pretraining (``sampling="pair"``): a batch holds ``clips`` and ``positives``, two clips of the same
 video at different times (Feichtenhofer et al. 2021)::
 
-    online:  z = encoder(clips).proj        (the backbone and its proj MLP are BYOL's encoder + projector)
+    online:  z = encoder(clips).proj        (the backbone and its proj MLP are BYOL's encoder + projector:
+                                             Linear(C, C) -> BatchNorm1d -> ReLU -> Linear(C, D), the
+                                             standard BYOL projector; ``proj_norm: none`` drops the BN)
              p = predictor(z)               Linear(D, H) -> BatchNorm1d -> ReLU -> Linear(H, D)
     target:  z' = target(positives).proj    no gradient; target = EMA of encoder (backbone + projector)
     loss   = || p/|p| - z'/|z'| ||^2 = 2 - 2 cos(p, z')
@@ -16,8 +18,10 @@ normalised ``z`` over the batch: about ``1/sqrt(D)`` for well-spread features, 0
 one point, the failure BYOL's predictor and EMA target exist to prevent.
 
 Normalisation: ``norm`` defaults to ``"batch"`` (torchvision layout). BYOL has no negatives, so there is
-nothing for batch statistics to leak to; BatchNorm in the predictor helps keep the features from
-collapsing at the small batches of a CPU run. ``norm: group`` also works (Richemond et al. 2020).
+nothing for batch statistics to leak to; BatchNorm in the projector (``proj_norm: batch``, the default
+since 2026-12-24; a checkpoint written before loads without it) and the predictor helps keep the features
+from collapsing at the small batches of a CPU run: without it the top principal component of the
+published head board's ``proj`` held 75% of its variance. ``norm: group`` also works (Richemond et al. 2020).
 
 Horizontal flips are off (``hflip=False``): the two clips are augmented independently, and an encoder
 taught that a flipped clip is the same clip cannot tell a left curve from a right one.
@@ -52,7 +56,9 @@ from offenc_bench_plugins.encoders.resnet3d import build_resnet3d, feature_shape
 NAME = "byol"
 
 #: Backbone defaults of this plugin (below presets and the suite's options).
-DEFAULTS: dict[str, Any] = {"norm": "batch"}
+DEFAULTS: dict[str, Any] = {"norm": "batch", "proj_norm": "batch"}
+#: What a checkpoint written before the projector had BatchNorm (its options lack ``proj_norm``) was.
+LEGACY_PROJ_NORM = "none"
 
 #: Scheme options: EMA momentum of the target (the paper's 0.996 suits long runs; 0.99 keeps up in a
 #: short one), the predictor's hidden width (the paper's 4096 for D = 256; 4 x D here), and the
@@ -121,7 +127,11 @@ def build_objective(encoder: nn.Module, options: Mapping[str, Any]) -> BYOLObjec
 
 def build(checkpoint: Any = None, **options: Any) -> nn.Module:
     """A 3D-ResNet18 (BatchNorm by default); with ``checkpoint=PATH`` the weights of a byol checkpoint."""
-    return load_pretrained(checkpoint, NAME, options, lambda given, saved: build_resnet3d(given, {**DEFAULTS, **saved}))
+    def make(given: Mapping[str, Any], saved: Mapping[str, Any]) -> nn.Module:
+        legacy = {"proj_norm": LEGACY_PROJ_NORM} if saved and "proj_norm" not in saved else {}
+        return build_resnet3d(given, {**DEFAULTS, **legacy, **saved})
+
+    return load_pretrained(checkpoint, NAME, options, make)
 
 
 @hookimpl

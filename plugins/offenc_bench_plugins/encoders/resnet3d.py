@@ -13,7 +13,8 @@ Layout (``w`` = ``width``)::
     stage 3  2 x BasicBlock(4w),  stride 2
     stage 4  2 x BasicBlock(8w),  stride 2                              -> fmap (8w, T', H', W')
     [out     Conv3d 1x1x1 to ``out_channels`` + norm + ReLU]              -> fmap (out_channels, ...)
-    proj     global average of fmap -> Linear(C, C) -> ReLU -> Linear(C, proj_dim)   -> proj (proj_dim,)
+    proj     global average of fmap -> Linear(C, C) [+ BatchNorm1d] -> ReLU -> Linear(C, proj_dim)
+                                                                                      -> proj (proj_dim,)
              (the projector MoCo and BYOL train; schemes that train none drop it: fmap only)
 
 With T = 4 the time axis goes 4 -> 4 -> 2 -> 1 -> 1. At 128 px: ``width=64`` gives fmap (512, 1, 8, 8);
@@ -29,6 +30,8 @@ Options (all validated; an unknown option or a bad value raises ``ValueError`` n
 - ``out_channels`` (``None``): 1x1x1 conv (+ norm + ReLU) of fmap to this many channels; ``None`` keeps
   ``8 * width``.
 - ``proj_dim`` (128): size of the ``proj`` vector (MoCo v2's projection size).
+- ``proj_norm`` (``"none"``): ``"batch"`` puts a BatchNorm1d after the projector's hidden layer, as
+  BYOL's and SimCLR's projectors have (the ``byol`` plugin's default); ``"none"`` is MoCo v2's MLP.
 - ``norm`` (the plugin's default: ``random`` batch, ``e2e`` group): ``"batch"`` (BatchNorm3d) or
   ``"group"`` (GroupNorm, per sample: see :func:`group_count`).
 - ``seed`` (0): seed of the He init, drawn from its own generator so the global RNG is untouched;
@@ -64,6 +67,7 @@ DEFAULTS: dict[str, Any] = {
     "maxpool": False,
     "out_channels": None,
     "proj_dim": 128,
+    "proj_norm": "none",
     "norm": "batch",
     "seed": 0,
 }
@@ -74,6 +78,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 NORMS = ("batch", "group")
+PROJ_NORMS = ("none", "batch")
 OPTIONS = ("preset", *DEFAULTS)
 
 #: What each backbone option allows (the defaults are :data:`DEFAULTS`, below a plugin's and a preset's).
@@ -82,6 +87,7 @@ TABLE: dict[str, Option] = {
     "maxpool": flag_option(DEFAULTS["maxpool"]),
     "out_channels": int_option(DEFAULTS["out_channels"], 1, nullable=True),
     "proj_dim": int_option(DEFAULTS["proj_dim"], 1),
+    "proj_norm": choice_option(DEFAULTS["proj_norm"], PROJ_NORMS),
     "norm": choice_option(DEFAULTS["norm"], NORMS),
     "seed": int_option(DEFAULTS["seed"], nullable=True),
 }
@@ -159,7 +165,8 @@ class ResNet3d(nn.Module):
     ``self.options`` holds the resolved options.
     """
 
-    def __init__(self, width: int, maxpool: bool, out_channels: int | None, proj_dim: int, norm: str) -> None:
+    def __init__(self, width: int, maxpool: bool, out_channels: int | None, proj_dim: int, norm: str,
+                 proj_norm: str = "none") -> None:
         super().__init__()
         self.normalize = Normalize()
         stem: list[nn.Module] = [
@@ -186,9 +193,10 @@ class ResNet3d(nn.Module):
             )
             in_ch = out_channels
         self.fmap_channels = in_ch
-        self.proj: nn.Module | None = nn.Sequential(
-            nn.Linear(in_ch, in_ch), nn.ReLU(inplace=True), nn.Linear(in_ch, proj_dim)
-        )
+        hidden: list[nn.Module] = [nn.Linear(in_ch, in_ch)]
+        if proj_norm == "batch":
+            hidden.append(nn.BatchNorm1d(in_ch))
+        self.proj: nn.Module | None = nn.Sequential(*hidden, nn.ReLU(inplace=True), nn.Linear(in_ch, proj_dim))
         self.options: dict[str, Any] = {}
 
     def drop_projection(self) -> None:
@@ -196,6 +204,7 @@ class ResNet3d(nn.Module):
         an untrained random map. The encoder then returns ``fmap`` only, and ``proj`` heads refuse it."""
         self.proj = None
         self.options.pop("proj_dim", None)
+        self.options.pop("proj_norm", None)
 
     def forward(self, clips: torch.Tensor) -> dict[str, torch.Tensor]:
         if clips.dim() != 5 or clips.shape[1] != 3:
@@ -245,6 +254,7 @@ def build_resnet3d(
             out_channels=resolved["out_channels"],
             proj_dim=resolved["proj_dim"],
             norm=resolved["norm"],
+            proj_norm=resolved["proj_norm"],
         )
     init_weights(model, None if seed is None else torch.Generator().manual_seed(seed))
     model.options = resolved
