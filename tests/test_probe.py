@@ -120,7 +120,10 @@ def test_zero_supervised_steps_leave_the_pixel_reference_alone(synthetic):
         yield
 
     references = reference_probes("synthetic", synthetic, width=8, image_size=32, steps=0, batches=no_batches())
-    assert set(references) == {"pixels"} and set(references["pixels"]["r2"]) == {"pixels"}
+    assert set(references) == {"pixels", "untrained"} and set(references["pixels"]["r2"]) == {"pixels"}
+    untrained = references["untrained"]["diagnostics"]  # the floor of the collapse test, on the same clips
+    assert set(untrained) == {"fmap", "proj"} and untrained["fmap"]["clips"] == len(synthetic.train_y) + len(
+        synthetic.test_y)
 
 
 def noise_target_data():
@@ -159,7 +162,8 @@ def test_a_target_the_suite_does_not_count_stays_in_the_table_but_out_of_the_sum
 
     values = probe_values(out)
     assert values["x"] == pytest.approx(np.mean([out["r2"]["x"][t] for t in counted]))
-    assert "x.road_offset" in values
+    assert "x.road_offset" not in values and values["x.road_offset.mean"] == 1.0  # the mean predictor's
+    assert values["x.mean"] == 0  # not counted, so the tap's mean holds no mean-predicted target
 
 
 def test_probe_targets_must_be_known_and_distinct():
@@ -239,7 +243,7 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     rows = [line.split(" | ")[0].lstrip("| ") for line in table.splitlines() if line.startswith("| ")][1:]
     assert rows == ["*supervised (reference)*", "random", "random", "*pixels (reference)*"]
     edges = [(tap, t) for tap, targets in probe["ridge_at_edge"].items() for t in targets]
-    assert table.count("(ridge max)") + table.count("(ridge min)") >= len(edges)
+    assert table.count("| mean") + table.count("(ridge min)") >= len(edges)  # the mean predictor: "mean"
 
 
 def test_a_missing_probe_corpus_fails_validation(tmp_path, capsys):
@@ -276,8 +280,11 @@ def test_the_probe_table_puts_encoders_between_the_references_and_marks_grid_edg
     assert [r["row"] for r in rows] == ["supervised (reference)", "new", "old", "pixels (reference)"]
     lines = probe_markdown(rows, {"lateral_offset": "px", "heading_error": "px"})
     assert "| *supervised (reference)* | fmap | 0.900 [0.800, 0.950] | 0.900 |" in lines
-    assert "| new | fmap | 0.400 [0.200, 0.500] | 0.400 [0.000, 1.000] (ridge max) |" in lines
-    assert "| old | fmap | -0.200 (ridge max) | -0.200 (ridge max) |" in lines
+    # a target at the grid's largest ridge is the mean predictor's: "mean", never its number
+    assert "| new | fmap | 0.400 [0.200, 0.500] | mean |" in lines
+    assert "| old | fmap | mean | mean |" in lines
+    assert not any("-0.200" in line for line in lines)
+    assert rows[1]["heading_error"] is None and rows[1]["heading_error_mean"] is True  # nor in the JSON rows
 
 
 def test_reference_rows_of_two_renders_are_named_by_the_encoders_that_carry_them():

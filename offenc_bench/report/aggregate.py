@@ -89,6 +89,7 @@ class Entry:
     scores: dict[str, Interval] = field(default_factory=dict)  # score_* IQMs, when records exist
     records: int = 0
     probe: dict[str, float] = field(default_factory=dict)  # tap or "tap.target" -> median R^2 over runs
+    probe_counted: dict[str, int] = field(default_factory=dict)  # tap -> targets its mean R^2 counts
     baseline: str | None = None
     improvement: Interval | None = None  # P(this > baseline with the same head)
     identical_to: list[str] = field(default_factory=list)  # entries whose curves equal this one's, seed by seed
@@ -159,19 +160,39 @@ def probe_tap(result: Mapping[str, Any]) -> str:
     return "proj" if str(result["head"]).startswith(LEGACY_PROJ_HEAD_PREFIXES) else "fmap"
 
 
+#: The ridge-grid end at which a probe predicts its training mean (``ridge_at_edge`` value).
+MEAN_PREDICTOR_EDGE = "largest"
+
+
+def mean_predicted(probe: Mapping[str, Any], tap: str) -> set[str]:
+    """The targets of ``tap`` whose chosen ridge is the grid's largest: the probe predicts their training
+    mean, so their R^2 is the mean predictor's, not the features' (probes without ``ridge_at_edge``: none)."""
+    edges = (probe.get("ridge_at_edge") or {}).get(tap) or {}
+    return {t for t, edge in edges.items() if edge == MEAN_PREDICTOR_EDGE}
+
+
 def probe_values(probe: dict[str, Any] | None) -> dict[str, float]:
     """``tap`` (mean R^2 over the counted targets: the probe's ``targets``, all for probes without it) and
-    ``tap.target`` values (every target) of one run's probe."""
+    ``tap.target`` values (every target) of one run's probe.
+
+    A target the probe could only predict by its training mean (:func:`mean_predicted`) scores 0 in the
+    tap's mean (the mean predictor's R^2 by definition, not its noisy held-out value) and has no
+    ``tap.target`` value: its key goes to ``tap.target.mean`` (1.0) instead, so no table prints the mean
+    predictor's number as an encoder's. ``tap.mean`` counts the tap's counted targets that were so.
+    """
     if not probe:
         return {}
     values = {}
     counted = probe.get("targets")
     for tap, targets in (probe.get("r2") or {}).items():
         numbers = {t: float(v) for t, v in targets.items() if t != "ridge"}
-        mean_of = [v for t, v in numbers.items() if counted is None or t in counted]
+        mean = mean_predicted(probe, tap)
+        mean_of = [0.0 if t in mean else v for t, v in numbers.items() if counted is None or t in counted]
         if mean_of:
             values[tap] = float(np.mean(mean_of))
-            values.update({f"{tap}.{t}": v for t, v in numbers.items()})
+            values[f"{tap}.mean"] = float(sum(1 for t in numbers if t in mean and (counted is None or t in counted)))
+            values.update({f"{tap}.{t}": v for t, v in numbers.items() if t not in mean})
+            values.update({f"{tap}.{t}.mean": 1.0 for t in numbers if t in mean})
     return values
 
 
@@ -239,6 +260,10 @@ def build_entry(suite: str, encoder: str, head: str, runs: Sequence[RunResult], 
     probes = [probe_values(r.probe) for r in runs if r.probe]
     for name in sorted({k for p in probes for k in p}):
         entry.probe[name] = median_over([p[name] for p in probes if name in p])
+    for run in (r for r in runs if r.probe):
+        counted = run.probe.get("targets")
+        for tap, targets in (run.probe.get("r2") or {}).items():
+            entry.probe_counted[tap] = len(counted) if counted else len([t for t in targets if t != "ridge"])
     return entry
 
 

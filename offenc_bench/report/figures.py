@@ -426,7 +426,8 @@ def _probe_references(entries: Sequence[Entry]) -> dict[str, float]:
         for run in entry.runs:
             references = (run.probe or {}).get("references") or {}
             if references:
-                first_taps = {name: next(iter(ref["r2"].values())) for name, ref in references.items()}
+                first_taps = {name: next(iter(ref["r2"].values())) for name, ref in references.items()
+                              if "r2" in ref}  # not the untrained backbone's diagnostics
                 return {name: float(np.mean([v for k, v in scores.items() if k != "ridge"]))
                         for name, scores in first_taps.items()}
     return {}

@@ -23,7 +23,7 @@ from offenc_bench.report.aggregate import Entry
 
 #: Reference rows: the key under ``probe.references`` -> the row's name and its place (0 top, 2 bottom).
 REFERENCES = {"supervised": ("supervised (reference)", 0), "pixels": ("pixels (reference)", 2)}
-EDGE_MARKS = {"largest": "ridge max", "smallest": "ridge min"}
+EDGE_MARKS = {"largest": "ridge max in some probes", "smallest": "ridge min"}
 #: The largest ridge strength of the grid probes without ``ridge_at_edge`` were chosen from.
 LEGACY_LARGEST_RIDGE = 1e4
 
@@ -44,6 +44,9 @@ def _row(suite: str, name: str, tap: str, kind: str, probes: Sequence[dict[str, 
         row[f"{target}_high"] = _median([c[1] if c else None for c in cis])
         edges = {_edge(p, tap, target) for p in probes} - {None}
         row[f"{target}_edge"] = " ".join(sorted(edges)) or None
+        if all(_edge(p, tap, target) == "largest" for p in probes):  # the mean predictor's: no number
+            row[f"{target}_mean"] = True
+            row[target] = row[f"{target}_low"] = row[f"{target}_high"] = None
     return row
 
 
@@ -66,37 +69,66 @@ def probe_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
     per target. Empty when no result has a probe."""
     rows: list[dict[str, Any]] = []
     for suite in sorted({e.suite for e in entries}):
-        by_encoder: dict[str, list[dict[str, Any]]] = {}
-        for entry in (e for e in entries if e.suite == suite):
-            by_encoder.setdefault(entry.encoder, []).extend(r.probe for r in entry.runs if r.probe)
-        # reference key -> its distinct values -> (the value, how many runs of each encoder carry it)
-        references: dict[str, dict[str, tuple[dict[str, Any], Counter[str]]]] = {}
-        encoder_rows = []
-        for encoder, probes in sorted(by_encoder.items()):
-            probes = _distinct([{k: v for k, v in p.items() if k != "references"} for p in probes])
-            if not probes:
-                continue
-            for p in by_encoder[encoder]:
-                for key, reference in (p.get("references") or {}).items():
-                    found = references.setdefault(key, {})
-                    found.setdefault(json.dumps(reference, sort_keys=True), (reference, Counter()))[1][encoder] += 1
-            taps = sorted({tap for p in probes for tap in p["r2"]}, key=lambda t: (t != "proj", t))
-            encoder_rows += [_row(suite, encoder, tap, "encoder", [p for p in probes if tap in p["r2"]])
-                             for tap in taps]
-        counted = next((p.get("targets") for ps in by_encoder.values() for p in ps if p.get("targets")), None)
-        encoder_rows.sort(key=lambda r: -np.mean([v for k, v in r.items() if k in _targets(r) and v is not None
-                                                  and (counted is None or k in counted)] or [-np.inf]))
-        top, bottom = [], []
-        for key, found in references.items():
-            name, place = REFERENCES.get(key, (f"{key} (reference)", 2))
-            rows_of_reference = list(found.values())
-            for (reference, _), label in zip(rows_of_reference, _reference_labels(rows_of_reference)):
-                made = [_row(suite, name + label, tap, "reference", [reference]) for tap in reference["r2"]]
-                (top if place == 0 else bottom).extend(made)
-        for row in top + encoder_rows + bottom:
-            row["counted"] = counted
-        rows += top + encoder_rows + bottom
+        for clips in CLIPS:
+            by_encoder: dict[str, list[dict[str, Any]]] = {}
+            for entry in (e for e in entries if e.suite == suite):
+                found = [probe for r in entry.runs if (probe := probe_of(r.probe, clips))]
+                if found:
+                    by_encoder.setdefault(entry.encoder, []).extend(found)
+            made = _suite_rows(suite, by_encoder)
+            for row in made:
+                row["clips"] = clips
+            rows += made
     return rows
+
+
+#: The two probes a result may carry, in table order: on clips of the suite's own env, and on held-out
+#: corpus videos of unseen looks (a result without an in-domain probe has only the latter).
+CLIPS = ("in-domain", "transfer")
+
+
+def probe_of(probe: dict[str, Any] | None, clips: str) -> dict[str, Any] | None:
+    """A result's ``in-domain`` or ``transfer`` probe: the result's ``probe`` is the in-domain one when its
+    ``kind`` says so (the transfer one then under ``transfer``), else the transfer one."""
+    if not probe:
+        return None
+    in_domain = probe.get("kind") == "in_domain"
+    if clips == "in-domain":
+        return probe if in_domain else None
+    return probe.get("transfer") if in_domain else probe
+
+
+def _suite_rows(suite: str, by_encoder: dict[str, list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """One suite's rows for one kind of probe: references above and below the encoders."""
+    # reference key -> its distinct values -> (the value, how many runs of each encoder carry it)
+    references: dict[str, dict[str, tuple[dict[str, Any], Counter[str]]]] = {}
+    encoder_rows = []
+    for encoder, probes in sorted(by_encoder.items()):
+        probes = _distinct([{k: v for k, v in p.items() if k not in ("references", "transfer")} for p in probes])
+        if not probes:
+            continue
+        for p in by_encoder[encoder]:
+            for key, reference in (p.get("references") or {}).items():
+                if "r2" not in reference:  # the untrained backbone: feature diagnostics only, no probe row
+                    continue
+                found = references.setdefault(key, {})
+                found.setdefault(json.dumps(reference, sort_keys=True), (reference, Counter()))[1][encoder] += 1
+        taps = sorted({tap for p in probes for tap in p["r2"]}, key=lambda t: (t != "proj", t))
+        encoder_rows += [_row(suite, encoder, tap, "encoder", [p for p in probes if tap in p["r2"]])
+                         for tap in taps]
+    counted = next((p.get("targets") for ps in by_encoder.values() for p in ps if p.get("targets")), None)
+    encoder_rows.sort(key=lambda r: -np.mean([v for k, v in r.items() if k in _targets(r) and v is not None
+                                              and (counted is None or k in counted)] or [-np.inf]))
+    top, bottom = [], []
+    for key, found in references.items():
+        name, place = REFERENCES.get(key, (f"{key} (reference)", 2))
+        rows_of_reference = list(found.values())
+        for (reference, _), label in zip(rows_of_reference, _reference_labels(rows_of_reference)):
+            made = [_row(suite, name + label, tap, "reference", [reference]) for tap in reference["r2"]]
+            (top if place == 0 else bottom).extend(made)
+    for row in top + encoder_rows + bottom:
+        row["counted"] = counted
+    return top + encoder_rows + bottom
 
 
 def _reference_labels(rows: Sequence[tuple[dict[str, Any], Counter[str]]]) -> list[str]:
@@ -124,11 +156,15 @@ def _targets(row: dict[str, Any]) -> list[str]:
 
 
 def _cell(row: dict[str, Any], target: str) -> str:
+    """``R^2 [low, high]``; ``mean`` alone where the probe predicted the training mean (its number is the
+    mean predictor's, never shown as an encoder's); ``(ridge min)`` marks the grid's other end."""
+    if row.get(f"{target}_mean"):
+        return "mean"
     value, low, high = row.get(target), row.get(f"{target}_low"), row.get(f"{target}_high")
     if value is None:
         return "n/a"
-    text = f"{value:.3f}" if low is None or high is None else f"{value:.3f} [{low:.3f}, {high:.3f}]"
     edges = (row.get(f"{target}_edge") or "").split()
+    text = f"{value:.3f}" if low is None or high is None else f"{value:.3f} [{low:.3f}, {high:.3f}]"
     return text + "".join(f" ({EDGE_MARKS.get(e, e)})" for e in edges)
 
 
@@ -142,8 +178,10 @@ def _header(rows: Sequence[dict[str, Any]], units: dict[str, str]) -> tuple[list
 
 _NOTE = ("Held-out R^2 [95% bootstrap interval over the held-out videos] per feature tap and target (unit in "
          "brackets), {references} "
-         "(ridge max): the penalty chosen for that target is the grid's largest, so the probe predicts about "
-         "the training mean and the R^2 says nothing about the features; (ridge min): the grid's smallest. "
+         "mean: the penalty chosen for that target is the grid's largest, so the probe predicts the training "
+         "mean and its R^2 says nothing about the features (no number is shown); (ridge max in some probes): "
+         "some of the row's probes did so; (ridge min): the grid's smallest. In-domain rows probe clips of the suite's "
+         "own env (held-out episodes); transfer rows, held-out corpus videos of looks never seen in training. "
          "Targets marked (not counted) are left out of the mean R^2 columns of the leaderboard by the suite's "
          "probe.targets (its header says why).")
 _BOTH = ("between two reference rows on the same clips: the backbone trained on the targets (above) and raw "
@@ -164,12 +202,13 @@ def probe_markdown(rows: Sequence[dict[str, Any]], units: dict[str, str] | None 
         return []
     targets, titles = _header(rows, units or {})
     suites = len({r["suite"] for r in rows}) > 1
-    head = ["suite"] * suites + ["row", "tap", *titles]
+    both = len({r.get("clips") for r in rows}) > 1
+    head = ["suite"] * suites + ["clips"] * both + ["row", "tap", *titles]
     lines = ["## Linear probe", "", probe_note(rows), "", "| " + " | ".join(head) + " |",
              "|" + "|".join(["---"] * (len(head) - len(titles)) + ["---:"] * len(titles)) + "|"]
     for r in rows:
         name = f"*{r['row']}*" if r["kind"] == "reference" else r["row"]
-        cells = [r["suite"]] * suites + [name, r["tap"], *(_cell(r, t) for t in targets)]
+        cells = [r["suite"]] * suites + [r.get("clips", "")] * both + [name, r["tap"], *(_cell(r, t) for t in targets)]
         lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return lines + [""]
 
@@ -179,12 +218,13 @@ def probe_html(rows: Sequence[dict[str, Any]], units: dict[str, str] | None = No
     if not rows:
         return ""
     targets, titles = _header(rows, units or {})
-    head = "".join(f'<th class="text">{html.escape(t)}</th>' for t in ("suite", "row", "tap")) + "".join(
+    keys = ("suite", "clips", "row", "tap") if len({r.get("clips") for r in rows}) > 1 else ("suite", "row", "tap")
+    head = "".join(f'<th class="text">{html.escape(t)}</th>' for t in keys) + "".join(
         f'<th class="num">{html.escape(t)}</th>' for t in titles)
     body = []
     for r in rows:
         style = ' style="font-style: italic"' if r["kind"] == "reference" else ""
-        cells = "".join(f'<td class="text">{html.escape(str(r[k]))}</td>' for k in ("suite", "row", "tap"))
+        cells = "".join(f'<td class="text">{html.escape(str(r.get(k, "")))}</td>' for k in keys)
         for target in targets:
             value, _, interval = _cell(r, target).partition(" [")
             rest = f' <span class="ci">[{html.escape(interval)}</span>' if interval else ""

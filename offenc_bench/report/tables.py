@@ -84,6 +84,8 @@ def flat_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
                 _put(row, f"{name}_iqm", e.scores.get(name))
         for key in probes:
             row[f"probe_{key.replace('.', '_')}"] = _number(e.probe.get(key))
+        for tap in (k for k in probes if "." not in k):
+            row[f"probe_{tap}_counted"] = e.probe_counted.get(tap)
         row["identical_curves"] = " ".join(e.identical_to) or None
         rows.append(row)
     return rows
@@ -183,8 +185,21 @@ def display_columns(rows: Sequence[dict[str, Any]], settings: Settings) -> list[
     # Mean R^2 over targets per tap; the per-target values are in the CSV and JSON.
     for key in (k for k in (rows[0] if rows else {}) if k.startswith("probe_") and k.count("_") == 1):
         title = f"probe R^2 {key.removeprefix('probe_')}"
-        columns.append(Column(title, lambda r, k=key: fmt(r[k], 3), lambda r, k=key: r[k]))
+        columns.append(Column(title, lambda r, k=key: probe_cell(r, k), lambda r, k=key: r[k]))
     return columns
+
+
+def probe_cell(row: dict[str, Any], key: str) -> str:
+    """A tap's mean probe R^2: ``mean`` when the probe predicted every counted target by its training mean
+    (no number of the mean predictor is shown as an encoder's), else the mean with how many of its targets
+    scored the mean predictor's 0 (see :func:`offenc_bench.report.aggregate.probe_values`)."""
+    value, mean = row.get(key), row.get(f"{key}_mean") or 0
+    if value is None:
+        return "n/a"
+    counted = row.get(f"{key}_counted")
+    if mean and counted and mean >= counted:
+        return "mean"
+    return fmt(value, 3) + (f" ({mean:g} mean)" if mean else "")
 
 
 # ------------------------------------------------------------------------------------------ metadata

@@ -321,20 +321,25 @@ def check_suite(
     if algorithm.validate is not None:
         _validate_algorithm_options(suite, spec, algorithm.validate)
     # fail now, not after the first run has trained (unless `run` is yet to render the probe's corpus)
-    if spec.probe is not None and not is_pending_data(suite, spec.probe_data):
+    probe_corpora = [] if spec.probe is None else [("data", spec.probe_data)]
+    if spec.probe_in_domain_data is not None:
+        probe_corpora.append(("in_domain", spec.probe_in_domain_data))
+    for field, folder in probe_corpora:
+        if is_pending_data(suite, folder):
+            continue
         from offenc_bench.data import open_source
 
         try:
-            probe_source = open_source(spec.probe_data)
+            probe_source = open_source(folder)
         except (OSError, ValueError) as err:
-            raise suite.error(("probe", "data"), f"{err}; render a corpus with `offenc-bench make-videos`") from None
+            raise suite.error(("probe", field), f"{err}; render a corpus with `offenc-bench make-videos`") from None
         if not probe_source.has_labels or "val" not in probe_source.splits:
-            raise suite.error(("probe", "data"), f"{spec.probe_data} is not a labelled corpus with a val split; "
+            raise suite.error(("probe", field), f"{folder} is not a labelled corpus with a val split; "
                                                  "render one with `offenc-bench make-videos` (2 videos or more)")
         try:  # probe clips on the RL frame stack's time scale
             clip_stride(probe_source, suite_frame_interval(suite, registry))
         except ValueError as err:
-            raise suite.error(("probe", "data"), str(err)) from None
+            raise suite.error(("probe", field), str(err)) from None
     found: dict[str, Any] = {"frame_shape": list(frame_shape), "encoders": {}, "features": {}, "pretrain": {}}
     plans = plan_suite_pretraining(suite, registry) if plans is None else plans
     for i, ref in enumerate(suite.config.encoders):
@@ -560,8 +565,15 @@ def execute_run(
     probe = None
     # after training: for e2e this probes the encoder the RL loss trained; a state encoder has no probe
     if spec.probe is not None and encoder_spec.observation == "frames":
-        probe = probe_encoder(spec, encoder, encoder_spec.trainable, int(probe_env.observation_space.shape[0]),
-                              Path(out) / PROBE_DIR, env_frame_interval(probe_env.metadata), head.tap)
+        size, interval = int(probe_env.observation_space.shape[0]), env_frame_interval(probe_env.metadata)
+        probe = probe_encoder(spec, encoder, encoder_spec.trainable, size, Path(out) / PROBE_DIR, interval,
+                              head.tap)
+        if spec.probe_in_domain_data is not None:
+            # the board's probe is the in-domain one (clips of the RL env itself, split by episode); the
+            # transfer probe (held-out videos of unseen looks) rides along under "transfer"
+            in_domain = probe_encoder(spec, encoder, encoder_spec.trainable, size, Path(out) / PROBE_DIR,
+                                      interval, head.tap, data=spec.probe_in_domain_data)
+            probe = {**in_domain, "kind": "in_domain", "transfer": {**probe, "kind": "transfer"}}
     result = build_result(
         run_id=run_id(spec),
         config=spec.resolved_config(),
@@ -588,9 +600,11 @@ def execute_run(
 
 
 def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, image_size: int,
-                  cache: Path, frame_interval: float | None = None, tap: str = "fmap") -> dict[str, Any]:
+                  cache: Path, frame_interval: float | None = None, tap: str = "fmap",
+                  data: str | None = None) -> dict[str, Any]:
     """The run's linear probe (:func:`offenc_bench.run.probe.run_probe`) of ``tap``, the feature tap its head
-    reads (a board of ``avg2d`` heads is not judged by a ``proj`` no head of it reads).
+    reads (a board of ``avg2d`` heads is not judged by a ``proj`` no head of it reads), on the corpus
+    ``data`` (default the suite's ``probe.data``; the in-domain probe passes ``probe.in_domain``).
 
     A frozen encoder is the same for every head and seed of its entry, so its probe of a tap is computed
     once and cached in ``cache`` under a hash of the encoder entry, its checkpoint, the tap, the probe
@@ -605,13 +619,14 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     from offenc_bench.run.probe import PROBE_TARGETS, RESAMPLES, RIDGES, RULE, run_probe
     from offenc_bench.run.probe_references import cached_references, encoder_width
 
-    fingerprint = open_source(spec.probe_data).fingerprint()
-    references = cached_references(spec.probe_data, spec.probe.clips, image_size,
+    data = data or spec.probe_data
+    fingerprint = open_source(data).fingerprint()
+    references = cached_references(data, spec.probe.clips, image_size,
                                    encoder_width(spec.encoder.options, encoder), cache, fingerprint,
                                    steps=spec.probe.supervised_steps, frame_interval=frame_interval)
     label = f"encoder {spec.encoder.name}"
     if trainable:
-        return {**run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
+        return {**run_probe(encoder, data, spec.probe.clips, image_size, label=label,
                             frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap]),
                 "references": references}
     # what the encoder's probe depends on: not supervised_steps (that is the reference rows'), but the
@@ -624,7 +639,7 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     file = cache / f"{file_stem(spec.encoder.name)}-{tap}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():
         return {**json.loads(file.read_text()), "references": references}
-    probe = run_probe(encoder, spec.probe_data, spec.probe.clips, image_size, label=label,
+    probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
                       frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
     write_json_atomic(file, probe)
     return {**probe, "references": references}

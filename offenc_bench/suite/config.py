@@ -207,6 +207,10 @@ class ProbeConfig(_Strict):
                                   "supervised row, the raw-pixel reference alone")
     targets: list[str] | None = Field(None, min_length=1, description="the targets the probe's summary counts "
                                       "(mean R^2, ridge, warnings); default all of offenc_bench.run.probe.PROBE_TARGETS")
+    in_domain: str | None = Field(None, description="an in-domain corpus folder (a corpus block with in_domain: "
+                                  "true): the same probe on clips of the suite's own env, split by episode; the "
+                                  "result's probe is then this one (what the leaderboard reads) and the probe of "
+                                  "`data` (the transfer probe) sits under its `transfer` key")
 
     @field_validator("targets")
     @classmethod
@@ -414,6 +418,8 @@ class RunSpec:
     checkpoint_id: str | None = None
     probe: ProbeConfig | None = None
     probe_data: str | None = None
+    #: the probe's in-domain corpus (``probe.in_domain``, resolved), or None
+    probe_in_domain_data: str | None = None
     evaluation: EvaluationConfig = EvaluationConfig()
     suite_file: str | None = None
     exclude: tuple[ExcludeRule, ...] = ()
@@ -518,6 +524,8 @@ class Suite:
                 budget=Budget(c.budget.episodes, c.budget.env_steps),
                 probe=c.probe,
                 probe_data=str(self.path.parent / c.probe.data) if c.probe else None,
+                probe_in_domain_data=str(self.path.parent / c.probe.in_domain) if c.probe and c.probe.in_domain
+                else None,
                 evaluation=c.evaluation,
                 suite_file=str(self.path),
                 exclude=tuple(c.exclude),
