@@ -202,6 +202,7 @@ def make_videos(
     overwrite: bool = False,
     progress: bool = True,
     in_domain: InDomain | None = None,
+    looks: int | None = None,
 ) -> CorpusSummary:
     """Render ``hours`` of labelled driving video into ``out`` (layout in the module docstring).
 
@@ -218,6 +219,9 @@ def make_videos(
         progress: show a progress bar with frames/s.
         in_domain: record in the RL env's own setting (its options, look and routes) instead of a look per
             video: an in-domain corpus (:class:`~offenc_bench.data.recording.InDomain`).
+        looks: a pool of this many looks (appearance and camera mount), each shared by every video that
+            draws it (video ``i`` takes look ``i mod looks``), so that videos of one look are each other's
+            negatives and recognising the look does not solve a contrastive task; None: every video its own.
 
     Returns:
         a :class:`CorpusSummary`; open the corpus with :func:`offenc_bench.data.open_source`.
@@ -230,6 +234,10 @@ def make_videos(
     if in_domain is not None and not available[env].in_domain:
         raise ValueError(f"env {env!r}'s corpus recorder cannot record in the RL env's own setting "
                          "(in_domain); use a transfer corpus for it")
+    if looks is not None and (isinstance(looks, bool) or not isinstance(looks, int) or looks < 1):
+        raise ValueError(f"looks must be a positive integer (the size of the pool of shared looks), got {looks!r}")
+    if looks is not None and in_domain is not None:
+        raise ValueError("an in-domain corpus has the RL env's one look; looks is for transfer corpora")
     if not (isinstance(hours, (int, float)) and math.isfinite(hours) and hours > 0):
         raise ValueError(f"hours must be a positive number, got {hours!r}")
     if (
@@ -272,7 +280,11 @@ def make_videos(
             plan = VideoPlan(
                 name, min(per_video, total - done), image_size, fps, np.random.default_rng(video_seed),
                 in_domain=in_domain,
+                # the look's own stream: the same for every video of look k (a corpus' index, not its seed)
+                look_rng=None if looks is None else np.random.default_rng([seed, 1 << 20, index % looks]),
             )
+            if looks is not None:
+                plan.meta["look"] = index % looks
             plan.frames = max(plan.frames, min(min_frames, per_video))
             if done + plan.frames > total:  # a last video kept at its minimum length: the bar grows with it
                 bar.update(task, total=done + plan.frames)
@@ -347,6 +359,7 @@ def make_videos(
                            "episode of the RL env in its own look, camera and options, on the suite's routes",
         "rl_appearance": recorder.rl_appearance() if recorder.rl_appearance else None,
         **({} if in_domain is None else {"in_domain": in_domain.as_dict()}),
+        **({} if looks is None else {"looks": looks}),
         "videos": entries,
     }
     tmp = out / "corpus.json.tmp"
@@ -415,6 +428,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "bullet, or a third party's; default highway)")
     parser.add_argument("--video-seconds", type=float, default=60.0,
                         help=f"length of each video in s (default 60, at least {MIN_VIDEO_SECONDS:g})")
+    parser.add_argument("--looks", type=int, default=None,
+                        help="a pool of this many looks (appearance and camera mount) shared by the videos "
+                             "(default: every video its own look)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
 
 
@@ -452,6 +468,7 @@ def _render_from_args(args: argparse.Namespace) -> CorpusSummary:
         env=args.env,
         video_seconds=args.video_seconds,
         overwrite=args.overwrite,
+        looks=args.looks,
     )
 
 

@@ -81,6 +81,10 @@ class VideoPlan:
     meta: dict[str, Any] = field(default_factory=dict)
     ended: str = "length"
     in_domain: InDomain | None = None
+    #: A transfer corpus with a pool of shared looks (``make_videos(looks=N)``): the stream this video's
+    #: look (appearance and camera mount) is drawn from, the same for every video of that look; None: the
+    #: recorder draws the look from ``rng`` like the rest (a look of the video's own).
+    look_rng: np.random.Generator | None = None
 
 
 #: A recorder yields up to ``plan.frames`` records for one video, filling ``plan.meta`` and ``plan.ended``.

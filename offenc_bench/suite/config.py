@@ -43,10 +43,19 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from dataclasses import field as dataclass_field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from offenc_bench.contracts import Budget, RewardCoefficients
 from offenc_bench.plugins import PluginError, PluginRegistry, is_class_path, unknown_name_message
@@ -278,6 +287,9 @@ class CorpusConfig(_Strict):
     video_seconds: float = Field(60.0, ge=5, le=3600, description="length of each video (s)")
     seed: int = Field(0, ge=0)
     env: str = Field("highway", description="simulator that renders (see `offenc-bench make-videos --help`)")
+    looks: int | None = Field(None, ge=1, le=100_000, description="a transfer corpus' pool of looks (appearance "
+                              "and camera mount), each shared by many videos so that videos of one look are each "
+                              "other's negatives; null: every video a look of its own")
     in_domain: bool = Field(False, description="record in the suite's own RL env (its env options, look and "
                             "routes; env defaults to the suite's): the clips the in-domain probe and the "
                             "oracle control read. false: every video in a look of its own (transfer)")
@@ -317,6 +329,12 @@ class ControlRef(_Strict):
         return self
 
 
+#: Tags of the ``corpus`` union (one block or a list): pydantic puts them in error locations, which the
+#: suite's error messages leave out (``corpus.image_size``, ``corpus[1].fps``).
+_ONE_CORPUS, _CORPUS_LIST = "<one corpus block>", "<corpus list>"
+UNION_TAGS = frozenset({_ONE_CORPUS, _CORPUS_LIST})
+
+
 class SuiteConfig(_Strict):
     suite: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="suite name (used in directory names)")
     description: str = ""
@@ -332,8 +350,10 @@ class SuiteConfig(_Strict):
     num_envs: int = Field(10, gt=0, le=256)
     budget: BudgetConfig
     probe: ProbeConfig | None = None
-    corpus: CorpusConfig | list[CorpusConfig] | None = Field(
-        None, description="the corpus (or a list of corpora) `run` renders first")
+    corpus: Annotated[
+        Annotated[CorpusConfig, Tag(_ONE_CORPUS)] | Annotated[list[CorpusConfig], Tag(_CORPUS_LIST)],
+        Discriminator(lambda value: _CORPUS_LIST if isinstance(value, list) else _ONE_CORPUS),
+    ] | None = Field(None, description="the corpus (or a list of corpora) `run` renders first")
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     resources: ResourcesConfig | None = Field(None, description="per-run CPUs and GPUs (the Ray executor, "
                                               "torch threads); not part of run ids")
@@ -373,6 +393,9 @@ class SuiteConfig(_Strict):
         if len(set(dirs)) != len(dirs):
             raise ValueError(f"corpus: two blocks render into one folder ({dirs}); give each its own dir")
         for block in self.corpora:
+            if block.in_domain and block.looks is not None:
+                raise ValueError(f"corpus {block.dir!r}: an in_domain corpus has the RL env's own look; looks is for "
+                                 "transfer corpora (drop it)")
             if block.in_domain and block.env != self.env.name:
                 raise ValueError(f"corpus {block.dir!r}: an in_domain corpus is recorded by the suite's env "
                                  f"{self.env.name!r}, not {block.env!r}; drop its env field")
@@ -694,9 +717,10 @@ def load_suite(
     try:
         config = SuiteConfig.model_validate(data)
     except ValidationError as err:
-        problems = [
-            f"{_where(path, lines, e['loc'])}: {_field(e['loc'])}: {_describe(e)}" for e in err.errors()
-        ]
+        problems = []
+        for e in err.errors():
+            loc = tuple(part for part in e["loc"] if part not in UNION_TAGS)
+            problems.append(f"{_where(path, lines, loc)}: {_field(loc)}: {_describe(e)}")
         raise SuiteError("invalid suite:\n  " + "\n  ".join(problems)) from None
 
     def fail(loc: Sequence[str | int], message: str) -> SuiteError:

@@ -29,7 +29,7 @@ from offenc_bench.suite.config import CorpusConfig, Suite
 
 #: The ``corpus:`` fields compared with what ``corpus.json`` records (suite field -> corpus.json key).
 RECORDED_FIELDS = {"env": "env", "seed": "seed", "hours": "hours_requested", "image_size": "image_size",
-                   "fps": "fps", "video_seconds": "video_seconds"}
+                   "fps": "fps", "video_seconds": "video_seconds", "looks": "looks"}
 
 
 def _loc(suite: Suite, index: int, *field: str) -> tuple[str | int, ...]:
@@ -135,7 +135,7 @@ def ensure_corpus(suite: Suite, console: Console | None = None, progress: bool =
         try:
             summary = make_videos(folder, block.hours, image_size=block.image_size, fps=block.fps,
                                   seed=block.seed, env=block.env, video_seconds=block.video_seconds,
-                                  overwrite=partial, progress=progress,
+                                  overwrite=partial, progress=progress, looks=block.looks,
                                   in_domain=in_domain_setting(suite) if block.in_domain else None)
         except (ValueError, FileExistsError) as err:
             raise suite.error(_loc(suite, index), str(err)) from None

@@ -21,23 +21,36 @@ from offenc_bench_plugins.envs.corpus_recording import (
 )
 
 
-def sample_bullet_options(rng: np.random.Generator, image_size: int, fps: int) -> dict[str, Any]:
-    """Road, traffic and camera for one ``bullet`` video; the camera's mount differs from the RL env's
-    (1.6 m high, 90 degrees, pitched 4 degrees down)."""
+def sample_mount(rng: np.random.Generator) -> dict[str, float]:
+    """A camera mount unlike the RL env's (1.6 m high, 90 degrees, pitched 4 degrees down): narrower or
+    wider, lower or higher, never its mount."""
     return {
-        **sample_road(rng, image_size),
-        "parked": round(float(rng.uniform(0.0, 8.0)), 3),
-        "roadside": round(float(rng.uniform(0.4, 2.0)), 3),
-        "speed": round(float(rng.uniform(6.0, 14.0)), 3),
-        "dt": 1.0 / fps,
-        # Narrower or wider than the RL camera, lower or higher: never its mount.
         "fov": round(float(rng.uniform(70.0, 85.0) if rng.random() < 0.5 else rng.uniform(95.0, 110.0)), 3),
         "camera_height": round(
             float(rng.uniform(1.2, 1.45) if rng.random() < 0.5 else rng.uniform(1.75, 2.4)), 3
         ),
         "camera_pitch": round(float(rng.uniform(0.0, 10.0)), 3),
-        "spawn_jitter": round(float(rng.uniform(0.3, 1.5)), 3),  # some start off-centre and turned
     }
+
+
+def sample_bullet_options(rng: np.random.Generator, image_size: int, fps: int,
+                          look_rng: np.random.Generator | None = None) -> dict[str, Any]:
+    """Road, traffic and camera for one ``bullet`` video; the camera's mount (:func:`sample_mount`) is
+    drawn from ``look_rng`` when the video's look is a shared one, else from ``rng`` in the same order as
+    always (so a corpus without shared looks renders the same bytes as before they existed)."""
+    options = {
+        **sample_road(rng, image_size),
+        "parked": round(float(rng.uniform(0.0, 8.0)), 3),
+        "roadside": round(float(rng.uniform(0.4, 2.0)), 3),
+        "speed": round(float(rng.uniform(6.0, 14.0)), 3),
+        "dt": 1.0 / fps,
+    }
+    if look_rng is None:
+        options.update(sample_mount(rng))
+    options["spawn_jitter"] = round(float(rng.uniform(0.3, 1.5)), 3)  # some start off-centre and turned
+    if look_rng is not None:
+        options.update(sample_mount(look_rng))
+    return options
 
 
 def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
@@ -59,8 +72,8 @@ def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
     else:
         routes = corpus_routes()
         route_file, route = routes[int(rng.integers(len(routes)))]
-        options = sample_bullet_options(rng, plan.image_size, plan.fps)
-        look = sample_bullet_appearance(rng)
+        options = sample_bullet_options(rng, plan.image_size, plan.fps, plan.look_rng)
+        look = sample_bullet_appearance(plan.look_rng if plan.look_rng is not None else rng)
     plan.meta.update(
         route_file=route_file,
         route_id=route.route_id,

@@ -100,16 +100,21 @@ def sample_appearance(rng: np.random.Generator):
     return biome, look
 
 
-def sample_highway_options(rng: np.random.Generator, image_size: int, fps: int) -> dict[str, Any]:
-    """Road, traffic and camera for one video; the view range differs from the RL env's 28 m / 12 m."""
-    return {
+def sample_highway_options(rng: np.random.Generator, image_size: int, fps: int,
+                           look_rng: np.random.Generator | None = None) -> dict[str, Any]:
+    """Road, traffic and camera for one video; the view range differs from the RL env's 28 m / 12 m. A
+    shared look (``look_rng``) fixes the view range for all its videos; without one the draws keep their
+    old order (the same corpus bytes as before shared looks existed)."""
+    view = look_rng if look_rng is not None else rng
+    options = {
         **sample_road(rng, image_size),
         "speed": round(float(rng.uniform(6.0, 14.0)), 3),
         "dt": 1.0 / fps,
-        "view_ahead": round(float(rng.uniform(32.0, 44.0)), 3),
-        "view_behind": round(float(rng.uniform(6.0, 10.0)), 3),
-        "spawn_jitter": round(float(rng.uniform(0.3, 1.5)), 3),  # some start off-centre and turned
+        "view_ahead": round(float(view.uniform(32.0, 44.0)), 3),
+        "view_behind": round(float(view.uniform(6.0, 10.0)), 3),
     }
+    options["spawn_jitter"] = round(float(rng.uniform(0.3, 1.5)), 3)  # some start off-centre and turned
+    return options
 
 
 def record_highway(plan: VideoPlan) -> Iterator[FrameRecord]:
@@ -124,8 +129,8 @@ def record_highway(plan: VideoPlan) -> Iterator[FrameRecord]:
     else:
         routes = corpus_routes()
         route_file, route = routes[int(rng.integers(len(routes)))]
-        options = sample_highway_options(rng, plan.image_size, plan.fps)
-        biome, look = sample_appearance(rng)
+        options = sample_highway_options(rng, plan.image_size, plan.fps, plan.look_rng)
+        biome, look = sample_appearance(plan.look_rng if plan.look_rng is not None else rng)
     plan.meta.update(
         route_file=route_file,
         route_id=route.route_id,
