@@ -5,9 +5,14 @@
 # steering only; PPO batch 640, minibatch 128, 3 epochs, clip 0.1, adaptive KL penalty 0.3 (target
 # 0.03, x1.5 / x0.5), lambda 0.95, gamma 0.9, no entropy bonus, Adam lr 2e-5, He-normal init;
 # 1800 training episodes; 3 seeds; all six heads. These are the ppo plugin's defaults, and PPO follows
-# RLlib, which the paper used:
+# RLlib, which the paper used, in one release for every term: **Ray 2.9.0, its default (old) API stack**
+# (the paper names no release; 2.9 is of its time and its PPO is the one most users of that time ran):
 # - value loss clamp((V - R)^2, 0, 10): RLlib's vf_clip_param clamps the squared error (so a sample with
-#   |V - R| > 3.16 gives the critic no gradient), not PPO2's clip of the change in V;
+#   |V - R| > 3.16 gives the critic no gradient), not PPO2's clip of the change in V (Ray 1.10's rule:
+#   `value_clip_mode: ppo2`);
+# - the adaptive KL rule (x1.5 above twice the target, x0.5 below half of it, once per iteration) sees the
+#   mean KL over every SGD step of every epoch, as Ray 2.9's LearnerInfoBuilder averages them
+#   (`kl_statistic: all_steps`; Ray 2.40's new API stack adapts on the last minibatch's: `last_minibatch`);
 # - an actor with two linear outputs, mean and log-std of the steering (RLlib's DiagGaussian,
 #   free_log_std false), initial std 1 through the log-std bias; output-layer init gain 0.01 for the
 #   actor, 1 for the critic (RLlib's fcnet).

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from offenc_bench.run.diagnostics import collapse_warnings, feature_diagnostics
+from offenc_bench.results.diagnostics import collapse_warnings
+from offenc_bench.run.diagnostics import feature_diagnostics
 
 VIDEOS = np.repeat(np.arange(10), 20)  # 10 videos of 20 clips
 
@@ -43,3 +44,30 @@ def test_dead_units_are_counted_and_left_out_of_the_shares():
     assert constant["dead_units"] == 1.0 and constant["participation_ratio"] == 0.0
     with pytest.raises(ValueError, match="one video id each"):
         feature_diagnostics(x, VIDEOS[:10])
+
+
+def test_the_report_table_flags_a_collapsed_checkpoint_against_the_untrained_backbone():
+    from types import SimpleNamespace
+
+    from offenc_bench.report.diagnostics_table import diagnostics_markdown, diagnostics_rows
+
+    rng = np.random.default_rng(3)
+    spread = feature_diagnostics(rng.normal(size=(200, 8)), VIDEOS)
+    line = feature_diagnostics(rng.normal(size=(200, 1)) @ rng.normal(size=(1, 8)), VIDEOS)
+    untrained = {"untrained": {"diagnostics": {"proj": spread}}}
+
+    def run(diagnostics, kind=None):
+        probe = {"r2": {}, "diagnostics": {"proj": diagnostics}, "references": untrained}
+        if kind:  # an in-domain probe carries the transfer one under "transfer"
+            probe = {**probe, "kind": kind, "transfer": {**probe, "diagnostics": {"proj": spread}}}
+        return SimpleNamespace(probe=probe)
+
+    entries = [SimpleNamespace(suite="s", encoder="byol", runs=[run(line, "in_domain")]),
+               SimpleNamespace(suite="s", encoder="random", runs=[run(spread)])]
+    rows = diagnostics_rows(entries)
+    assert [(r["clips"], r["encoder"]) for r in rows] == [("in-domain", "byol"), ("transfer", "byol"),
+                                                          ("transfer", "random")]
+    assert rows[0]["collapse"] and not rows[1]["collapse"] and not rows[2]["collapse"]
+    text = "\n".join(diagnostics_markdown(rows))
+    assert text.count("COLLAPSED") == 2  # the caption's rule, and byol's in-domain row
+    assert rows[0]["untrained_participation_ratio"] == pytest.approx(spread["participation_ratio"])

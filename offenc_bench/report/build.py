@@ -26,6 +26,7 @@ from offenc_bench.report.load import (
     load_runs,
     read_result,
 )
+from offenc_bench.report.diagnostics_table import diagnostics_rows
 from offenc_bench.report.probe_table import probe_rows, probe_units
 from offenc_bench.report.resolution import resolution_rows
 from offenc_bench.report.tables import (
@@ -88,6 +89,7 @@ def build_report(
     verdicts = board_verdicts(entries, settings)
     meta["verdicts"] = [{"suite": v.suite, "valid": v.valid, "text": v.text} for v in verdicts]
     meta["probe_table"], meta["probe_units"] = probe_rows(entries), probe_units(entries)
+    meta["diagnostics_table"] = diagnostics_rows(entries)
     pairs, head_pairs = pairwise_improvements(entries, settings), pairwise_head_improvements(entries, settings)
     for kind, group in zip(COMPARISONS, (pairs, head_pairs), strict=True):
         meta[kind.key] = resolution_rows(group, rows, within=kind.within)

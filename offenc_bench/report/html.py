@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from offenc_bench.report.figures import Figure
+from offenc_bench.report.diagnostics_table import diagnostics_html
 from offenc_bench.report.probe_table import probe_html
 from offenc_bench.report.resolution import needed_text, resolution_caption
 from offenc_bench.report.tables import (
@@ -215,6 +216,7 @@ Click a column title to sort.</p>
 {issues}
 {table_html(rows, columns)}
 {probe_html(meta.get("probe_table") or [], meta.get("probe_units"))}
+{diagnostics_html(meta.get("diagnostics_table") or [])}
 <h2>Figures</h2>
 {"".join(_figure_html(f) for f in figures)}
 {_comparisons_html(pairs, head_pairs, meta)}

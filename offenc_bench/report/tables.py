@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 
 from offenc_bench.report.aggregate import Entry, Interval, Settings, rules
 from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
+from offenc_bench.report.diagnostics_table import diagnostics_markdown
 from offenc_bench.report.probe_table import probe_markdown
 from offenc_bench.report.resolution import needed_text, resolution_caption
 
@@ -413,6 +414,7 @@ def to_markdown(
                   "them cannot be detected. Rerun those runs to verify them.", ""]
     lines += markdown_table(rows, columns) + [""]
     lines += probe_markdown(meta.get("probe_table") or [], meta.get("probe_units"))
+    lines += diagnostics_markdown(meta.get("diagnostics_table") or [])
     lines += ["## Rules", ""]
     lines += [f"- **{name.replace('_', ' ')}**: {text}" for name, text in meta["rules"].items()]
     lines += ["", f"Settings: `{json.dumps(meta['settings'])}`", ""]

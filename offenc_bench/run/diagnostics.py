@@ -17,21 +17,19 @@ flattened, ``proj`` as is) on the probe's train and val clips together:
 * ``top_component_share``: the largest eigenvalue's share of the variance (same covariance).
 * ``dead_units``: the fraction of dimensions that do not vary over the clips (a ReLU that never fires).
 
-:func:`collapse_warnings` flags a checkpoint whose participation ratio is below an untrained backbone's of
-the same architecture on the same clips, or whose top component holds more than :data:`TOP_SHARE_LIMIT`.
+:func:`offenc_bench.results.diagnostics.collapse_warnings` (the rule a reader applies to the record) flags
+a checkpoint whose participation ratio is below an untrained backbone's of the same architecture on the
+same clips, or whose top component holds more than half the variance.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 
 #: Bumped when what the diagnostics compute changes (part of the probe cache keys).
 VERSION = 1
-#: A checkpoint whose top principal component holds more than this share of the variance has collapsed.
-TOP_SHARE_LIMIT = 0.5
 #: A dimension whose standard deviation over the clips is at most this (relative to the largest
 #: dimension's, and absolutely) is dead.
 DEAD_TOLERANCE = 1e-6
@@ -73,21 +71,3 @@ def feature_diagnostics(features: np.ndarray, videos: np.ndarray) -> dict[str, f
 def tap_diagnostics(taps: Mapping[str, np.ndarray], videos: np.ndarray) -> dict[str, dict[str, float | int]]:
     """:func:`feature_diagnostics` of every tap (``{"fmap": (N, ...), "proj": (N, D)}``)."""
     return {name: feature_diagnostics(value, videos) for name, value in taps.items()}
-
-
-def collapse_warnings(diagnostics: Mapping[str, Mapping[str, Any]],
-                      untrained: Mapping[str, Mapping[str, Any]] | None) -> list[str]:
-    """One line per tap that looks collapsed: a participation ratio below the untrained backbone's
-    (``untrained``: its diagnostics on the same clips; None skips that test) or a top component over
-    :data:`TOP_SHARE_LIMIT` of the variance."""
-    lines = []
-    for tap, values in diagnostics.items():
-        top, ratio = values.get("top_component_share"), values.get("participation_ratio")
-        reference = (untrained or {}).get(tap, {}).get("participation_ratio")
-        if top is not None and top > TOP_SHARE_LIMIT:
-            lines.append(f"{tap}: its top principal component holds {top:.0%} of the variance "
-                         f"(over {TOP_SHARE_LIMIT:.0%}: collapsed towards one direction)")
-        if ratio is not None and reference is not None and ratio < reference:
-            lines.append(f"{tap}: participation ratio {ratio:.1f}, below the untrained backbone's {reference:.1f} "
-                         "on the same clips (fewer effective dimensions than no training at all)")
-    return lines

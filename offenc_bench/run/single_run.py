@@ -626,9 +626,10 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
                                    steps=spec.probe.supervised_steps, frame_interval=frame_interval)
     label = f"encoder {spec.encoder.name}"
     if trainable:
-        return {**run_probe(encoder, data, spec.probe.clips, image_size, label=label,
-                            frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap]),
-                "references": references}
+        probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
+                          frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
+        _warn_collapse(label, probe, references)
+        return {**probe, "references": references}
     # what the encoder's probe depends on: not supervised_steps (that is the reference rows'), but the
     # probe's grid, targets and bootstrap, so a change to them is not served from an old cache file
     key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
@@ -641,8 +642,22 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
         return {**json.loads(file.read_text()), "references": references}
     probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
                       frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
+    _warn_collapse(label, probe, references)
     write_json_atomic(file, probe)
     return {**probe, "references": references}
+
+
+def _warn_collapse(label: str, probe: dict[str, Any], references: dict[str, Any]) -> None:
+    """One :class:`~offenc_bench.run.probe.ProbeWarning` per feature tap whose diagnostics look collapsed
+    (:func:`offenc_bench.results.diagnostics.collapse_warnings`), against the untrained backbone's."""
+    import warnings
+
+    from offenc_bench.results.diagnostics import collapse_warnings
+    from offenc_bench.run.probe import ProbeWarning
+
+    untrained = (references.get("untrained") or {}).get("diagnostics")
+    for line in collapse_warnings(probe.get("diagnostics") or {}, untrained):
+        warnings.warn(f"{label} looks collapsed on {probe.get('data')}: {line}", ProbeWarning, stacklevel=2)
 
 
 def reference_group(spec: RunSpec) -> str | None:
