@@ -147,6 +147,21 @@ def _parser() -> argparse.ArgumentParser:
     export.add_argument("--image-size", type=int, default=None,
                         help="input size in px (default: the size the checkpoint was trained at)")
 
+    curve = commands.add_parser(
+        "probe-curve", help="the linear probe of every pretraining snapshot of a checkpoint (budget evidence)",
+        description="Probe each snapshot a pretraining with `snapshot_every` kept (<checkpoint>.step-NNNNNN.pt) "
+                    "and the final checkpoint on one labelled corpus (an in-domain one for a pretraining "
+                    "budget), and write <checkpoint>.probe-curve.csv and .png: mean R^2 per tap against steps, "
+                    "with the feature diagnostics; says whether the curve has flattened.")
+    curve.add_argument("checkpoint", type=Path, help="encoder checkpoint (.pt) whose pretraining kept snapshots")
+    curve.add_argument("--data", type=Path, required=True, help="labelled corpus to probe on (make-videos / a suite's corpus)")
+    curve.add_argument("--clips", type=int, default=512, help="training clips of the probe (default 512)")
+    curve.add_argument("--image-size", type=int, default=None, help="clip size in px (default: the checkpoint's)")
+    curve.add_argument("--frame-interval", type=float, default=0.1,
+                       help="seconds between a clip's frames (default 0.1: the envs' step)")
+    curve.add_argument("--targets", nargs="+", default=None,
+                       help="the targets the mean R^2 counts (default all of them)")
+
     submit = commands.add_parser(
         "submit", help="check a third party's results and merge them into a published leaderboard",
         description="Check RESULTS (run directories written by `offenc-bench run`) against the leaderboard "
@@ -268,6 +283,10 @@ def _main(argv: Sequence[str] | None) -> int:
             return run_from_args(args)
         if args.command == "export-onnx":
             return _export_onnx(registry, args)
+        if args.command == "probe-curve":
+            from offenc_bench.run.probe_curve import command as probe_curve_command
+
+            return probe_curve_command(registry, args)
         if args.command == "report":
             return _report(args)
         if args.command == "submit":

@@ -100,6 +100,11 @@ class PretrainObjective(Protocol):
     # without it still satisfy it.
 
 
+#: Pretraining loop options that change how a run is kept, never its weights (``snapshot_every``): left out of
+#: a checkpoint's identity and of a run's encoder entry, so adding one keeps every id.
+IDENTITY_FREE_LOOP_OPTIONS = ("snapshot_every",)
+
+
 @dataclass(frozen=True)
 class PretrainScheme:
     """An offline learning scheme; an :class:`EncoderSpec` that has one can be pretrained.

@@ -91,3 +91,29 @@ def test_a_control_that_pretrains_gets_its_checkpoint_and_stays_a_control(tmp_pa
     assert len(oracle_runs) == 1 and oracle_runs[0].control and oracle_runs[0].checkpoint_id.startswith("oracle-")
     assert [runs[i].encoder.name for i in jobs[0].runs] == ["oracle"]
     assert all(r.checkpoint is None for r in runs if r.encoder.name != "oracle")
+
+
+def test_snapshots_and_the_probe_curve_of_a_pretraining(tmp_path):
+    """snapshot_every keeps step 0 and every N steps beside the checkpoint (the identity unchanged); the
+    probe curve probes each on a corpus and says whether it flattened."""
+    from offenc_bench.cli import main
+    from offenc_bench.data.corpus import make_videos
+    from offenc_bench.pretrain.checkpoints import read_encoder_checkpoint
+    from offenc_bench.pretrain.loop import snapshots
+    from offenc_bench.run.probe_curve import flattened
+
+    make_videos(tmp_path / "c", 0.01, image_size=32, env="highway", video_seconds=5, progress=False)
+    common = ["pretrain", "--scheme", "vae", "--data", str(tmp_path / "c"), "--set", "steps=4", "--set",
+              "batch_size=4", "--set", "num_workers=0", "--set", "image_size=32", "--set", "width=4"]
+    assert main([*common, "--out", str(tmp_path / "vae.pt"), "--set", "snapshot_every=2"]) == 0
+    assert main([*common, "--out", str(tmp_path / "plain.pt")]) == 0
+    assert [s for s, _ in snapshots(tmp_path / "vae.pt")] == [0, 2] and not snapshots(tmp_path / "plain.pt")
+    with_snapshots, plain = (read_encoder_checkpoint(tmp_path / f) for f in ("vae.pt", "plain.pt"))
+    assert with_snapshots["config"] == plain["config"]  # keeping snapshots is not part of the recipe
+    assert main(["probe-curve", str(tmp_path / "vae.pt"), "--data", str(tmp_path / "c"), "--clips", "32"]) == 0
+    rows = (tmp_path / "vae.probe-curve.csv").read_text().splitlines()
+    assert rows[0].startswith("step,") and [r.split(",")[0] for r in rows[1:]] == ["0", "2", "4"]
+    assert (tmp_path / "vae.probe-curve.png").stat().st_size > 0
+    rising = [{"step": s, "fmap": v} for s, v in ((0, 0.0), (100, 0.1), (200, 0.3), (400, 0.5))]
+    assert flattened(rising, "fmap") is False
+    assert flattened([{**r, "fmap": min(r["fmap"], 0.3)} for r in rising], "fmap") is True

@@ -43,7 +43,7 @@ import torch
 from rich.console import Console
 from torch import nn
 
-from offenc_bench.contracts import EncoderSpec, PretrainScheme
+from offenc_bench.contracts import IDENTITY_FREE_LOOP_OPTIONS, EncoderSpec, PretrainScheme
 from offenc_bench.options import unknown_option
 from offenc_bench.pretrain.checkpoints import (
     LOSSES_CSV_SUFFIX,
@@ -91,6 +91,7 @@ class LoopConfig:
     optimizer: str = "adamw"
     grad_clip: float | None = None
     checkpoint_every: int = 200
+    snapshot_every: int | None = None
     seed: int = 0
     device: str = "auto"
     precision: str = "auto"
@@ -124,6 +125,9 @@ class LoopConfig:
         return self.warmup_steps
 
 
+#: Loop options that change how a run is kept, never its weights: left out of the checkpoint's identity.
+IDENTITY_FREE = IDENTITY_FREE_LOOP_OPTIONS
+
 #: name -> (kind, constraint, help). Kinds: int (constraint = minimum), float (">0" or ">=0"), str,
 #: choice (constraint = allowed values), mapping; a "?" suffix allows null.
 LOOP_FIELDS: dict[str, tuple[str, Any, str]] = {
@@ -135,6 +139,9 @@ LOOP_FIELDS: dict[str, tuple[str, Any, str]] = {
     "optimizer": ("choice", OPTIMIZERS, "adamw (default) or sgd (momentum 0.9, nesterov)"),
     "grad_clip": ("float?", ">0", "clip the global gradient norm to this (default null: no clipping)"),
     "checkpoint_every": ("int", 1, "write the resume state every this many steps (default 200)"),
+    "snapshot_every": ("int?", 1, "also keep an encoder checkpoint every this many steps and at step 0, "
+                                  "<out>.step-NNNNNN.pt, for `offenc-bench probe-curve` (default null: none; "
+                                  "not part of the checkpoint's identity)"),
     "seed": ("int", None, "seeds torch/numpy/random before the objective is built, and the data loader (0)"),
     "device": ("str", None, "auto (default: cuda when available, else cpu), cpu, cuda, cuda:1, ..."),
     "precision": ("choice", PRECISIONS, "auto (default: bf16 autocast on cuda if supported, else fp16 with "
@@ -539,6 +546,15 @@ def pretrain(
         }, state_path)
         history.write_csv(sidecar(out, LOSSES_CSV_SUFFIX))
 
+    def snapshot(step: int) -> None:
+        if cfg.snapshot_every and step % cfg.snapshot_every == 0 and not snapshot_path(out, step).exists():
+            save_atomic(encoder_checkpoint(
+                scheme=spec.name, encoder_options=resolved, scheme_options=options, config=config,
+                data_fingerprint=data_fingerprint, step=step, state_dict=encoder.state_dict(),
+                summary={"snapshot_of": out.name},
+            ), snapshot_path(out, step))
+
+    snapshot(start)  # step 0: the initialisation, where a probe-vs-steps curve starts
     autocast = (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else nullcontext())
     objective.train()
     clock = time.perf_counter()
@@ -582,6 +598,8 @@ def pretrain(
             bar.step(value, clips, now - tick)
             if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
                 save_state(step + 1, elapsed_before + now - clock)
+            if step + 1 < cfg.steps:
+                snapshot(step + 1)
 
     session = time.perf_counter() - clock
     losses = history.losses()
@@ -602,6 +620,23 @@ def pretrain(
     history.write_png(sidecar(out, LOSSES_PNG_SUFFIX), f"{spec.name}: {out.name}")
     state_path.unlink(missing_ok=True)
     return out
+
+
+def snapshot_path(out: str | Path, step: int) -> Path:
+    """Where the snapshot of step ``step`` of the checkpoint ``out`` is kept (``snapshot_every``)."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.step-{step:06d}{out.suffix}")
+
+
+def snapshots(out: str | Path) -> list[tuple[int, Path]]:
+    """``(step, path)`` of every snapshot of checkpoint ``out``, by step (the final checkpoint not included)."""
+    out = Path(out)
+    found = []
+    for path in out.parent.glob(f"{out.stem}.step-*{out.suffix}"):
+        step = path.name.removeprefix(f"{out.stem}.step-").removesuffix(out.suffix)
+        if step.isdigit():
+            found.append((int(step), path))
+    return sorted(found)
 
 
 # ------------------------------------------------------------------------- helpers for schemes
@@ -772,8 +807,10 @@ def plan_pretraining(
 
 def _run_config(cfg: LoopConfig, scheme: PretrainScheme, data_config: Mapping[str, Any] | None,
                 device: torch.device | None = None) -> dict[str, Any]:
-    """The checkpoint's ``config``: loop options, the scheme's sampling and flip rule, data settings."""
-    config = {**cfg.as_dict(), "sampling": scheme.sampling, "hflip": scheme.hflip, **(data_config or {})}
+    """The checkpoint's ``config``: loop options, the scheme's sampling and flip rule, data settings
+    (not ``snapshot_every``: keeping snapshots changes no weight, so it must not change the checkpoint's id)."""
+    loop = {k: v for k, v in cfg.as_dict().items() if k not in IDENTITY_FREE}
+    config = {**loop, "sampling": scheme.sampling, "hflip": scheme.hflip, **(data_config or {})}
     if device is not None:
         config["device"] = str(device)
     return config

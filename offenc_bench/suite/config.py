@@ -57,7 +57,7 @@ from pydantic import (
     model_validator,
 )
 
-from offenc_bench.contracts import Budget, RewardCoefficients
+from offenc_bench.contracts import IDENTITY_FREE_LOOP_OPTIONS, Budget, RewardCoefficients
 from offenc_bench.plugins import PluginError, PluginRegistry, is_class_path, unknown_name_message
 from offenc_bench.suite.routes import Route, RouteFileError, load_routes, resolve_route_file
 
@@ -164,8 +164,9 @@ class EncoderRef(PluginRef):
         data: dict[str, Any] = {"name": self.name, "options": self.options}
         if self.checkpoint is not None:
             data["checkpoint"] = self.checkpoint
-        if self.pretrain is not None:
-            data["pretrain"] = self.pretrain.model_dump()
+        if self.pretrain is not None:  # less what keeps no weight apart (snapshots), so adding it keeps ids
+            data["pretrain"] = {k: v for k, v in self.pretrain.model_dump().items()
+                                if k not in IDENTITY_FREE_LOOP_OPTIONS}
         if self.backend != "torch":
             data["backend"] = self.backend
         return data
