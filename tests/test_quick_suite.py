@@ -27,7 +27,9 @@ def test_quick_suite_learns_within_its_budget(tmp_path):
         # 256 training clips drawn from the corpus' 66 training videos; every one of its 21 held-out videos
         assert result["probe"]["videos"] == {"train": 64, "val": 21}
         assert set(result["probe"]["r2"]) == {"fmap"}  # the tap avg2d_s reads
-        assert set(result["probe"]["references"]) == {"pixels"}  # supervised_steps: 0, no supervised row
+        # supervised_steps: 0, no supervised row; the untrained backbone's feature diagnostics
+        assert set(result["probe"]["references"]) == {"pixels", "untrained"}
+        assert set(result["probe"]["diagnostics"]) == {"fmap", "proj"}
     # The state control learns within the budget: its last window of episodes (a third of them, at most
     # 100) is far better than its first (-32.0 -> -15.3 reward, 117 -> 301 steps per episode on 2026-12-22;
     # -32.7 -> -14.8 on the machine of 2026-12-15). The pixel rows are one seed each at a budget where they

@@ -1,4 +1,5 @@
-"""Render the CPU boards' corpus if it is missing and give it the manifest their checkpoints were trained with.
+"""Render a CPU board's corpora if missing and give the head board's corpus the manifest its checkpoints were
+trained with (a board whose first corpus has no pinned manifest here is rendered as it is).
 
     .venv/bin/python leaderboard/corpus/pin.py suites/encoder-board.yaml   (leaderboard/update.sh runs it)
 
@@ -49,6 +50,9 @@ def pin(suite_file: str) -> Path:
         ensure_corpus(suite)
     except SuiteError as err:  # a corpus folder rendered with other settings, a bad suite: one line
         raise SystemExit(str(err)) from None
+    if folder.name != PINNED.stem:  # a board whose corpus has no pinned manifest (the encoder board since 2026-12-24)
+        print(f"corpus: {folder} has no pinned manifest in {PINNED.parent}; rendered as it is")
+        return folder
     manifest = folder / "corpus.json"
     rendered, pinned = json.loads(manifest.read_text()), json.loads(PINNED.read_text())
     changed = sorted(k for k in set(rendered) | set(pinned)
