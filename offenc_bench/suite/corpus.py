@@ -129,7 +129,8 @@ def ensure_corpus(suite: Suite, console: Console | None = None, progress: bool =
         folder = suite.resolve_path(block.dir)
         partial = any((folder / name).exists() for name in ("videos", "labels"))
         what = "re-rendering an interrupted corpus" if partial else "rendering the suite's corpus"
-        kind = "in-domain (the suite's own env)" if block.in_domain else "transfer (a look per video)"
+        kind = ("in-domain (the suite's own env)" if block.in_domain else
+                f"transfer ({block.looks} shared looks)" if block.looks else "transfer (a look per video)")
         console.print(f"corpus: {what}: {block.hours:g} h at {block.image_size} px from {block.env}, {kind}, "
                       f"into {folder}", highlight=False)
         try:
