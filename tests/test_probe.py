@@ -330,3 +330,28 @@ def test_the_probe_caption_names_the_reference_rows_the_table_has():
     for probe, says in ((both, "between two reference rows"), (alone, "probe.supervised_steps is 0")):
         rows = probe_rows([SimpleNamespace(suite="s", encoder="e", runs=[SimpleNamespace(probe=probe)])])
         assert says in probe_markdown(rows)[2]
+
+
+def test_the_probe_feeds_the_encoder_on_its_own_device_and_reads_the_features_back_on_the_cpu():
+    """An encoder on another device (``meta`` standing in for a GPU): every batch the probe hands it must
+    be on that device; before, the probe fed it CPU batches and failed after the run had trained."""
+    import torch
+
+    from offenc_bench.run.probe import encode
+
+    class DeviceCheckingEncoder(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.register_buffer("anchor", torch.zeros(1, device="meta"))
+            self.seen: list[torch.device] = []
+
+        def forward(self, clips):
+            self.seen.append(clips.device)
+            if clips.device != self.anchor.device:
+                raise RuntimeError(f"input on {clips.device}, the model on {self.anchor.device}")
+            return {"fmap": torch.ones(clips.shape[0], 2, 1, 3, 3)}
+
+    encoder = DeviceCheckingEncoder()
+    features = encode(encoder, [torch.zeros(4, 3, 4, 8, 8), torch.zeros(2, 3, 4, 8, 8)])
+    assert [d.type for d in encoder.seen] == ["meta", "meta"]
+    assert features["fmap"].shape == (6, 18) and features["fmap"].dtype.name == "float64"

@@ -77,25 +77,35 @@ class ProbeWarning(UserWarning):
 
 
 def probe_features(taps: Mapping[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    """The probe inputs of the taps present: ``proj`` as is, ``fmap`` averaged over time, both flattened."""
+    """The probe inputs of the taps present: ``proj`` as is, ``fmap`` averaged over time, both flattened
+    (brought to the CPU: the encoder may run on a GPU)."""
     features = {}
     for name in PROBE_TAPS:
         if name in taps:
             value = taps[name].mean(dim=2) if name == "fmap" else taps[name]
-            features[name] = value.reshape(value.shape[0], -1).double().numpy()
+            features[name] = value.reshape(value.shape[0], -1).double().cpu().numpy()
     if not features:
         raise ValueError(f"the encoder returned taps {sorted(taps)}; the probe needs fmap (and reads proj "
                          "if present)")
     return features
 
 
+def model_device(module: torch.nn.Module) -> torch.device:
+    """Where a module's parameters (or buffers) live; the CPU for a module with neither."""
+    for tensor in (*module.parameters(), *module.buffers()):
+        return tensor.device
+    return torch.device("cpu")
+
+
 def encode(encoder: torch.nn.Module, clips: Iterable[torch.Tensor]) -> dict[str, np.ndarray]:
-    """Run a frozen encoder over batches of clips; concatenated probe features per tap."""
+    """Run a frozen encoder over batches of clips (each moved to the encoder's device); concatenated probe
+    features per tap, on the CPU."""
     parts: dict[str, list[np.ndarray]] = {}
     encoder.eval()
+    device = model_device(encoder)
     with torch.inference_mode():
         for batch in clips:
-            for name, value in probe_features(encoder(batch)).items():
+            for name, value in probe_features(encoder(batch.to(device))).items():
                 parts.setdefault(name, []).append(value)
     return {name: np.concatenate(values) for name, values in parts.items()}
 

@@ -97,10 +97,13 @@ def reference_backbone(width: int, seed: int = SUPERVISED_SEED) -> nn.Module:
 def train_supervised(
     data: str | Path, probe: ProbeData, width: int, image_size: int, steps: int | None = None,
     batch: int = SUPERVISED_BATCH, seed: int = SUPERVISED_SEED, batches: Iterator[dict[str, Any]] | None = None,
+    device: str | torch.device | None = None,
 ) -> nn.Module:
     """The backbone of ``width`` trained to regress the targets (standardised by the probe's training
     clips) from fresh clips of the corpus' train split (see the module docstring; ``batches``: other
-    labelled batches instead, with ``clips`` and ``probe_<target>``); returned in eval mode."""
+    labelled batches instead, with ``clips`` and ``probe_<target>``) on ``device`` (default the CPU);
+    returned in eval mode, on that device."""
+    device = torch.device(device or "cpu")
     steps = SUPERVISED_STEPS if steps is None else steps
     mean, std = probe.train_y.mean(0), np.maximum(probe.train_y.std(0), 1e-8)
     backbone = reference_backbone(width, seed)
@@ -109,6 +112,7 @@ def train_supervised(
     with torch.random.fork_rng(devices=[]):  # the read-out's init must not shift the run's random streams
         torch.manual_seed(seed)
         model = _Regressor(backbone, features, len(PROBE_TARGETS))
+    model.to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=SUPERVISED_LR, weight_decay=1e-4)
     warmup = max(1, steps // 10)
     schedule = torch.optim.lr_scheduler.LambdaLR(
@@ -118,8 +122,8 @@ def train_supervised(
     for _ in range(steps):
         sample = next(batches)
         y = np.column_stack([sample[f"probe_{t}"].numpy() for t in PROBE_TARGETS])
-        target = torch.as_tensor((y - mean) / std, dtype=torch.float32)
-        loss = nn.functional.mse_loss(model(sample["clips"]), target)
+        target = torch.as_tensor((y - mean) / std, dtype=torch.float32, device=device)
+        loss = nn.functional.mse_loss(model(sample["clips"].to(device)), target)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
@@ -129,7 +133,7 @@ def train_supervised(
 
 def reference_probes(
     data: str | Path, probe: ProbeData, width: int, image_size: int, steps: int | None = None,
-    batches: Iterator[dict[str, Any]] | None = None,
+    batches: Iterator[dict[str, Any]] | None = None, device: str | torch.device | None = None,
 ) -> dict[str, Any]:
     """Both reference rows on ``probe``'s clips (of the corpus ``data``), each ``{"features", "r2", "ci",
     "ridges", "ridge_at_edge"}`` like an encoder's probe (the supervised one also with ``width``, ``steps``;
@@ -158,7 +162,7 @@ def reference_probes(
     }
     if steps == 0:
         return references
-    model = train_supervised(data, probe, width, image_size, steps, batches=batches)
+    model = train_supervised(data, probe, width, image_size, steps, batches=batches, device=device)
     train_x, test_x = encode(model, probe.train_clips), encode(model, probe.test_clips)
     supervised = score_taps("the supervised reference", {"fmap": train_x["fmap"]}, train_y,
                             {"fmap": test_x["fmap"]}, test_y, train_videos, test_videos)
@@ -175,11 +179,12 @@ def reference_probes(
 
 def cached_references(
     data: str | Path, clips: int, image_size: int, width: int, cache: Path, fingerprint: str | None = None,
-    steps: int | None = None, frame_interval: float | None = None,
+    steps: int | None = None, frame_interval: float | None = None, device: str | torch.device | None = None,
 ) -> dict[str, Any]:
     """:func:`reference_probes` for a corpus, clip count, image size, width and supervised training steps
     (default :data:`SUPERVISED_STEPS`), computed once and cached in ``cache`` (``references-<hash>.json``)
-    under the corpus' fingerprint and those settings (``frame_interval``: see :func:`load_probe_data`)."""
+    under the corpus' fingerprint and those settings (``frame_interval``: see :func:`load_probe_data`;
+    ``device``: where the supervised reference trains, the run's device; not part of the key)."""
     steps = SUPERVISED_STEPS if steps is None else steps
     from offenc_bench.data import open_source
     from offenc_bench.run.identity import write_json_atomic
@@ -193,7 +198,7 @@ def cached_references(
     if file.is_file():
         return json.loads(file.read_text())
     probe = load_probe_data(data, clips, image_size, frame_interval)
-    references = reference_probes(data, probe, width, image_size, steps)
+    references = reference_probes(data, probe, width, image_size, steps, device=device)
     file.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(file, references)
     return references

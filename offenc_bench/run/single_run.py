@@ -567,12 +567,12 @@ def execute_run(
     if spec.probe is not None and encoder_spec.observation == "frames":
         size, interval = int(probe_env.observation_space.shape[0]), env_frame_interval(probe_env.metadata)
         probe = probe_encoder(spec, encoder, encoder_spec.trainable, size, Path(out) / PROBE_DIR, interval,
-                              head.tap)
+                              head.tap, device=device)
         if spec.probe_in_domain_data is not None:
             # the board's probe is the in-domain one (clips of the RL env itself, split by episode); the
             # transfer probe (held-out videos of unseen looks) rides along under "transfer"
             in_domain = probe_encoder(spec, encoder, encoder_spec.trainable, size, Path(out) / PROBE_DIR,
-                                      interval, head.tap, data=spec.probe_in_domain_data)
+                                      interval, head.tap, data=spec.probe_in_domain_data, device=device)
             probe = {**in_domain, "kind": "in_domain", "transfer": {**probe, "kind": "transfer"}}
     result = build_result(
         run_id=run_id(spec),
@@ -601,7 +601,7 @@ def execute_run(
 
 def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, image_size: int,
                   cache: Path, frame_interval: float | None = None, tap: str = "fmap",
-                  data: str | None = None) -> dict[str, Any]:
+                  data: str | None = None, device: str | torch.device | None = None) -> dict[str, Any]:
     """The run's linear probe (:func:`offenc_bench.run.probe.run_probe`) of ``tap``, the feature tap its head
     reads (a board of ``avg2d`` heads is not judged by a ``proj`` no head of it reads), on the corpus
     ``data`` (default the suite's ``probe.data``; the in-domain probe passes ``probe.in_domain``).
@@ -623,7 +623,8 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     fingerprint = open_source(data).fingerprint()
     references = cached_references(data, spec.probe.clips, image_size,
                                    encoder_width(spec.encoder.options, encoder), cache, fingerprint,
-                                   steps=spec.probe.supervised_steps, frame_interval=frame_interval)
+                                   steps=spec.probe.supervised_steps, frame_interval=frame_interval,
+                                   device=device)
     label = f"encoder {spec.encoder.name}"
     if trainable:
         probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
