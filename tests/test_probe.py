@@ -239,7 +239,9 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     assert references["supervised"]["width"] == 8 and references["supervised"]["steps"] == 3
     # the report's probe table: the encoder between its two reference rows, edges of the grid marked
     report = (tmp_path / "out" / "report" / "leaderboard.md").read_text()
-    table = report[report.index("## Linear probe"):report.index("## Rules")]
+    table = report[report.index("## Linear probe"):report.index("## Feature diagnostics")]
+    diagnostics = report[report.index("## Feature diagnostics"):report.index("## Rules")]
+    assert "| probe-tiny | transfer | random | proj |" in diagnostics  # every tap of the encoder, not only the probed one
     rows = [line.split(" | ")[0].lstrip("| ") for line in table.splitlines() if line.startswith("| ")][1:]
     assert rows == ["*supervised (reference)*", "random", "random", "*pixels (reference)*"]
     edges = [(tap, t) for tap, targets in probe["ridge_at_edge"].items() for t in targets]
