@@ -128,9 +128,12 @@ def command(registry: PluginRegistry, args: Any) -> int:
             f"PR {row[f'{tap}.participation_ratio']:.1f})" for tap in taps if row.get(tap) is not None))
     for tap in taps:
         flat = flattened(rows, tap)
-        state = {True: "flattened", False: "still rising", None: "too few points to say"}[flat]
-        print(f"{tap}: {state} (gain over the last {FLAT_WINDOW:.0%} of the steps "
-              f"{'<' if flat else '>='} {FLAT_GAIN:g} R^2)")
+        if flat is None:
+            print(f"{tap}: {len(rows)} point(s), too few to say whether the curve has flattened (keep snapshots "
+                  "with snapshot_every)")
+            continue
+        print(f"{tap}: {'flattened' if flat else 'still rising'} (gain over the last {FLAT_WINDOW:.0%} of the "
+              f"steps {'<' if flat else '>='} {FLAT_GAIN:g} R^2)")
     print(f"wrote {out_csv} and {out_png}")
     return 0
 
