@@ -357,3 +357,19 @@ def test_the_probe_feeds_the_encoder_on_its_own_device_and_reads_the_features_ba
     features = encode(encoder, [torch.zeros(4, 3, 4, 8, 8), torch.zeros(2, 3, 4, 8, 8)])
     assert [d.type for d in encoder.seen] == ["meta", "meta"]
     assert features["fmap"].shape == (6, 18) and features["fmap"].dtype.name == "float64"
+
+
+def test_a_row_of_several_probes_takes_its_number_from_those_that_did_not_predict_the_mean():
+    from types import SimpleNamespace
+
+    from offenc_bench.report.probe_table import probe_markdown, probe_rows
+
+    def probe(value, edge):
+        return {"r2": {"fmap": {"ridge": 1.0, "lateral_offset": value}},
+                "ridge_at_edge": {"fmap": {"lateral_offset": "largest"} if edge else {}}}
+
+    runs = [SimpleNamespace(probe=p) for p in (probe(0.2, False), probe(-0.01, True), probe(0.3, False))]
+    rows = probe_rows([SimpleNamespace(suite="s", encoder="e2e", runs=runs)])
+    assert rows[0]["lateral_offset"] == pytest.approx(0.25)  # median of 0.2 and 0.3, not of -0.01 too
+    assert rows[0]["lateral_offset_edge"] == "largest-some"  # board-sanity's "largest" means every probe did
+    assert "| e2e | fmap | 0.250 (mean in some probes) |" in probe_markdown(rows)

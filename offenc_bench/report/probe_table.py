@@ -23,7 +23,7 @@ from offenc_bench.report.aggregate import Entry
 
 #: Reference rows: the key under ``probe.references`` -> the row's name and its place (0 top, 2 bottom).
 REFERENCES = {"supervised": ("supervised (reference)", 0), "pixels": ("pixels (reference)", 2)}
-EDGE_MARKS = {"largest": "ridge max in some probes", "smallest": "ridge min"}
+EDGE_MARKS = {"largest-some": "mean in some probes", "smallest": "ridge min"}
 #: The largest ridge strength of the grid probes without ``ridge_at_edge`` were chosen from.
 LEGACY_LARGEST_RIDGE = 1e4
 
@@ -38,15 +38,19 @@ def _row(suite: str, name: str, tap: str, kind: str, probes: Sequence[dict[str, 
     row: dict[str, Any] = {"suite": suite, "row": name, "tap": tap, "kind": kind, "probes": len(probes)}
     targets = [t for t in probes[0]["r2"][tap] if t != "ridge"]
     for target in targets:
-        cis = [(p.get("ci") or {}).get(tap, {}).get(target) for p in probes]
-        row[target] = _median([p["r2"][tap].get(target) for p in probes])
+        # a probe that predicted this target by its training mean gives no number; the row's median is over
+        # the others, and with none left the cell reads "mean"
+        numbered = [p for p in probes if _edge(p, tap, target) != "largest"]
+        cis = [(p.get("ci") or {}).get(tap, {}).get(target) for p in numbered]
+        row[target] = _median([p["r2"][tap].get(target) for p in numbered])
         row[f"{target}_low"] = _median([c[0] if c else None for c in cis])
         row[f"{target}_high"] = _median([c[1] if c else None for c in cis])
         edges = {_edge(p, tap, target) for p in probes} - {None}
+        if numbered and "largest" in edges:
+            edges = (edges - {"largest"}) | {"largest-some"}
         row[f"{target}_edge"] = " ".join(sorted(edges)) or None
-        if all(_edge(p, tap, target) == "largest" for p in probes):  # the mean predictor's: no number
+        if not numbered:
             row[f"{target}_mean"] = True
-            row[target] = row[f"{target}_low"] = row[f"{target}_high"] = None
     return row
 
 
@@ -179,8 +183,8 @@ def _header(rows: Sequence[dict[str, Any]], units: dict[str, str]) -> tuple[list
 _NOTE = ("Held-out R^2 [95% bootstrap interval over the held-out videos] per feature tap and target (unit in "
          "brackets), {references} "
          "mean: the penalty chosen for that target is the grid's largest, so the probe predicts the training "
-         "mean and its R^2 says nothing about the features (no number is shown); (ridge max in some probes): "
-         "some of the row's probes did so; (ridge min): the grid's smallest. In-domain rows probe clips of the suite's "
+         "mean and its R^2 says nothing about the features (no number is shown); (mean in some probes): some of "
+         "the row's probes did so, and the number is the median of the others; (ridge min): the grid's smallest. In-domain rows probe clips of the suite's "
          "own env (held-out episodes); transfer rows, held-out corpus videos of looks never seen in training. "
          "Targets marked (not counted) are left out of the mean R^2 columns of the leaderboard by the suite's "
          "probe.targets (its header says why).")
