@@ -40,11 +40,12 @@ page() {
 # the boards' finished checkpoints (weights, not resume states) and their pretraining loss curves
 publish_checkpoints() {
   mkdir -p leaderboard/pretraining leaderboard/checkpoints
-  for curve in runs/leaderboard/checkpoints/*.losses.csv runs/leaderboard/checkpoints/*.losses.png; do
+  for curve in runs/leaderboard/checkpoints/*.losses.csv runs/leaderboard/checkpoints/*.losses.png \
+               runs/leaderboard/checkpoints/*.probe-curve.csv runs/leaderboard/checkpoints/*.probe-curve.png; do
     [ -f "$curve" ] && cp "$curve" leaderboard/pretraining/
   done
   for weights in runs/leaderboard/checkpoints/*.pt; do
-    case "$weights" in *.state.pt) continue ;; esac
+    case "$weights" in *.state.pt|*.step-*.pt) continue ;; esac  # resume states and snapshots stay local
     [ -f "$weights" ] && cp -n "$weights" leaderboard/checkpoints/
   done
   return 0
