@@ -50,12 +50,29 @@ publish_checkpoints() {
   done
   return 0
 }
+# the in-domain probe against pretraining steps of every finished checkpoint that kept snapshots
+# (`snapshot_every`), on the suite's in-domain corpus (`probe.in_domain`), unless its curve is there already
+probe_curves() {
+  local data
+  data=$(.venv/bin/python -c "import sys; from offenc_bench.suite.config import load_suite; s = load_suite(sys.argv[1]); \
+p = s.config.probe; print(s.resolve_path(p.in_domain) if p and p.in_domain else '')" "suites/$1.yaml")
+  [ -n "$data" ] || return 0
+  for weights in runs/leaderboard/checkpoints/*.pt; do
+    case "$weights" in *.state.pt|*.step-*.pt) continue ;; esac
+    local stem="${weights%.pt}"
+    ls "$stem".step-*.pt > /dev/null 2>&1 || continue
+    [ -f "$stem.probe-curve.csv" ] && continue
+    .venv/bin/offenc-bench probe-curve "$weights" --data "$data" --clips 512 \
+      --targets lateral_offset heading_error road_offset
+  done
+}
 for suite in "${boards[@]}"; do
   out=$(page "$suite")
   published="$out/runs/$suite"
   places=("$out/runs")
   [ -d "$out/submissions" ] && places+=("$out/submissions")
   if [ "$partial" = 1 ]; then
+    probe_curves "$suite"
     mkdir -p "$published"
     for dir in runs/leaderboard/"$suite"/*/; do
       [ -f "$dir/result.json" ] || continue
@@ -80,6 +97,7 @@ for suite in "${boards[@]}"; do
     [ -f "$weights" ] && cp -n "$weights" runs/leaderboard/checkpoints/
   done
   .venv/bin/offenc-bench run "suites/$suite.yaml" --out runs/leaderboard "${run_args[@]}"
+  probe_curves "$suite"
   publish_checkpoints
   fresh="$published.new"
   rm -rf "$fresh" && mkdir -p "$fresh"
