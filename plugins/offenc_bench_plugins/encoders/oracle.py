@@ -42,7 +42,7 @@ from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
 from offenc_bench.plugin_utils import STATE_GAP_CAP, PretrainScheme, load_pretrained, validate_options
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d
+from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_without_projection
 
 NAME = "oracle"
 #: This plugin's backbone defaults (below presets and the suite's options).
@@ -121,13 +121,8 @@ def build_objective(encoder: nn.Module, options: Mapping[str, Any]) -> OracleObj
 
 
 def _build(options: Mapping[str, Any], saved: Mapping[str, Any] | None = None) -> ResNet3d:
-    """The backbone without a projection; ``saved`` (a checkpoint's options) sits below."""
-    if "proj_dim" in options:
-        raise ValueError("oracle has no option 'proj_dim': its read-out is not a projection, so it has no proj "
-                         "tap; set 'out_channels' to change fmap's C")
-    backbone = build_resnet3d(options, {**DEFAULTS, **(saved or {})})
-    backbone.drop_projection()
-    return backbone
+    """The backbone without a projection (its read-out is not one); ``saved`` (a checkpoint's options) below."""
+    return build_without_projection(NAME, options, DEFAULTS, saved)
 
 
 def build(checkpoint: Any = None, **options: Any) -> nn.Module:

@@ -261,6 +261,20 @@ def build_resnet3d(
     return model
 
 
+def build_without_projection(
+    scheme: str, options: Mapping[str, Any], defaults: Mapping[str, Any], saved: Mapping[str, Any] | None = None
+) -> ResNet3d:
+    """The backbone of a scheme that trains no projection (DPC's aggregator, YOLOPv2's and the oracle's task
+    heads): ``fmap`` only, so the ``pro1d`` heads are refused on it; ``saved`` (a checkpoint's options)
+    sits below the plugin's ``defaults``. A ``proj_dim`` option is an error that says why."""
+    if "proj_dim" in options:
+        raise ValueError(f"{scheme} has no option 'proj_dim': it trains no projection, so it has no proj tap; "
+                         "set 'out_channels' to change fmap's C")
+    backbone = build_resnet3d(options, {**defaults, **(saved or {})})
+    backbone.drop_projection()  # an untrained random MLP would only add noise
+    return backbone
+
+
 def feature_shapes(
     module: nn.Module, image_size: int | tuple[int, int], frames: int = 4
 ) -> dict[str, tuple[int, ...]]:

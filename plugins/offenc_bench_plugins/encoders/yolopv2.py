@@ -66,7 +66,7 @@ from offenc_bench_plugins.encoders.multitask_heads import (
     segmentation_loss,
 )
 from offenc_bench_plugins.encoders.own_encoder import load_torchscript
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d
+from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_without_projection
 
 NAME = "yolopv2"
 
@@ -181,15 +181,8 @@ def build_objective(encoder: nn.Module, options: Mapping[str, Any]) -> YOLOPv2Ob
 
 
 def _build(options: Mapping[str, Any], saved: Mapping[str, Any] | None = None) -> ResNet3d:
-    """The backbone without a projection; ``saved`` (a checkpoint's options) sits below."""
-    if "proj_dim" in options:
-        raise ValueError(
-            "yolopv2 has no option 'proj_dim': it trains no projection, so it has no proj tap; "
-            "set 'out_channels' to change fmap's C"
-        )
-    backbone = build_resnet3d(options, {**DEFAULTS, **(saved or {})})
-    backbone.drop_projection()  # the heads train no projection; a random MLP would only add noise
-    return backbone
+    """The backbone without a projection (the heads train none); ``saved`` (a checkpoint's options) sits below."""
+    return build_without_projection(NAME, options, DEFAULTS, saved)
 
 
 def build(checkpoint: Any = None, torchscript: Any = None, **options: Any) -> nn.Module:
