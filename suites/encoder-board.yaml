@@ -2,8 +2,11 @@
 # 3 seeds, the state and oracle controls beside them. Its structure is suites/paper.yaml's; what it changes, so
 # every table says what it measured:
 # - env `bullet` (the paper's first-person view, our pybullet camera on the same routes) at 48 px instead of
-#   128 px; steering lock 0.35 rad instead of 0.785, initial policy std 0.3 instead of 1.0 and the PPO
-#   learning rate below instead of 2e-5 (chosen on the state control only, never on the ranked entries).
+#   128 px; steering lock 0.35 rad instead of 0.785, initial policy std 0.3 instead of 1.0 and PPO learning
+#   rate 3e-4 instead of 2e-5, chosen on the state control only, never on the ranked entries: over its last
+#   100 episodes at 100k env steps, seeds 0-2 on the AMD EPYC machine of 2026-12-24, 1e-3 (the previous
+#   board's) gave -11.8, -3.6, -6.3 (median -6.3, below the validity rule's -5; the previous board's 5 seeds
+#   -3.2, -17.8, -2.9, -3.8, -27.4) and 3e-4 gave -2.0, -8.4, -3.2 (median -3.2).
 # - budget 100,000 env steps per run (157 PPO iterations of 10 envs x 64 steps) instead of 1800 episodes
 #   (~700k steps), chosen from suites/budget.yaml's curves (leaderboard/README.md).
 # - a narrow 3D-ResNet18 (width 8, fmap (64, 1, 3, 3)) for every encoder, e2e included. 48 px and width 8 were
@@ -67,7 +70,7 @@ probe: {data: data/corpus-bullet-looks, in_domain: data/corpus-bullet-rl, clips:
 algorithm:
   name: ppo
   options:
-    learning_rate: 1.0e-3
+    learning_rate: 3.0e-4
     init_noise_std: 0.3
     tensorboard: false
 seeds: [0, 1, 2]
