@@ -170,7 +170,7 @@ def test_controls_run_every_seed_beside_the_matrix_and_are_checked(tmp_path):
         ("[{encoder: state, head: fc_s}, {encoder: state, head: fc_s}]", "state x fc_s is already a row"),
         ("[{encoder: random, head: avg1d_s}]", "random x avg1d_s is already a row"),
         ("[{encoder: stat, head: fc_s}]", "unknown encoder 'stat'"),
-        ("[{encoder: {name: moco, checkpoint: m.pt}, head: fc_s}]", "a control's encoder loads no weights"),
+        ("[{encoder: {name: moco, checkpoint: m.pt}, head: fc_s}]", "a control's encoder loads no checkpoint file"),
         ("[{encoder: state}]", "head"),
     ],
 )
