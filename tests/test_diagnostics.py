@@ -56,18 +56,20 @@ def test_the_report_table_flags_a_collapsed_checkpoint_against_the_untrained_bac
     line = feature_diagnostics(rng.normal(size=(200, 1)) @ rng.normal(size=(1, 8)), VIDEOS)
     untrained = {"untrained": {"diagnostics": {"proj": spread}}}
 
-    def run(diagnostics, kind=None):
+    def run(diagnostics, kind=None, checkpoint=None):
         probe = {"r2": {}, "diagnostics": {"proj": diagnostics}, "references": untrained}
         if kind:  # an in-domain probe carries the transfer one under "transfer"
             probe = {**probe, "kind": kind, "transfer": {**probe, "diagnostics": {"proj": spread}}}
-        return SimpleNamespace(probe=probe)
+        return SimpleNamespace(probe=probe, data={"provenance": {"encoder_checkpoint": checkpoint}})
 
-    entries = [SimpleNamespace(suite="s", encoder="byol", runs=[run(line, "in_domain")]),
-               SimpleNamespace(suite="s", encoder="random", runs=[run(spread)])]
+    entries = [SimpleNamespace(suite="s", encoder="byol", runs=[run(line, "in_domain", "byol-1")]),
+               SimpleNamespace(suite="s", encoder="random", runs=[run(spread)]),
+               SimpleNamespace(suite="s", encoder="untrained-line", runs=[run(line)])]
     rows = diagnostics_rows(entries)
     assert [(r["clips"], r["encoder"]) for r in rows] == [("in-domain", "byol"), ("transfer", "byol"),
-                                                          ("transfer", "random")]
+                                                          ("transfer", "random"), ("transfer", "untrained-line")]
     assert rows[0]["collapse"] and not rows[1]["collapse"] and not rows[2]["collapse"]
+    assert not rows[3]["collapse"]  # no checkpoint: an untrained encoder is the floor, not a collapse
     text = "\n".join(diagnostics_markdown(rows))
     assert text.count("COLLAPSED") == 2  # the caption's rule, and byol's in-domain row
     assert rows[0]["untrained_participation_ratio"] == pytest.approx(spread["participation_ratio"])

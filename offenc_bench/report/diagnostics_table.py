@@ -38,11 +38,14 @@ def diagnostics_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
     for suite in sorted({e.suite for e in entries}):
         for clips in CLIPS:
             by_encoder: dict[str, list[dict[str, Any]]] = {}
+            trained: set[str] = set()  # encoders whose runs loaded a checkpoint: only those can collapse
             for entry in (e for e in entries if e.suite == suite):
                 for run in entry.runs:
                     probe = probe_of(run.probe, clips)
                     if probe and probe.get("diagnostics"):
                         by_encoder.setdefault(entry.encoder, []).append(probe)
+                        if ((getattr(run, "data", None) or {}).get("provenance") or {}).get("encoder_checkpoint"):
+                            trained.add(entry.encoder)
             for encoder, probes in sorted(by_encoder.items()):
                 distinct = list({json.dumps([p["diagnostics"], _untrained(p)], sort_keys=True): p
                                  for p in probes}.values())
@@ -55,7 +58,7 @@ def diagnostics_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
                     row["untrained_participation_ratio"] = _median(untrained)
                     reference = ({tap: {"participation_ratio": row["untrained_participation_ratio"]}}
                                  if row["untrained_participation_ratio"] is not None else None)
-                    row["collapse"] = collapse_warnings({tap: row}, reference)
+                    row["collapse"] = collapse_warnings({tap: row}, reference) if encoder in trained else []
                     rows.append(row)
     return rows
 
@@ -77,7 +80,8 @@ NOTE = ("Feature diagnostics on the probe's clips (train and val together; the p
         "and heading vary inside every video). participation ratio: effective dimensions of the unscaled "
         "features, (sum l)^2 / sum l^2 over the covariance's eigenvalues, beside an untrained backbone's of the "
         "same width on the same clips (untrained PR). top component: the largest eigenvalue's share. "
-        "COLLAPSED: a participation ratio below the untrained backbone's, or a top component over 50%.")
+        "COLLAPSED (checkpoints only; an untrained encoder is the floor itself): a participation ratio below "
+        "the untrained backbone's, or a top component over 50%.")
 
 
 def diagnostics_markdown(rows: Sequence[dict[str, Any]]) -> list[str]:

@@ -643,7 +643,8 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
         return {**json.loads(file.read_text()), "references": references}
     probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
                       frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
-    _warn_collapse(label, probe, references)
+    if spec.checkpoint_id is not None:  # a checkpoint can collapse; an untrained encoder is the floor itself
+        _warn_collapse(label, probe, references)
     write_json_atomic(file, probe)
     return {**probe, "references": references}
 
