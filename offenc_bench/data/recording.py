@@ -86,6 +86,11 @@ class VideoPlan:
     #: recorder draws the look from ``rng`` like the rest (a look of the video's own).
     look_rng: np.random.Generator | None = None
 
+    @property
+    def look_stream(self) -> np.random.Generator:
+        """The stream a recorder draws the video's look from: the shared look's, else the video's own."""
+        return self.look_rng if self.look_rng is not None else self.rng
+
 
 #: A recorder yields up to ``plan.frames`` records for one video, filling ``plan.meta`` and ``plan.ended``.
 Recorder = Callable[[VideoPlan], Iterator[FrameRecord]]

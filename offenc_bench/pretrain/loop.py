@@ -125,9 +125,6 @@ class LoopConfig:
         return self.warmup_steps
 
 
-#: Loop options that change how a run is kept, never its weights: left out of the checkpoint's identity.
-IDENTITY_FREE = IDENTITY_FREE_LOOP_OPTIONS
-
 #: name -> (kind, constraint, help). Kinds: int (constraint = minimum), float (">0" or ">=0"), str,
 #: choice (constraint = allowed values), mapping; a "?" suffix allows null.
 LOOP_FIELDS: dict[str, tuple[str, Any, str]] = {
@@ -809,7 +806,7 @@ def _run_config(cfg: LoopConfig, scheme: PretrainScheme, data_config: Mapping[st
                 device: torch.device | None = None) -> dict[str, Any]:
     """The checkpoint's ``config``: loop options, the scheme's sampling and flip rule, data settings
     (not ``snapshot_every``: keeping snapshots changes no weight, so it must not change the checkpoint's id)."""
-    loop = {k: v for k, v in cfg.as_dict().items() if k not in IDENTITY_FREE}
+    loop = {k: v for k, v in cfg.as_dict().items() if k not in IDENTITY_FREE_LOOP_OPTIONS}
     config = {**loop, "sampling": scheme.sampling, "hflip": scheme.hflip, **(data_config or {})}
     if device is not None:
         config["device"] = str(device)

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.report.load import SCORE_FIELDS, RunResult
-from offenc_bench.results.probe_values import mean_predicted, probe_values  # noqa: F401 (re-exported)
 from offenc_bench.report.stats import (
     BOOTSTRAP_RESAMPLES,
     CONFIDENCE,
@@ -32,6 +31,7 @@ from offenc_bench.report.stats import (
     run_window,
     stratified_bootstrap_ci,
 )
+from offenc_bench.results.probe_values import probe_values
 
 #: The encoder the paper compares the offline-trained ones against (trained by the RL loss).
 END_TO_END = "e2e"
@@ -90,7 +90,6 @@ class Entry:
     scores: dict[str, Interval] = field(default_factory=dict)  # score_* IQMs, when records exist
     records: int = 0
     probe: dict[str, float] = field(default_factory=dict)  # tap or "tap.target" -> median R^2 over runs
-    probe_counted: dict[str, int] = field(default_factory=dict)  # tap -> targets its mean R^2 counts
     baseline: str | None = None
     improvement: Interval | None = None  # P(this > baseline with the same head)
     identical_to: list[str] = field(default_factory=list)  # entries whose curves equal this one's, seed by seed
@@ -225,10 +224,6 @@ def build_entry(suite: str, encoder: str, head: str, runs: Sequence[RunResult], 
     probes = [probe_values(r.probe) for r in runs if r.probe]
     for name in sorted({k for p in probes for k in p}):
         entry.probe[name] = median_over([p[name] for p in probes if name in p])
-    for run in (r for r in runs if r.probe):
-        counted = run.probe.get("targets")
-        for tap, targets in (run.probe.get("r2") or {}).items():
-            entry.probe_counted[tap] = len(counted) if counted else len([t for t in targets if t != "ridge"])
     return entry
 
 

@@ -4,7 +4,7 @@ backbone's (:mod:`offenc_bench.run.diagnostics`).
 A row is one suite x probe clips (in-domain, transfer) x encoder x feature tap: the share of the
 standardised variance between videos, the participation ratio (effective dimensions), the top principal
 component's share and the dead units, with the untrained backbone's participation ratio on the same clips
-and a collapse flag (:func:`~offenc_bench.run.diagnostics.collapse_warnings`). Where an encoder's runs
+and a collapse flag (:func:`~offenc_bench.results.diagnostics.collapse_warnings`), for checkpoints only. Where an encoder's runs
 carry different diagnostics (``e2e``, whose encoder each run trains), a cell is their median.
 """
 
@@ -53,7 +53,7 @@ def diagnostics_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
                     found = [p["diagnostics"][tap] for p in distinct if tap in p["diagnostics"]]
                     untrained = [(_untrained(p) or {}).get(tap, {}).get("participation_ratio") for p in distinct]
                     row = {"suite": suite, "clips": clips, "encoder": encoder, "tap": tap, "probes": len(found)}
-                    for key, _ in COLUMNS[:2] + COLUMNS[3:]:
+                    for key in (k for k, _ in COLUMNS if k != "untrained_participation_ratio"):
                         row[key] = _median([d.get(key) for d in found])
                     row["untrained_participation_ratio"] = _median(untrained)
                     reference = ({tap: {"participation_ratio": row["untrained_participation_ratio"]}}
@@ -65,6 +65,10 @@ def diagnostics_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
 
 def _untrained(probe: dict[str, Any]) -> dict[str, Any] | None:
     return ((probe.get("references") or {}).get("untrained") or {}).get("diagnostics")
+
+
+def _flag(row: dict[str, Any]) -> str:
+    return "COLLAPSED: " + "; ".join(row["collapse"]) if row["collapse"] else ""
 
 
 def _cell(row: dict[str, Any], key: str) -> str:
@@ -92,8 +96,7 @@ def diagnostics_markdown(rows: Sequence[dict[str, Any]]) -> list[str]:
     lines = ["## Feature diagnostics", "", NOTE, "", "| " + " | ".join(head) + " |",
              "|" + "|".join(["---"] * 4 + ["---:"] * len(COLUMNS) + ["---"]) + "|"]
     for r in rows:
-        flag = "COLLAPSED: " + "; ".join(r["collapse"]) if r["collapse"] else ""
-        cells = [r["suite"], r["clips"], r["encoder"], r["tap"], *(_cell(r, k) for k, _ in COLUMNS), flag]
+        cells = [r["suite"], r["clips"], r["encoder"], r["tap"], *(_cell(r, k) for k, _ in COLUMNS), _flag(r)]
         lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return lines + [""]
 
@@ -108,7 +111,6 @@ def diagnostics_html(rows: Sequence[dict[str, Any]]) -> str:
     for r in rows:
         cells = "".join(f'<td class="text">{html.escape(str(r[k]))}</td>' for k in ("suite", "clips", "encoder", "tap"))
         cells += "".join(f'<td class="num">{html.escape(_cell(r, k))}</td>' for k, _ in COLUMNS)
-        flag = "COLLAPSED: " + "; ".join(r["collapse"]) if r["collapse"] else ""
-        body.append(f'<tr>{cells}<td class="text">{html.escape(flag)}</td></tr>')
+        body.append(f'<tr>{cells}<td class="text">{html.escape(_flag(r))}</td></tr>')
     return (f'<h2>Feature diagnostics</h2><p class="meta">{html.escape(NOTE)}</p><div class="wrap">'
             f'<table id="diagnostics"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table></div>')

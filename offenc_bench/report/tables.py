@@ -85,8 +85,6 @@ def flat_rows(entries: Sequence[Entry]) -> list[dict[str, Any]]:
                 _put(row, f"{name}_iqm", e.scores.get(name))
         for key in probes:
             row[f"probe_{key.replace('.', '_')}"] = _number(e.probe.get(key))
-        for tap in (k for k in probes if "." not in k):
-            row[f"probe_{tap}_counted"] = e.probe_counted.get(tap)
         row["identical_curves"] = " ".join(e.identical_to) or None
         rows.append(row)
     return rows
@@ -193,7 +191,7 @@ def display_columns(rows: Sequence[dict[str, Any]], settings: Settings) -> list[
 def probe_cell(row: dict[str, Any], key: str) -> str:
     """A tap's mean probe R^2: ``mean`` when the probe predicted every counted target by its training mean
     (no number of the mean predictor is shown as an encoder's), else the mean with how many of its targets
-    scored the mean predictor's 0 (see :func:`offenc_bench.report.aggregate.probe_values`)."""
+    scored the mean predictor's 0 (see :func:`offenc_bench.results.probe_values.probe_values`)."""
     value, mean = row.get(key), row.get(f"{key}_mean") or 0
     if value is None:
         return "n/a"

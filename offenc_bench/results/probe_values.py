@@ -26,7 +26,8 @@ def probe_values(probe: dict[str, Any] | None) -> dict[str, float]:
     A target the probe could only predict by its training mean (:func:`mean_predicted`) scores 0 in the
     tap's mean (the mean predictor's R^2 by definition, not its noisy held-out value) and has no
     ``tap.target`` value: its key goes to ``tap.target.mean`` (1.0) instead, so no table prints the mean
-    predictor's number as an encoder's. ``tap.mean`` counts the tap's counted targets that were so.
+    predictor's number as an encoder's. ``tap.mean`` counts the tap's counted targets that were so, and
+    ``tap.counted`` how many targets the tap's mean counts.
     """
     if not probe:
         return {}
@@ -35,10 +36,11 @@ def probe_values(probe: dict[str, Any] | None) -> dict[str, float]:
     for tap, targets in (probe.get("r2") or {}).items():
         numbers = {t: float(v) for t, v in targets.items() if t != "ridge"}
         mean = mean_predicted(probe, tap)
-        mean_of = [0.0 if t in mean else v for t, v in numbers.items() if counted is None or t in counted]
-        if mean_of:
-            values[tap] = float(np.mean(mean_of))
-            values[f"{tap}.mean"] = float(sum(1 for t in numbers if t in mean and (counted is None or t in counted)))
+        counted_here = [t for t in numbers if counted is None or t in counted]
+        if counted_here:
+            values[tap] = float(np.mean([0.0 if t in mean else numbers[t] for t in counted_here]))
+            values[f"{tap}.mean"] = float(sum(1 for t in counted_here if t in mean))
+            values[f"{tap}.counted"] = float(len(counted_here))
             values.update({f"{tap}.{t}": v for t, v in numbers.items() if t not in mean})
             values.update({f"{tap}.{t}.mean": 1.0 for t in numbers if t in mean})
     return values

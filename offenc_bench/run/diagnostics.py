@@ -33,9 +33,6 @@ VERSION = 1
 #: A dimension whose standard deviation over the clips is at most this (relative to the largest
 #: dimension's, and absolutely) is dead.
 DEAD_TOLERANCE = 1e-6
-#: The keys :func:`feature_diagnostics` returns, in display order.
-FIELDS = ("between_video_share", "within_video_share", "participation_ratio", "top_component_share",
-          "dead_units", "dimensions", "clips", "videos")
 
 
 def feature_diagnostics(features: np.ndarray, videos: np.ndarray) -> dict[str, float | int]:

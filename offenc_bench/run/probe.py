@@ -374,6 +374,17 @@ def probe_entry(data: str | Path, probe: ProbeData, scores: Mapping[str, Any]) -
     }
 
 
+def clip_diagnostics(train_x: Mapping[str, np.ndarray], test_x: Mapping[str, np.ndarray],
+                     probe: ProbeData) -> dict[str, Any]:
+    """The feature diagnostics (:mod:`offenc_bench.run.diagnostics`) of every tap of an encoder's probe
+    features on ``probe``'s train and val clips together."""
+    from offenc_bench.run.diagnostics import tap_diagnostics
+
+    n, m = len(probe.train_y), len(probe.test_y)
+    return tap_diagnostics({k: np.concatenate([train_x[k][:n], test_x[k][:m]]) for k in train_x},
+                           np.concatenate([probe.train_videos, probe.test_videos]))
+
+
 def run_probe(
     encoder: torch.nn.Module, data: str | Path, clips: int, image_size: int, probe: ProbeData | None = None,
     label: str | None = None, frame_interval: float | None = None, targets: Sequence[str] | None = None,
@@ -391,14 +402,11 @@ def run_probe(
     of the grid (``ridge_at_edge``); and ``diagnostics``, per tap the encoder returns, the feature
     diagnostics of :mod:`offenc_bench.run.diagnostics` on the same clips (train and val together).
     """
-    from offenc_bench.run.diagnostics import tap_diagnostics
-
     probe = probe or load_probe_data(data, clips, image_size, frame_interval)
     train_x, test_x = encode(encoder, probe.train_clips), encode(encoder, probe.test_clips)
-    n, m = len(probe.train_y), len(probe.test_y)
     # every tap, not only the probed one: a collapsed proj matters even on a board of fmap heads
-    diagnostics = tap_diagnostics({k: np.concatenate([train_x[k][:n], test_x[k][:m]]) for k in train_x},
-                                  np.concatenate([probe.train_videos, probe.test_videos]))
+    diagnostics = clip_diagnostics(train_x, test_x, probe)
+    n, m = len(probe.train_y), len(probe.test_y)
     if taps is not None:
         missing = sorted(set(taps) - set(train_x))
         if missing:

@@ -10,7 +10,7 @@ probe predicts by its training mean scores 0, as in the leaderboard) and the fea
 ``<checkpoint>.probe-curve.csv`` and a plot beside it.
 
 A curve has flattened when its last steps add less than :data:`FLAT_GAIN` of mean R^2 over the last
-:data:`FLAT_WINDOW` of the steps: :func:`flattened` says so, and the CSV's reading line too.
+:data:`FLAT_WINDOW` of the steps: :func:`flattened` says so, and the command prints it per tap.
 """
 
 from __future__ import annotations
@@ -136,10 +136,4 @@ def command(registry: PluginRegistry, args: Any) -> int:
               f"steps {'<' if flat else '>='} {FLAT_GAIN:g} R^2)")
     print(f"wrote {out_csv} and {out_png}")
     return 0
-
-
-def best_step(rows: Sequence[dict[str, Any]], tap: str) -> int | None:
-    """The step whose mean R^2 of ``tap`` is highest (None without values)."""
-    points = [(r[tap], r["step"]) for r in rows if r.get(tap) is not None]
-    return max(points)[1] if points else None
 

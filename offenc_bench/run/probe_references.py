@@ -34,7 +34,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from offenc_bench.run.probe import PROBE_TARGETS, RULE, ProbeData, encode, load_probe_data, score_taps
+from offenc_bench.run.probe import (
+    PROBE_TARGETS,
+    RULE,
+    ProbeData,
+    clip_diagnostics,
+    encode,
+    load_probe_data,
+    score_taps,
+)
 
 #: Pixels per side of each frame of the ``pixels`` reference (area average of the whole frame).
 PIXEL_SIZE = 12
@@ -147,18 +155,15 @@ def reference_probes(
         train_videos, test_videos,
     )
     from offenc_bench.plugins import get_registry
-    from offenc_bench.run.diagnostics import tap_diagnostics
 
     untrained = get_registry().get("encoder", "random").build(width=width)
-    n, m = len(train_y), len(test_y)
-    train_f, test_f = encode(untrained, probe.train_clips), encode(untrained, probe.test_clips)
-    features = {k: np.concatenate([train_f[k][:n], test_f[k][:m]]) for k in train_f}
+    diagnostics = clip_diagnostics(encode(untrained, probe.train_clips), encode(untrained, probe.test_clips), probe)
     references: dict[str, Any] = {
         "pixels": {"features": f"each frame of the clip area-averaged to {PIXEL_SIZE}x{PIXEL_SIZE} px, "
                                "flattened", **pixels},
         "untrained": {"features": f"the `random` encoder of width {width} (seed 0, no training): the floor of "
                                   "the feature diagnostics' collapse test",
-                      "diagnostics": tap_diagnostics(features, np.concatenate([train_videos, test_videos]))},
+                      "diagnostics": diagnostics},
     }
     if steps == 0:
         return references

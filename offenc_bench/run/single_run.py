@@ -43,7 +43,7 @@ from offenc_bench.run.evaluation import UNLIMITED_STEPS, run_evaluation
 from offenc_bench.run.identity import file_stem, is_finished, run_dir, run_id, write_json_atomic
 from offenc_bench.run.taps import check_taps
 from offenc_bench.suite.config import EncoderRef, PluginRef, RunSpec, Suite
-from offenc_bench.suite.corpus import is_pending_data
+from offenc_bench.suite.corpus import corpus_loc, is_pending_data
 
 #: Where a suite's pretrained checkpoints are cached, under the run output directory.
 CHECKPOINT_DIR = "checkpoints"
@@ -303,7 +303,7 @@ def check_suite(
         raise suite.error(("env", "options"), str(err)) from None
     interval = suite_frame_interval(suite, registry)
     for index, corpus in enumerate(suite.config.corpora):  # corpora `run` renders: frames on the env's time scale
-        loc = ("corpus", index, "fps") if isinstance(suite.config.corpus, list) else ("corpus", "fps")
+        loc = corpus_loc(suite, index, "fps")
         try:
             frame_stride(corpus.fps, interval, f"the corpus ({corpus.fps} fps) for env {suite.config.env.name!r} "
                                                f"(one step every {interval:g} s)")

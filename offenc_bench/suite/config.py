@@ -382,11 +382,11 @@ class SuiteConfig(_Strict):
             return data
         blocks = data.get("corpus")
         listed = blocks if isinstance(blocks, list) else [blocks]
-        if any(isinstance(b, dict) and b.get("in_domain") is True and "env" not in b for b in listed):
-            filled = [{**b, "env": data["env"].get("name")} if isinstance(b, dict) and b.get("in_domain") is True
-                      and "env" not in b else b for b in listed]
-            data = {**data, "corpus": filled if isinstance(blocks, list) else filled[0]}
-        return data
+        filled = [{**b, "env": data["env"].get("name")}
+                  if isinstance(b, dict) and b.get("in_domain") is True and "env" not in b else b for b in listed]
+        if filled == listed:
+            return data
+        return {**data, "corpus": filled if isinstance(blocks, list) else filled[0]}
 
     @model_validator(mode="after")
     def _in_domain_corpora(self) -> SuiteConfig:

@@ -32,7 +32,7 @@ RECORDED_FIELDS = {"env": "env", "seed": "seed", "hours": "hours_requested", "im
                    "fps": "fps", "video_seconds": "video_seconds", "looks": "looks"}
 
 
-def _loc(suite: Suite, index: int, *field: str) -> tuple[str | int, ...]:
+def corpus_loc(suite: Suite, index: int, *field: str) -> tuple[str | int, ...]:
     """The suite key path of block ``index``'s ``field`` (no index when ``corpus`` is a single block)."""
     return ("corpus", index, *field) if isinstance(suite.config.corpus, list) else ("corpus", *field)
 
@@ -70,13 +70,13 @@ def block_is_rendered(suite: Suite, index: int) -> bool:
     try:
         rendered = json.loads(record.read_text())
     except (OSError, ValueError) as err:
-        raise suite.error(_loc(suite, index, "dir"),
+        raise suite.error(corpus_loc(suite, index, "dir"),
                           f"{record} is unreadable ({err}); delete {folder} to re-render it") from None
     from offenc_bench.data.corpus import CORPUS_VERSION
 
     if rendered.get("version") != CORPUS_VERSION:  # an older autopilot and labels: not the data this code means
         raise suite.error(
-            _loc(suite, index, "dir"),
+            corpus_loc(suite, index, "dir"),
             f"{folder} holds a corpus of make-videos version {rendered.get('version')!r} ({record.name}), not "
             f"{CORPUS_VERSION}; delete the folder to re-render it, or point corpus.dir at another folder",
         )
@@ -84,7 +84,7 @@ def block_is_rendered(suite: Suite, index: int) -> bool:
     for field, key in RECORDED_FIELDS.items():
         if rendered.get(key) != fields[field]:
             raise suite.error(
-                _loc(suite, index, field),
+                corpus_loc(suite, index, field),
                 f"{folder} holds a corpus rendered with {field} {rendered.get(key)!r} ({record.name}), not "
                 f"{fields[field]!r}; delete the folder to re-render it, or point corpus.dir at another folder",
             )
@@ -93,7 +93,7 @@ def block_is_rendered(suite: Suite, index: int) -> bool:
         what = ("in the suite's own env with its current env options and routes" if block.in_domain
                 else "in looks of its own (a transfer corpus)")
         raise suite.error(
-            _loc(suite, index, "in_domain"),
+            corpus_loc(suite, index, "in_domain"),
             f"{folder} holds a corpus recorded with in_domain {rendered.get('in_domain')!r} ({record.name}), but "
             f"this block asks for one {what}; delete the folder to re-render it, or point dir at another folder",
         )
@@ -139,7 +139,7 @@ def ensure_corpus(suite: Suite, console: Console | None = None, progress: bool =
                                   overwrite=partial, progress=progress, looks=block.looks,
                                   in_domain=in_domain_setting(suite) if block.in_domain else None)
         except (ValueError, FileExistsError) as err:
-            raise suite.error(_loc(suite, index), str(err)) from None
+            raise suite.error(corpus_loc(suite, index), str(err)) from None
         console.print(f"corpus: {summary.videos} videos, {summary.frames} frames in {summary.out}",
                       highlight=False)
     return corpus_dir(suite)

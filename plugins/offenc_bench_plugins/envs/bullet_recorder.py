@@ -73,7 +73,7 @@ def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
         routes = corpus_routes()
         route_file, route = routes[int(rng.integers(len(routes)))]
         options = sample_bullet_options(rng, plan.image_size, plan.fps, plan.look_rng)
-        look = sample_bullet_appearance(plan.look_rng if plan.look_rng is not None else rng)
+        look = sample_bullet_appearance(plan.look_stream)
     plan.meta.update(
         route_file=route_file,
         route_id=route.route_id,

@@ -130,7 +130,7 @@ def record_highway(plan: VideoPlan) -> Iterator[FrameRecord]:
         routes = corpus_routes()
         route_file, route = routes[int(rng.integers(len(routes)))]
         options = sample_highway_options(rng, plan.image_size, plan.fps, plan.look_rng)
-        biome, look = sample_appearance(plan.look_rng if plan.look_rng is not None else rng)
+        biome, look = sample_appearance(plan.look_stream)
     plan.meta.update(
         route_file=route_file,
         route_id=route.route_id,
