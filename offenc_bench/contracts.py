@@ -286,6 +286,10 @@ class TrainJob:
         on_episode: called once per finished episode, in order; drives progress bars (the result file's
             episodes are the ones :class:`TrainResult` returns).
         device: torch device string.
+        state_file: where the algorithm may keep a resumable state of the run (None: nowhere). An
+            algorithm that can resume saves it between iterations (atomically) and, when the file exists
+            at the start, continues from it so that the run gives the episodes an uninterrupted run gives;
+            one that cannot ignores it and the run starts again (see :mod:`offenc_bench.rl.resume`).
     """
 
     make_env: Callable[[int], gymnasium.Env]
@@ -299,6 +303,7 @@ class TrainJob:
     log_dir: Path
     on_episode: Callable[[EpisodeRecord], None] = lambda record: None
     device: str = "cpu"
+    state_file: Path | None = None
 
 
 @dataclass
@@ -315,6 +320,9 @@ class TrainResult:
     iterations: int
     extra: dict[str, Any] = field(default_factory=dict)
     policy: Callable[[Any], torch.Tensor] | None = None
+    #: Where a resumed run continued (``{"iteration": i, "env_steps": n}``), None for one that ran whole;
+    #: the harness records it in the result's provenance.
+    resumed_from: dict[str, int] | None = None
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,9 @@ ONNX:
     ``export_encoder``, ``load_onnx_encoder``, ``OnnxRuntimeEncoder`` (the frozen-encoder contract).
 RL:
     ``EncodedVecEnv`` (the rsl-rl VecEnv adapter: frame stack, batched frozen encoder, head reduce,
-    episode records), ``OBS_GROUP``, ``PIPELINES``, ``overlap_obstacles``, ``env_seed``, ``seed_everything``.
+    episode records), ``OBS_GROUP``, ``PIPELINES``, ``overlap_obstacles``, ``env_seed``, ``seed_everything``;
+    resuming a run (:mod:`offenc_bench.rl.resume`): ``save_state`` / ``load_state``, ``global_rng_state`` /
+    ``set_global_rng_state``, ``ResumeMismatch`` (``EncodedVecEnv.resume_state`` and ``resume=``).
 Routes:
     ``Route``, ``RouteFileError``, ``load_routes``, ``packaged_route_file``, ``select_routes``,
     ``from_carla_frame`` (CARLA leaderboard route files).
@@ -57,6 +59,7 @@ from offenc_bench.options import (
 from offenc_bench.pretrain.checkpoints import CheckpointError, load_pretrained
 from offenc_bench.pretrain.loop import ema_copy, ema_update
 from offenc_bench.pretrain.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
+from offenc_bench.rl.resume import ResumeMismatch, global_rng_state, load_state, save_state, set_global_rng_state
 from offenc_bench.rl.seeding import env_seed, seed_everything
 from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
 from offenc_bench.suite.routes import (
@@ -88,6 +91,7 @@ __all__ = [
     "Option",
     "PretrainScheme",
     "Recorder",
+    "ResumeMismatch",
     "Route",
     "RouteFileError",
     "VideoPlan",
@@ -104,11 +108,15 @@ __all__ = [
     "env_seed",
     "export_encoder",
     "from_carla_frame",
+    "global_rng_state",
     "load_onnx_encoder",
     "load_pretrained",
     "load_routes",
+    "load_state",
     "overlap_obstacles",
     "packaged_route_file",
+    "save_state",
     "seed_everything",
     "select_routes",
+    "set_global_rng_state",
 ]

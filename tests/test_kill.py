@@ -72,3 +72,53 @@ def test_kill_9_of_the_driver_then_the_same_command_gives_the_uninterrupted_resu
     # the redone run's TensorBoard folder holds its new curve only, not the killed attempt's beside it
     for folder in interrupted:
         assert len(list((folder / "tensorboard").rglob("events.out.tfevents.*"))) == 1
+
+
+RESUMABLE = textwrap.dedent("""\
+    suite: resume-test
+    routes: {file: routes_training.xml, ids: ["31"]}
+    env: {name: ENV, options: {image_size: 32}}
+    encoders: [{name: random, options: {width: 8}}]
+    heads: [avg1d_s]
+    algorithm: {name: ppo, options: {num_steps_per_env: 16, tensorboard: false}}
+    seeds: [0]
+    num_envs: 2
+    budget: {env_steps: 640}
+    evaluation: {max_steps: 10}
+    """)
+
+
+@pytest.mark.parametrize("env", ["highway", "bullet"])
+def test_a_run_killed_halfway_resumes_from_its_last_save_with_the_uninterrupted_episodes(tmp_path, env):
+    import torch
+
+    (tmp_path / "suite.yaml").write_text(RESUMABLE.replace("ENV", env))
+    saving = {**cli_env(), "OFFENC_BENCH_SAVE_EVERY_S": "0"}  # a save after every iteration (32 env steps)
+
+    def start(out: str) -> subprocess.Popen:
+        return subprocess.Popen(cli_command("run", "suite.yaml", "--out", out), cwd=tmp_path, env=saving,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+
+    whole = start("whole")
+    assert whole.wait(timeout=300) == 0, whole.stderr.read()
+    assert not list((tmp_path / "whole").rglob("state.pt"))  # a finished run keeps no resume state
+
+    killed = start("killed")
+    end = time.monotonic() + 300
+    while True:  # kill -9 once the run has saved past half of its 20 iterations
+        states = list((tmp_path / "killed").rglob("resume/state.pt"))
+        if states and torch.load(states[0], weights_only=True)["iteration"] >= 10:
+            break
+        assert killed.poll() is None and time.monotonic() < end, "the run ended before it could be killed"
+        time.sleep(0.05)
+    os.killpg(killed.pid, signal.SIGKILL)
+    killed.wait()
+
+    again = start("killed")
+    _, err = again.communicate(timeout=300)
+    assert again.returncode == 0, err
+    assert same_results(tmp_path / "whole", tmp_path / "killed") == []
+    result = json.loads(next((tmp_path / "killed").glob("*/*/result.json")).read_text())
+    assert result["provenance"]["resumed_from"]["iteration"] >= 10  # the rerun did at most half the work
+    assert result["provenance"]["resumed_from"]["env_steps"] >= 320

@@ -129,7 +129,8 @@ def test_the_paper_rllib_choices_are_the_defaults_and_validated():
     d = ppo.DEFAULTS
     assert (d["value_clip_mode"], d["free_log_std"], d["critic_output_gain"]) == ("rllib", False, 1.0)
     assert (d["l1_coef"], d["l2_coef"]) == (1e-5, 1e-4)
-    assert ppo.resolve_options(LEGACY) == {**d, **LEGACY, "pipeline": None, "env_workers": None}  # runtime: unset
+    assert ppo.resolve_options(LEGACY) == {**d, **LEGACY, "pipeline": None, "env_workers": None,
+                                                 "save_every_s": None}  # runtime: unset
     with pytest.raises(ValueError, match="ppo option 'value_clip_mode' must be one of 'rllib', 'ppo2', got 'clip'"):
         ppo.resolve_options({"value_clip_mode": "clip"})
     for name in ("l1_coef", "l2_coef"):

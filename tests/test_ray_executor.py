@@ -4,6 +4,7 @@ a run whose retries are spent is reported while the others finish."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -11,6 +12,7 @@ import sys
 import tempfile
 import textwrap
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -52,13 +54,13 @@ LONG = textwrap.dedent("""\
     algorithm: {name: ppo, options: {num_steps_per_env: 16, tensorboard: false}}
     seeds: [0, 1]
     num_envs: 2
-    budget: {env_steps: 3000}
+    budget: {env_steps: 1500}
     evaluation: {max_steps: 10}
     """)
 
 
-def _cli(*args: str, cwd: Path) -> subprocess.Popen:
-    return subprocess.Popen(cli_command(*args), cwd=cwd, env=cli_env(), text=True,
+def _cli(*args: str, cwd: Path, **env: str) -> subprocess.Popen:
+    return subprocess.Popen(cli_command(*args), cwd=cwd, env=cli_env(**env), text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
 
 
@@ -107,12 +109,16 @@ def _descendants(pid: int) -> list[int]:
     return found
 
 
-def _kill_one_run_task(process: subprocess.Popen, deadline_s: float = 240) -> int:
-    """kill -9 the first worker of this test's Ray that is executing a run (process title ``ray::run_task``).
+def _kill_one_run_task(process: subprocess.Popen, deadline_s: float = 240, once: Callable[[], bool] = lambda: True) -> int:
+    """kill -9 the first worker of this test's Ray that is executing a run (process title ``ray::run_task``),
+    once ``once()`` says so.
 
     Only the CLI's own descendants: a Ray of another job on the machine (a board) keeps its workers."""
     end = time.monotonic() + deadline_s
     while time.monotonic() < end and process.poll() is None:
+        if not once():
+            time.sleep(0.1)
+            continue
         found = []
         for pid in _descendants(process.pid):
             try:
@@ -128,14 +134,32 @@ def _kill_one_run_task(process: subprocess.Popen, deadline_s: float = 240) -> in
     raise AssertionError("no Ray worker ever ran a run task")
 
 
-def test_a_killed_worker_is_retried_and_the_suite_completes(tmp_path):
+def test_a_killed_worker_is_retried_resumes_from_its_save_and_gives_the_local_results(tmp_path):
+    import torch
+
     (tmp_path / "suite.yaml").write_text(LONG)
     process = _cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--max-retries", "1",
-                   "--num-cpus", "2", cwd=tmp_path)
-    _kill_one_run_task(process)
+                   "--num-cpus", "2", cwd=tmp_path, OFFENC_BENCH_SAVE_EVERY_S="0")
+
+    def saved_a_few_iterations() -> bool:
+        for state in (tmp_path / "out").rglob("resume/state.pt"):
+            try:
+                if torch.load(state, weights_only=True)["iteration"] >= 5:
+                    return True
+            except (OSError, RuntimeError, EOFError):  # replaced while being read
+                continue
+        return False
+
+    _kill_one_run_task(process, once=saved_a_few_iterations)
     code, log = _finish(process)
     assert code == 0, log
     assert len(run_folders(tmp_path / "out")) == 2
+    resumed = [r for r in (json.loads(f.read_text()) for f in (tmp_path / "out").glob("*/*/result.json"))
+               if "resumed_from" in r["provenance"]]
+    assert resumed and resumed[0]["provenance"]["resumed_from"]["iteration"] >= 5, log
+    code, log = _finish(_cli("run", "suite.yaml", "--out", "local", cwd=tmp_path))
+    assert code == 0, log
+    assert same_results(tmp_path / "local", tmp_path / "out") == []
 
 
 def test_a_run_whose_retries_are_spent_is_reported_and_the_others_finish(tmp_path):
@@ -181,7 +205,7 @@ def test_address_connects_to_a_running_cluster(tmp_path):
             if "Ray runtime started" in line:
                 break
         assert head.poll() is None, "the Ray head did not start"
-        (tmp_path / "suite.yaml").write_text(LONG.replace("env_steps: 3000", "env_steps: 256"))
+        (tmp_path / "suite.yaml").write_text(LONG.replace("env_steps: 1500", "env_steps: 256"))
         code, log = _finish(_cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--address",
                                  "127.0.0.1:6391", cwd=tmp_path))
         assert code == 0, log

@@ -170,8 +170,10 @@ def build_result(
     head_tap: str | None = None,
     exclude: Sequence[dict[str, str]] = (),
     control: bool = False,
+    resumed_from: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """Assemble the ``result.json`` document (see the module docstring for the fields), digest included."""
+    """Assemble the ``result.json`` document (see the module docstring for the fields), digest included;
+    ``resumed_from`` (where an interrupted run continued) goes into the provenance."""
     document = {
         "schema_version": SCHEMA_VERSION,
         "run_id": run_id,
@@ -190,7 +192,8 @@ def build_result(
         "inference_backend": inference_backend,
         "feature_shape": list(feature_shape),
         "provenance": {**provenance(), "suite_sha256": suite_sha256, "encoder_checkpoint": encoder_checkpoint,
-                       "encoder_checkpoint_sha256": encoder_checkpoint_sha256},
+                       "encoder_checkpoint_sha256": encoder_checkpoint_sha256,
+                       **({"resumed_from": resumed_from} if resumed_from else {})},
         "wall_time_s": round(wall_time_s, 3),
         "env_steps": env_steps,
         "iterations": iterations,

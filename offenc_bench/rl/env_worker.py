@@ -17,7 +17,8 @@ does not depend on how many other clips share its batch (true for torch's oneDNN
 old and new give the same episodes.
 
 Messages (a duplex pipe): ``("step", actions)`` -> ``("ok", features, rewards, terminated, truncated,
-infos, raw_rewards)`` with each env's ``info`` of the step (before any auto-reset); ``("close",)`` -> ``("closed",)``;
+infos, raw_rewards, starts)`` with each env's ``info`` of the step (before any auto-reset) and the generator
+state each auto-reset began from; ``("stack",)`` -> ``("ok", stack)``; ``("close",)`` -> ``("closed",)``;
 an exception in the worker comes back as ``("error", summary, traceback)`` and is raised in the main
 process as :class:`EnvWorkerError`.
 """
@@ -52,8 +53,9 @@ class EnvWorker:
     Args:
         envs: the group's envs; the main process must not use its copies of them afterwards.
         stack: the group's current clips ``(n, 3, 4, H, W)`` uint8.
-        step_group: ``step_group(envs, stack, actions) -> (stack, features, rewards, terminated,
-            truncated, infos, raw_rewards)``, the adapter's own per-group step (run in the worker).
+        step_group: ``step_group(envs, stack, actions) -> (stack, features, *outcome)``, the adapter's own
+            per-group step (run in the worker); ``outcome`` (rewards, terminated, truncated, infos, raw
+            rewards, starts) goes back as it is.
         threads: torch threads in the worker.
     """
 
@@ -87,13 +89,20 @@ class EnvWorker:
         self._send(("step", actions))
         self._pending = True
 
-    def receive(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]], list[float]]:
-        """``(features, rewards, terminated, truncated, infos, raw_rewards)`` of the step :meth:`send_step` began."""
+    def receive(self) -> tuple[Any, ...]:
+        """``(features, *outcome)`` of the step :meth:`send_step` began (see ``step_group``)."""
         reply = self._recv()
         if reply[0] == "error":
             raise EnvWorkerError(f"env worker failed: {reply[1]}\n--- worker traceback ---\n{reply[2]}")
         self._pending = False
         return reply[1:]
+
+    def stack(self) -> np.ndarray:
+        """The group's current clips (``(n, 3, 4, H, W)`` uint8), between steps (a resume state's digest)."""
+        if self._pending:
+            raise EnvWorkerError("the env worker is between send_step and receive")
+        self._send(("stack",))
+        return self.receive()[0]
 
     def close(self) -> None:
         """Close the group's envs in the worker and end it (terminated if it does not finish in time)."""
@@ -152,8 +161,11 @@ def _serve(conn: Any, envs: list[Any], stack: torch.Tensor, step_group: Callable
                 conn.send(("closed",))
                 break
             try:
-                stack, features, rewards, terminated, truncated, infos, raw = step_group(envs, stack, message[1])
-                conn.send(("ok", features.numpy(), rewards, terminated, truncated, infos, raw))
+                if message[0] == "stack":
+                    conn.send(("ok", stack.numpy()))
+                    continue
+                stack, features, *outcome = step_group(envs, stack, message[1])
+                conn.send(("ok", features.numpy(), *outcome))
             except Exception as error:  # noqa: BLE001 - every failure goes back to the main process
                 conn.send(("error", f"{type(error).__name__}: {error}", traceback.format_exc()))
     finally:

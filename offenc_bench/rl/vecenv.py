@@ -24,7 +24,8 @@ import os
 
 os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # rsl_rl's logger imports GitPython; no git needed here
 
-from collections.abc import Callable, Sequence
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 from typing import Any
 
@@ -36,6 +37,7 @@ from tensordict import TensorDict
 
 from offenc_bench.contracts import CLIP_FRAMES, OBSERVATIONS, EpisodeRecord, HeadSpec
 from offenc_bench.rl.env_worker import EnvWorker, fork_available
+from offenc_bench.rl.resume import RESUME_VERSION, ResumeMismatch, generator_state, restore_generator, stack_digest
 
 #: ``pipeline`` values: everything in this process, or two groups of envs side by side (rl/env_worker.py).
 PIPELINES = ("sequential", "overlapped")
@@ -79,6 +81,10 @@ class EncodedVecEnv(VecEnv):
             each a contiguous slice of the envs, while this process stacks the frames and encodes all envs
             in one batch (the pipeline is then sequential); the same episodes as in-process stepping. 0
             (default): in this process. An algorithm passes on ``TrainJob.options["env_workers"]``.
+        resume: a :meth:`resume_state` of an earlier adapter over the same envs, seeds and options: the envs
+            start where that one stood instead of from ``seeds`` (see :mod:`offenc_bench.rl.resume`), with
+            its episode log and step count; :class:`~offenc_bench.rl.resume.ResumeMismatch` when an env
+            does not replay to the saved frames.
 
     Tensors returned by :meth:`step` and :meth:`get_observations` are fresh each step and never modified
     afterwards (rsl-rl keeps a reference to the observation until after the next step). Called outside
@@ -102,6 +108,7 @@ class EncodedVecEnv(VecEnv):
         threads: int = 1,
         observation: str = "frames",
         env_workers: int = 0,
+        resume: Mapping[str, Any] | None = None,
     ) -> None:
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {observation!r}")
@@ -156,11 +163,20 @@ class EncodedVecEnv(VecEnv):
         self._lane_invasions = np.zeros(self.num_envs, dtype=np.int64)
         self._collisions = np.zeros(self.num_envs, dtype=np.int64)
         self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        #: How each env's episode in progress began (``{"seed": s}`` or its generator's state before the
+        #: reset) and the clipped actions it has taken since: what :meth:`resume_state` saves.
+        self._starts: list[dict[str, Any] | None] = [{"seed": seed} for seed in seeds]
+        self._actions: list[list[list[float]]] = [[] for _ in self.envs]
+        self._clipped: np.ndarray | None = None
 
         try:
-            first = self._to_tensor([self._seen(*env.reset(seed=seed, options=options)) for env, seed, options
-                                     in zip(self.envs, seeds, self.reset_options, strict=True)])
-            self._stack = first if observation == "state" else first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
+            if resume is None:
+                first = self._to_tensor([self._seen(*env.reset(seed=seed, options=options)) for env, seed, options
+                                         in zip(self.envs, seeds, self.reset_options, strict=True)])
+                self._stack = (first if observation == "state"
+                               else first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1))
+            else:
+                first = self._resume(resume)
             self._obs = self._observe(self._stack)
             self.cfg: dict[str, Any] = {
                 "num_envs": self.num_envs,
@@ -208,6 +224,7 @@ class EncodedVecEnv(VecEnv):
             with the critic's value); ``extras["log"]`` has the values of the episodes that ended.
         """
         clipped = actions.detach().clamp(-1.0, 1.0).to("cpu", torch.float32).numpy()
+        self._clipped = clipped  # each env's action joins its episode's replay log in _account
         if self._worker is not None:
             return self._step_overlapped(clipped)
         if self._env_workers:
@@ -224,6 +241,27 @@ class EncodedVecEnv(VecEnv):
     def step_infos(self) -> list[dict[str, Any]]:
         """Each env's ``info`` of the latest step (before any auto-reset), in env order."""
         return list(self.last_infos)
+
+    def resume_state(self) -> dict[str, Any]:
+        """Everything a new adapter needs to continue exactly from here (``resume=``): the episode log, the
+        step count, and per env how its episode in progress began, its actions since, its running sums and
+        a digest of its current observation. Plain data (lists, dicts, numbers), so ``torch.load`` with
+        ``weights_only=True`` reads it back. Call it between steps."""
+        stacks = self._full_stack()
+        return {
+            "version": RESUME_VERSION,
+            "observation": self.observation,
+            "total_steps": self.total_steps,
+            "episodes": [dataclasses.asdict(record) for record in self.episodes],
+            "episode_envs": list(self.episode_envs),
+            "envs": [
+                {"start": self._starts[i], "actions": [list(a) for a in self._actions[i]],
+                 "length": int(self._lengths[i]), "return": float(self._returns[i]),
+                 "lane_invasions": int(self._lane_invasions[i]), "collisions": int(self._collisions[i]),
+                 "stack_sha256": stack_digest(stacks[i])}
+                for i in range(self.num_envs)
+            ],
+        }
 
     def close(self) -> None:
         """Close every env (and end the worker processes of the overlapped pipeline or ``env_workers``)."""
@@ -266,31 +304,34 @@ class EncodedVecEnv(VecEnv):
 
     def _step_envs(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
         """Step one group of envs (``first`` is its first env's index), auto-resetting finished ones, and
-        shift their frames into ``stack``: ``(stack, rewards, terminated, truncated, infos, raw rewards)``.
-        Episode accounting is left to :meth:`_account`, which runs in this process for every env."""
-        frames, rewards, terminated, truncated, infos, raw = self._env_frames(first, envs, actions)
+        shift their frames into ``stack``: ``(stack, rewards, terminated, truncated, infos, raw rewards,
+        starts)``. Episode accounting is left to :meth:`_account`, which runs in this process for every env."""
+        frames, rewards, terminated, truncated, infos, raw, starts = self._env_frames(first, envs, actions)
         new = self._to_tensor(frames)
-        return self._push(stack, new, terminated, truncated), rewards, terminated, truncated, infos, raw
+        return self._push(stack, new, terminated, truncated), rewards, terminated, truncated, infos, raw, starts
 
     def _env_frames(self, first: int, envs: Sequence[gym.Env], actions: np.ndarray):
         """Step the envs and auto-reset finished ones: ``(frames, rewards, terminated, truncated, infos, raw
-        rewards)``, ``frames`` what each env shows now (a new episode's first frame where one ended), as the
-        env returned them. What an env worker process runs for its envs (``env_workers``)."""
+        rewards, starts)``, ``frames`` what each env shows now (a new episode's first frame where one
+        ended), as the env returned them, ``starts`` the generator state each reset began from (None where
+        no episode ended). What an env worker process runs for its envs (``env_workers``)."""
         n = len(envs)
         rewards = np.zeros(n, dtype=np.float32)
         terminated = np.zeros(n, dtype=bool)
         truncated = np.zeros(n, dtype=bool)
-        infos, raw, frames = [], [], []
+        infos, raw, frames, starts = [], [], [], []
         for j, env in enumerate(envs):
             frame, reward, term, trunc, info = env.step(actions[j])
             rewards[j], terminated[j], truncated[j] = reward, term, trunc
             infos.append(dict(info))  # a copy taken before reset, in case the env reuses its info dict
             raw.append(float(reward))  # episode returns sum the env's own floats
-            seen = self._seen(frame, info)
+            seen, start = self._seen(frame, info), None
             if term or trunc:
+                start = {"rng": generator_state(env)}  # what the next episode is drawn from, for a resume
                 seen = self._seen(*env.reset(options=self.reset_options[first + j]))
             frames.append(seen)
-        return frames, rewards, terminated, truncated, infos, raw
+            starts.append(start)
+        return frames, rewards, terminated, truncated, infos, raw, starts
 
     def _push(self, stack: torch.Tensor, new: torch.Tensor, terminated: np.ndarray,
               truncated: np.ndarray) -> torch.Tensor:
@@ -307,8 +348,8 @@ class EncodedVecEnv(VecEnv):
     def _worker_frames(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
         """An env worker's step (``env_workers``), in :class:`EnvWorker`'s reply layout: the new frames stand
         where an overlapped group's features would, and no stack is kept there."""
-        frames, rewards, terminated, truncated, infos, raw = self._env_frames(first, envs, actions)
-        return stack, torch.from_numpy(np.stack(frames)), rewards, terminated, truncated, infos, raw  # CPU
+        frames, rewards, terminated, truncated, infos, raw, starts = self._env_frames(first, envs, actions)
+        return stack, torch.from_numpy(np.stack(frames)), rewards, terminated, truncated, infos, raw, starts
 
     def _step_env_workers(self, clipped: np.ndarray) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         """Every env worker steps its envs at once; the frames are stacked and encoded here in one batch,
@@ -320,30 +361,31 @@ class EncodedVecEnv(VecEnv):
         rewards, terminated, truncated = (np.concatenate([p[k] for p in parts]) for k in (1, 2, 3))
         infos = [info for p in parts for info in p[4]]
         raw = [r for p in parts for r in p[5]]
+        starts = [start for p in parts for start in p[6]]
         self._stack = self._push(self._stack, new, terminated, truncated)
         self._obs = self._observe(self._stack)
-        return self._account(rewards, terminated, truncated, infos, raw)
+        return self._account(rewards, terminated, truncated, infos, raw, starts)
 
     def _step_group(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
         """What the worker does for its group: :meth:`_step_envs`, then the frozen encoder on the new stack."""
-        stack, rewards, terminated, truncated, infos, raw = self._step_envs(first, envs, stack, actions)
-        return stack, self._features(stack, len(envs)), rewards, terminated, truncated, infos, raw
+        stack, rewards, terminated, truncated, infos, raw, starts = self._step_envs(first, envs, stack, actions)
+        return stack, self._features(stack, len(envs)), rewards, terminated, truncated, infos, raw, starts
 
     def _step_overlapped(self, clipped: np.ndarray) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         k = self._split
         self._worker.send_step(clipped[k:])  # the worker's group steps while this process does its own
-        self._stack, mine, r_a, te_a, tr_a, infos_a, raw_a = self._step_group(
+        self._stack, mine, r_a, te_a, tr_a, infos_a, raw_a, starts_a = self._step_group(
             0, self.envs[:k], self._stack, clipped[:k]
         )
-        theirs, r_b, te_b, tr_b, infos_b, raw_b = self._worker.receive()
+        theirs, r_b, te_b, tr_b, infos_b, raw_b, starts_b = self._worker.receive()
         policy = torch.cat((mine, torch.from_numpy(theirs).to(self.device)))
         self._obs = TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
         return self._account(np.concatenate((r_a, r_b)), np.concatenate((te_a, te_b)),
-                             np.concatenate((tr_a, tr_b)), infos_a + infos_b, raw_a + raw_b)
+                             np.concatenate((tr_a, tr_b)), infos_a + infos_b, raw_a + raw_b, starts_a + starts_b)
 
     def _account(
         self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, infos: list[dict[str, Any]],
-        raw: list[float],
+        raw: list[float], starts: list[dict[str, Any] | None],
     ) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         """Episode accounting for one step of every env, in env order, and :meth:`step`'s return value
         around the observation already in ``self._obs``."""
@@ -351,8 +393,10 @@ class EncodedVecEnv(VecEnv):
         for i, info in enumerate(infos):
             self.last_infos[i] = info
             self._count(i, raw[i], info)
+            self._actions[i].append([float(a) for a in self._clipped[i]])
             if terminated[i] or truncated[i]:
                 finished.append(self._finish_episode(i, info))
+                self._starts[i], self._actions[i] = starts[i], []
         self.total_steps += self.num_envs
         self.episode_length_buf = torch.from_numpy(self._lengths.copy()).to(self.device)
         done = torch.from_numpy(terminated | truncated).to(self.device)
@@ -361,6 +405,74 @@ class EncodedVecEnv(VecEnv):
             "log": _episode_log(finished, self.device),
         }
         return self._obs, torch.from_numpy(rewards).to(self.device), done.long(), extras
+
+    # -- resuming ----------------------------------------------------------------------------------------
+
+    def _full_stack(self) -> torch.Tensor:
+        """Every env's current observation before encoding, in env order (the worker's group fetched)."""
+        if self._worker is None:
+            return self._stack
+        return torch.cat((self._stack.cpu(), torch.from_numpy(self._worker.stack())))
+
+    def _resume(self, resume: Mapping[str, Any]) -> torch.Tensor:
+        """Put every env where ``resume`` (a :meth:`resume_state`) left it by replaying its episode in
+        progress, check each against the saved digest, restore the episode log; the current frames."""
+        saved_envs = resume.get("envs") or []
+        if resume.get("version") != RESUME_VERSION or resume.get("observation") != self.observation \
+                or len(saved_envs) != self.num_envs:
+            raise ResumeMismatch(f"the saved state (version {resume.get('version')}, {len(saved_envs)} envs, "
+                                 f"{resume.get('observation')}) does not fit this adapter (version "
+                                 f"{RESUME_VERSION}, {self.num_envs} envs, {self.observation})")
+        stacks, current = [], []
+        for i, (env, saved) in enumerate(zip(self.envs, saved_envs, strict=True)):
+            stack, frame, info = self._replay(i, env, saved)
+            stacks.append(stack)
+            current.append(frame)
+            self.last_infos[i] = info
+            self._starts[i], self._actions[i] = saved["start"], [list(a) for a in saved["actions"]]
+        self._stack = torch.stack(stacks)
+        self.total_steps = int(resume["total_steps"])
+        self.episodes = [EpisodeRecord(**record) for record in resume["episodes"]]
+        self.episode_envs = [int(i) for i in resume["episode_envs"]]
+        self.final_infos = [{} for _ in self.episodes]  # only an evaluation reads them, and it never resumes
+        self.episode_length_buf = torch.from_numpy(self._lengths.copy()).to(self.device)
+        return torch.stack(current)
+
+    def _replay(self, i: int, env: gym.Env, saved: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """Env ``i`` reset as its saved episode began and stepped with its saved actions: its observation
+        (stack) then, its current frame and its last info; :class:`ResumeMismatch` where it replays to
+        anything else than what was saved."""
+        start, options = saved["start"] or {}, self.reset_options[i]
+        if "seed" in start:
+            reset = env.reset(seed=start["seed"], options=options)
+        elif start.get("rng") is not None:
+            restore_generator(env, start["rng"])
+            reset = env.reset(options=options)
+        else:
+            raise ResumeMismatch(f"env {i} has no np_random generator, so its episode cannot be replayed")
+        frames = [self._to_tensor([self._seen(*reset)])[0]]
+        info: dict[str, Any] = {}
+        for k, action in enumerate(saved["actions"]):
+            frame, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
+            info = dict(info)
+            self._count(i, float(reward), info)
+            if terminated or truncated:
+                raise ResumeMismatch(f"env {i} ended its episode at replayed step {k + 1} of "
+                                     f"{len(saved['actions'])}: it does not replay as it ran")
+            frames.append(self._to_tensor([self._seen(frame, info)])[0])
+        counted = (int(self._lengths[i]), float(self._returns[i]), int(self._lane_invasions[i]),
+                   int(self._collisions[i]))
+        expected = (saved["length"], saved["return"], saved["lane_invasions"], saved["collisions"])
+        if self.observation == "state":
+            stack = frames[-1]
+        else:
+            window = ([frames[0]] * CLIP_FRAMES + frames[1:])[-CLIP_FRAMES:]
+            stack = torch.stack(window, dim=1)
+        if counted != expected or stack_digest(stack) != saved["stack_sha256"]:
+            raise ResumeMismatch(f"env {i} replays to another episode (steps, return, lane invasions, "
+                                 f"collisions {counted}, saved {expected}, or another frame): it keeps state "
+                                 "outside its np_random, so it cannot be resumed")
+        return stack, frames[-1], info
 
     # -- internals ---------------------------------------------------------------------------------------
 

@@ -13,6 +13,9 @@ from offenc_bench.suite.config import RunSpec
 
 RESULT_FILE = "result.json"
 CURVES_FILE = "curves.csv"
+#: Where an unfinished run keeps its resumable state (``TrainJob.state_file``), inside its folder; removed
+#: once the run's result is written.
+RESUME_FILE = "resume/state.pt"
 
 
 def file_stem(name: str) -> str:

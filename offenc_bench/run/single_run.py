@@ -40,7 +40,7 @@ from offenc_bench.results.document import build_result, write_result
 from offenc_bench.rl.seeding import seed_everything
 from offenc_bench.run.carla_scores import RULES, global_record, route_record
 from offenc_bench.run.evaluation import UNLIMITED_STEPS, run_evaluation
-from offenc_bench.run.identity import file_stem, is_finished, run_dir, run_id, write_json_atomic
+from offenc_bench.run.identity import RESUME_FILE, file_stem, is_finished, run_dir, run_id, write_json_atomic
 from offenc_bench.run.taps import check_taps
 from offenc_bench.suite.config import EncoderRef, PluginRef, RunSpec, Suite
 from offenc_bench.suite.corpus import corpus_loc, is_pending_data
@@ -514,9 +514,7 @@ def execute_run(
     started = time.perf_counter()
     directory = run_dir(out, spec)
     if directory.exists() and not is_finished(directory):
-        # an interrupted attempt (killed, Ctrl-C): its partial TensorBoard curve and files would sit beside
-        # the new ones, so the folder starts empty; runs do not resume mid-way
-        shutil.rmtree(directory)
+        clear_interrupted(directory)
     directory.mkdir(parents=True, exist_ok=True)
     ref = spec.encoder
     if (getattr(ref, "checkpoint", None) or getattr(ref, "pretrain", None)) and spec.checkpoint is None:
@@ -555,6 +553,7 @@ def execute_run(
         log_dir=directory / "tensorboard",
         on_episode=on_episode,  # progress only: the episodes are the ones the algorithm returns
         device=device,
+        state_file=directory / RESUME_FILE,
     )
     outcome = algorithm.train(job)
     episodes = list(outcome.episodes)  # one owner: TrainResult.episodes
@@ -594,9 +593,29 @@ def execute_run(
         head_tap=head.tap,
         exclude=[rule.model_dump() for rule in spec.exclude],
         control=spec.control,
+        resumed_from=outcome.resumed_from,
     )
     write_result(directory, result, episodes)
+    shutil.rmtree((directory / RESUME_FILE).parent, ignore_errors=True)  # finished: nothing to resume
     return result
+
+
+def clear_interrupted(directory: Path) -> None:
+    """Ready the folder of an interrupted attempt (killed, Ctrl-C, preempted) for the next one.
+
+    With a resumable state (``resume/state.pt``, which the algorithm saves between iterations) the state
+    and the TensorBoard logs stay, so the run continues where it was saved; the logs may then hold the
+    iterations after the save twice. Without one the folder starts empty: a killed attempt's partial curve
+    and files would sit beside the new ones.
+    """
+    state = directory / RESUME_FILE
+    if not state.is_file():
+        shutil.rmtree(directory)
+        return
+    keep = {state.parent.name, "tensorboard"}
+    for entry in directory.iterdir():
+        if entry.name not in keep:
+            shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
 
 
 def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, image_size: int,

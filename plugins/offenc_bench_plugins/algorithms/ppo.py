@@ -110,13 +110,17 @@ import os
 
 os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # rsl_rl's logger imports GitPython; no git needed here
 
+import contextlib
 import copy
 import json
+import signal
+import threading
 import time
 import warnings
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from itertools import chain
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -132,14 +136,19 @@ from offenc_bench.plugin_utils import (
     PIPELINES,
     EncodedVecEnv,
     Option,
+    ResumeMismatch,
     check_value,
     choice_option,
     env_seed,
     flag_option,
+    global_rng_state,
     int_option,
+    load_state,
     number_option,
     overlap_obstacles,
+    save_state,
     seed_everything,
+    set_global_rng_state,
     text_option,
     validate_options,
 )
@@ -188,12 +197,17 @@ DEFAULTS: dict[str, Any] = {name: option.default for name, option in OPTIONS.ite
 #: :class:`~offenc_bench.rl.vecenv.EncodedVecEnv`. Its default can be set with ``OFFENC_BENCH_PIPELINE``.
 #: ``env_workers``: step the envs in that many forked subprocesses (0: in this process); the harness sets
 #: it from the suite's ``resources.env_workers``; with it the pipeline is sequential (encoding in one batch).
-RUNTIME_DEFAULTS: dict[str, Any] = {"pipeline": "auto", "env_workers": 0}
+#: ``save_every_s``: seconds between two saves of the resumable state (``TrainJob.state_file``; 0: after
+#: every iteration; default ``$OFFENC_BENCH_SAVE_EVERY_S`` or 300); a SIGTERM saves at the end of the
+#: iteration under way as well, then ends the process as the signal would have.
+RUNTIME_DEFAULTS: dict[str, Any] = {"pipeline": "auto", "env_workers": 0, "save_every_s": 300.0}
 PIPELINE_ENV_VAR = "OFFENC_BENCH_PIPELINE"
+SAVE_EVERY_ENV_VAR = "OFFENC_BENCH_SAVE_EVERY_S"
 #: Unset runtime options stay None, so ``$OFFENC_BENCH_PIPELINE`` can stand in for ``pipeline``.
 RUNTIME_OPTIONS: dict[str, Option] = {
     "pipeline": choice_option(None, ("auto", *PIPELINES), nullable=True),
     "env_workers": int_option(None, 0, nullable=True, note="(0: step the envs in this process)"),
+    "save_every_s": number_option(None, 0, nullable=True),
 }
 
 #: How many recent episodes the TensorBoard ``Train/mean_*`` curves average (rsl-rl's convention).
@@ -560,6 +574,8 @@ def train(job: TrainJob) -> TrainResult:
             writer.add_scalar("Episode/steps", record.steps, record.episode)
 
     cfg = rsl_rl_config(opts, job.num_envs)
+    saver = ResumePoint.for_job(job, cfg, opts.get("save_every_s"))
+    resume = saver.load() if saver is not None else None
     pipeline = choose_pipeline(opts.get("pipeline"))
     env_workers = min(int(opts["env_workers"] or 0), job.num_envs)
     if pipeline == "auto":  # subprocess envs encode in one batch here, so they never overlap
@@ -567,9 +583,10 @@ def train(job: TrainJob) -> TrainResult:
         pipeline = "sequential" if env_workers or obstacles else "overlapped"
     start = time.perf_counter()
     env: EncodedVecEnv | None = None
+    envs = [job.make_env(i) for i in range(job.num_envs)]
     try:
         env = EncodedVecEnv(
-            [job.make_env(i) for i in range(job.num_envs)],
+            envs,
             job.encoder,
             job.head,
             trainable_encoder=trainable,
@@ -579,13 +596,28 @@ def train(job: TrainJob) -> TrainResult:
             pipeline=pipeline,
             observation=job.encoder_spec.observation,
             env_workers=env_workers,
+            resume=resume["env"] if resume is not None else None,
         )
+    except ResumeMismatch as mismatch:
+        for each in envs:
+            each.close()
+        if writer is not None:
+            writer.close()
+        warnings.warn(f"{saver.path}: {mismatch}; the run starts again from the beginning", stacklevel=2)
+        saver.discard()
+        return train(job)
+    try:
         alg = build_algorithm(
             cfg, env, job.head, job.encoder if trainable else None, opts["share_encoder"], device
         )
-        if writer is not None:
+        iterations = 0
+        if resume is not None:
+            iterations = restore_algorithm(alg, resume)
+            for record in env.episodes:  # progress displays start where the saved run stood
+                job.on_episode(record)
+        elif writer is not None:
             writer.add_text("rsl_rl_config", json.dumps(cfg, indent=2))
-        iterations = learn(alg, env, job.budget, writer)
+        iterations = learn(alg, env, job.budget, writer, saver=saver, iterations=iterations)
     finally:
         if env is not None:
             env.close()
@@ -604,6 +636,8 @@ def train(job: TrainJob) -> TrainResult:
         episodes=list(env.episodes),
         env_steps=env.total_steps,
         iterations=iterations,
+        resumed_from=None if resume is None else {"iteration": int(resume["iteration"]),
+                                                  "env_steps": int(resume["env"]["total_steps"])},
         extra={
             "kl_coef": alg.kl_coef,
             "action_std": alg.actor.output_std.mean().item() if iterations else opts["init_noise_std"],
@@ -628,53 +662,165 @@ def choose_pipeline(option: str | None) -> str:
     return check_value("ppo", "pipeline", RUNTIME_OPTIONS["pipeline"], value)
 
 
-def learn(alg: KLPenaltyPPO, env: EncodedVecEnv, budget: Budget, writer: Any = None) -> int:
-    """Whole PPO iterations until ``budget`` is reached (checked between iterations); returns their number.
+def learn(alg: KLPenaltyPPO, env: EncodedVecEnv, budget: Budget, writer: Any = None,
+          saver: ResumePoint | None = None, iterations: int = 0) -> int:
+    """Whole PPO iterations until ``budget`` is reached (checked between iterations); returns how many the
+    run has done (``iterations`` of them before this call, for a resumed run).
 
-    Each iteration collects as many steps per env as the algorithm's rollout storage holds.
+    Each iteration collects as many steps per env as the algorithm's rollout storage holds. With a
+    ``saver``, the resumable state is saved between iterations when it is due, and on SIGTERM.
     """
     num_steps = alg.storage.num_transitions_per_env
     obs = env.get_observations()
     alg.train_mode()
-    recent_rewards: deque[float] = deque(maxlen=LOG_WINDOW)
-    recent_lengths: deque[int] = deque(maxlen=LOG_WINDOW)
-    iterations = 0
-    while not budget.reached(len(env.episodes), env.total_steps):
-        seen = len(env.episodes)
-        start = time.perf_counter()
-        with torch.inference_mode():  # rollout: no autograd graphs, storage holds plain tensors
-            for _ in range(num_steps):
-                actions = alg.act(obs)
-                obs, rewards, dones, extras = env.step(actions)
-                alg.process_env_step(obs, rewards, dones, extras)
-            alg.compute_returns(obs)
-        collect_time = time.perf_counter() - start
-        start = time.perf_counter()
-        stats = alg.update()
-        learn_time = time.perf_counter() - start
-        iterations += 1
-
-        for record in env.episodes[seen:]:
-            recent_rewards.append(record.reward)
-            recent_lengths.append(record.steps)
-        if writer is not None:
-            step = env.total_steps  # x-axis in env steps, comparable across num_envs
-            for key, value in stats.items():
-                group = "Loss" if key in ("surrogate", "value", "entropy", "weight_penalty") else "Policy"
-                writer.add_scalar(f"{group}/{key}", value, step)
-            writer.add_scalar("Policy/action_std", alg.actor.output_std.mean().item(), step)
-            if recent_rewards:
-                writer.add_scalar("Train/mean_reward", sum(recent_rewards) / len(recent_rewards), step)
-                writer.add_scalar(
-                    "Train/mean_episode_length", sum(recent_lengths) / len(recent_lengths), step
-                )
-            writer.add_scalar("Train/episodes", len(env.episodes), step)
-            writer.add_scalar(
-                "Perf/steps_per_s", env.num_envs * num_steps / (collect_time + learn_time), step
-            )
-            writer.add_scalar("Perf/collect_time_s", collect_time, step)
-            writer.add_scalar("Perf/learn_time_s", learn_time, step)
+    recent_rewards: deque[float] = deque((r.reward for r in env.episodes), maxlen=LOG_WINDOW)
+    recent_lengths: deque[int] = deque((r.steps for r in env.episodes), maxlen=LOG_WINDOW)
+    with (saver.on_sigterm() if saver is not None else contextlib.nullcontext()):
+        while not budget.reached(len(env.episodes), env.total_steps):
+            obs = _iteration(alg, env, obs, num_steps, writer, recent_rewards, recent_lengths)
+            iterations += 1
+            if saver is not None and saver.due():
+                saver.save(alg, env, iterations)
     return iterations
+
+
+def _iteration(alg: KLPenaltyPPO, env: EncodedVecEnv, obs: TensorDict, num_steps: int, writer: Any,
+               recent_rewards: deque[float], recent_lengths: deque[int]) -> TensorDict:
+    """One PPO iteration: a rollout of ``num_steps`` per env, GAE, the update, the logs; the next obs."""
+    seen = len(env.episodes)
+    start = time.perf_counter()
+    with torch.inference_mode():  # rollout: no autograd graphs, storage holds plain tensors
+        for _ in range(num_steps):
+            actions = alg.act(obs)
+            obs, rewards, dones, extras = env.step(actions)
+            alg.process_env_step(obs, rewards, dones, extras)
+        alg.compute_returns(obs)
+    collect_time = time.perf_counter() - start
+    start = time.perf_counter()
+    stats = alg.update()
+    learn_time = time.perf_counter() - start
+
+    for record in env.episodes[seen:]:
+        recent_rewards.append(record.reward)
+        recent_lengths.append(record.steps)
+    if writer is not None:
+        step = env.total_steps  # x-axis in env steps, comparable across num_envs
+        for key, value in stats.items():
+            group = "Loss" if key in ("surrogate", "value", "entropy", "weight_penalty") else "Policy"
+            writer.add_scalar(f"{group}/{key}", value, step)
+        writer.add_scalar("Policy/action_std", alg.actor.output_std.mean().item(), step)
+        if recent_rewards:
+            writer.add_scalar("Train/mean_reward", sum(recent_rewards) / len(recent_rewards), step)
+            writer.add_scalar(
+                "Train/mean_episode_length", sum(recent_lengths) / len(recent_lengths), step
+            )
+        writer.add_scalar("Train/episodes", len(env.episodes), step)
+        writer.add_scalar(
+            "Perf/steps_per_s", env.num_envs * num_steps / (collect_time + learn_time), step
+        )
+        writer.add_scalar("Perf/collect_time_s", collect_time, step)
+        writer.add_scalar("Perf/learn_time_s", learn_time, step)
+    return obs
+
+
+# -- resuming ------------------------------------------------------------------------------------------------
+
+
+class ResumePoint:
+    """Where and when :func:`train` saves the run's resumable state (``TrainJob.state_file``).
+
+    The state holds the networks, the optimiser, ``kl_coef``, the iteration, the process's random
+    generators and the envs (:meth:`EncodedVecEnv.resume_state`), saved between iterations (where the
+    rollout storage is empty), every ``every_s`` seconds and when a SIGTERM arrives. ``key`` (the rsl-rl
+    config, the seed, the number of envs) must match at load, so a state is never resumed into another run.
+    """
+
+    def __init__(self, path: Path, every_s: float, key: dict[str, Any]) -> None:
+        self.path, self.every_s, self.key = path, every_s, key
+        self._last = time.monotonic()
+        self._stop: int | None = None  # the signal that asked this process to end, once one has
+
+    @classmethod
+    def for_job(cls, job: TrainJob, cfg: Mapping[str, Any], every_s: float | None) -> ResumePoint | None:
+        """The job's resume point; None when the harness gives no ``state_file``."""
+        if job.state_file is None:
+            return None
+        if every_s is None:
+            raw = os.environ.get(SAVE_EVERY_ENV_VAR)
+            try:
+                every_s = float(raw) if raw else RUNTIME_DEFAULTS["save_every_s"]
+            except ValueError:
+                raise ValueError(f"${SAVE_EVERY_ENV_VAR} must be a number of seconds, got {raw!r}") from None
+        key = {"config": json.loads(json.dumps(cfg)), "seed": job.seed, "num_envs": job.num_envs}
+        return cls(Path(job.state_file), float(every_s), key)
+
+    def load(self) -> dict[str, Any] | None:
+        """The saved state, or None (no file, or one of another run or layout: then it is removed)."""
+        if not self.path.is_file():
+            return None
+        try:
+            state = load_state(self.path)
+            if state.get("key") != self.key:
+                raise ResumeMismatch("it was saved by a run with other settings")
+        except ResumeMismatch as mismatch:
+            warnings.warn(f"{self.path}: {mismatch}; the run starts again from the beginning", stacklevel=2)
+            self.discard()
+            return None
+        return state
+
+    def due(self) -> bool:
+        """Whether to save after this iteration: the interval has passed, or a SIGTERM came."""
+        return self._stop is not None or time.monotonic() - self._last >= self.every_s
+
+    def save(self, alg: KLPenaltyPPO, env: EncodedVecEnv, iterations: int) -> None:
+        """Save the state now (between iterations)."""
+        save_state(self.path, {
+            "key": self.key,
+            "iteration": iterations,
+            "actor": alg.actor.state_dict(),
+            "critic": alg.critic.state_dict(),
+            "optimizer": alg.optimizer.state_dict(),
+            "kl_coef": float(alg.kl_coef),
+            "rng": global_rng_state(),
+            "env": env.resume_state(),
+        })
+        self._last = time.monotonic()
+        if self._stop is not None:  # saved: now end as the signal would have ended the process
+            signal.signal(self._stop, self._previous)
+            os.kill(os.getpid(), self._stop)
+
+    def discard(self) -> None:
+        """Remove the saved state (it cannot be resumed)."""
+        self.path.unlink(missing_ok=True)
+
+    @contextlib.contextmanager
+    def on_sigterm(self) -> Iterator[None]:
+        """While training: a SIGTERM (a scheduler's preemption) makes the next :meth:`due` true, and the
+        process ends after that save. Only the main thread can take signals; elsewhere nothing changes."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        self._previous = signal.getsignal(signal.SIGTERM)
+
+        def request_stop(signum: int, frame: Any) -> None:
+            self._stop = signum
+
+        signal.signal(signal.SIGTERM, request_stop)
+        try:
+            yield
+        finally:
+            if self._stop is None:
+                signal.signal(signal.SIGTERM, self._previous)
+
+
+def restore_algorithm(alg: KLPenaltyPPO, state: Mapping[str, Any]) -> int:
+    """Networks, optimiser, ``kl_coef`` and random generators as saved; the iteration the state was at."""
+    alg.actor.load_state_dict(state["actor"])
+    alg.critic.load_state_dict(state["critic"])
+    alg.optimizer.load_state_dict(state["optimizer"])
+    alg.kl_coef = float(state["kl_coef"])
+    set_global_rng_state(state["rng"])  # last: building the networks drew from the generators
+    return int(state["iteration"])
 
 
 def _summary_writer(job: TrainJob) -> Any:
