@@ -73,3 +73,50 @@ def test_run_refuses_a_device_torch_cannot_name(tmp_path, capsys):
     suite.write_text(SUITE)
     assert main(["run", str(suite), "--out", str(tmp_path / "out"), "--device", "gpu!"]) == 2
     assert "--device gpu!" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+COOPERATING = textwrap.dedent("""\
+    suite: together
+    routes: {file: routes_training.xml, ids: ["31"]}
+    env: {name: highway, options: {image_size: 32}}
+    episode: {max_steps: 20}
+    corpus: {dir: videos, hours: 0.005, image_size: 32, video_seconds: 6}
+    encoders:
+      - {name: random, options: {width: 8}}
+      - {name: vae, options: {width: 8}, pretrain: {data: videos, steps: 30, batch_size: 4, num_workers: 0}}
+    heads: [avg1d_s]
+    probe: {data: videos, clips: 16, supervised_steps: 5}
+    algorithm: {name: ppo, options: {num_steps_per_env: 8, tensorboard: false}}
+    seeds: [0, 1]
+    num_envs: 2
+    budget: {episodes: 1}
+    evaluation: {max_steps: 10}
+    """)
+
+
+def test_two_shards_started_together_share_the_corpus_and_the_checkpoint_and_give_one_process_results(tmp_path):
+    import subprocess
+
+    from tests.cli_process import cli_command, cli_env
+    from tests.result_compare import same_results
+
+    (tmp_path / "suite.yaml").write_text(COOPERATING)
+    shards = [subprocess.Popen(cli_command("run", "suite.yaml", "--out", "out", "--shard", f"{i}/2"),
+                               cwd=tmp_path, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True) for i in (1, 2)]
+    logs = [shard.communicate(timeout=600)[0] for shard in shards]
+    assert [shard.returncode for shard in shards] == [0, 0], logs
+    both = "\n".join(logs)
+    assert both.count("rendering the suite's corpus") == 1 and "interrupted" not in both, both
+    # one shard trained the checkpoint; the other waited for it (or found it cached) and trained nothing
+    assert both.count("cached, skipped") + both.count("trained by that process") == 1, both
+    losses = next((tmp_path / "out" / "checkpoints").glob("vae-*.losses.csv")).read_text().splitlines()
+    assert len(losses) == 1 + 30  # a header and each of the 30 steps once
+    assert len(list((tmp_path / "out" / "probes").glob("references-*.json"))) == 1
+
+    assert main(["report", str(tmp_path / "out" / "together"), "--out", str(tmp_path / "report")]) == 0
+    # the one-process run in a process like the shards' (pretraining's float rounding follows the threads)
+    one = subprocess.run(cli_command("run", "suite.yaml", "--out", "one"), cwd=tmp_path, env=cli_env(),
+                         capture_output=True, text=True, timeout=600)
+    assert one.returncode == 0, one.stderr
+    assert same_results(tmp_path / "one", tmp_path / "out") == []

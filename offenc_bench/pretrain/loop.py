@@ -44,6 +44,7 @@ from rich.console import Console
 from torch import nn
 
 from offenc_bench.contracts import IDENTITY_FREE_LOOP_OPTIONS, EncoderSpec, PretrainScheme
+from offenc_bench.locking import exclusive
 from offenc_bench.options import unknown_option
 from offenc_bench.pretrain.checkpoints import (
     LOSSES_CSV_SUFFIX,
@@ -820,6 +821,8 @@ def run_plan(
     """Train ``plan`` into ``out`` with the data loader of :mod:`offenc_bench.data` (see :func:`pretrain`).
 
     The loader is made only if steps remain; a resumed run gets a loader seeded by :func:`loader_seed`.
+    The checkpoint's lock (:func:`offenc_bench.locking.exclusive`) is held meanwhile, so a second process
+    asking for the same checkpoint (a shard, a Ray task) waits, then finds it trained and returns.
     """
     from offenc_bench.data import make_loader
 
@@ -829,9 +832,13 @@ def run_plan(
         seed = loader_seed(plan.config.seed, start)
         return iter(make_loader(plan.source, scheme.sampling, seed=seed, **plan.loader_options))
 
-    return pretrain(plan.spec, plan.encoder_options, plan.scheme_options, plan.config, batches, out, resume,
-                    data_fingerprint=plan.fingerprint, data_config=plan.data_config, console=console,
-                    progress=progress, on_step=on_step)
+    say = (console or Console(stderr=True)).print
+    with exclusive(Path(out), f"checkpoint {out}", lambda line: say(line, highlight=False)) as waited:
+        if waited and resume and Path(out).exists():
+            say(f"checkpoint {out}: trained by that process meanwhile; using it", highlight=False)
+        return pretrain(plan.spec, plan.encoder_options, plan.scheme_options, plan.config, batches, out,
+                        resume, data_fingerprint=plan.fingerprint, data_config=plan.data_config,
+                        console=console, progress=progress, on_step=on_step)
 
 
 def pretrain_from_data(

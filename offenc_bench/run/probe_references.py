@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import sys
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from offenc_bench.locking import exclusive
 from offenc_bench.run.probe import (
     PROBE_TARGETS,
     RULE,
@@ -202,8 +204,12 @@ def cached_references(
     file = Path(cache) / f"references-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():
         return json.loads(file.read_text())
-    probe = load_probe_data(data, clips, image_size, frame_interval)
-    references = reference_probes(data, probe, width, image_size, steps, device=device)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(file, references)
+    # one process computes them; another that needs them meanwhile (a shard, a Ray run) waits, then reads
+    with exclusive(file, f"probe references {file.name}", lambda line: print(line, file=sys.stderr)):
+        if file.is_file():
+            return json.loads(file.read_text())
+        probe = load_probe_data(data, clips, image_size, frame_interval)
+        references = reference_probes(data, probe, width, image_size, steps, device=device)
+        file.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(file, references)
     return references

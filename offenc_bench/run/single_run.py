@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import json
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -25,6 +26,7 @@ from rich.console import Console
 
 from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
 from offenc_bench.data.frame_rate import clip_stride, env_frame_interval, frame_stride
+from offenc_bench.locking import exclusive
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.pretrain.checkpoints import CheckpointError, file_digest
 from offenc_bench.pretrain.loop import (
@@ -660,11 +662,15 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     file = cache / f"{file_stem(spec.encoder.name)}-{tap}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
     if file.is_file():
         return {**json.loads(file.read_text()), "references": references}
-    probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
-                      frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
-    if spec.checkpoint_id is not None:  # a checkpoint can collapse; an untrained encoder is the floor itself
-        _warn_collapse(label, probe, references)
-    write_json_atomic(file, probe)
+    # the runs of one entry (other heads, seeds, shards) read this probe: one computes it, the others wait
+    with exclusive(file, f"probe {file.name}", lambda line: print(line, file=sys.stderr)):
+        if file.is_file():
+            return {**json.loads(file.read_text()), "references": references}
+        probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
+                          frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
+        if spec.checkpoint_id is not None:  # a checkpoint can collapse; an untrained encoder is the floor
+            _warn_collapse(label, probe, references)
+        write_json_atomic(file, probe)
     return {**probe, "references": references}
 
 

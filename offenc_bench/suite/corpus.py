@@ -25,6 +25,7 @@ from pathlib import Path
 
 from rich.console import Console
 
+from offenc_bench.locking import exclusive
 from offenc_bench.suite.config import CorpusConfig, Suite
 
 #: The ``corpus:`` fields compared with what ``corpus.json`` records (suite field -> corpus.json key).
@@ -117,29 +118,39 @@ def ensure_corpus(suite: Suite, console: Console | None = None, progress: bool =
     """Render each of the suite's corpora unless it is there already; returns the first one's folder
     (None without a block).
 
-    An interrupted render (``videos/`` or ``labels/`` without ``corpus.json``, which ``make-videos``
-    writes last) is redone from the start.
+    A render holds the folder's lock (:func:`offenc_bench.locking.exclusive`): another process that needs
+    the corpus meanwhile (a shard started at the same moment) waits for it and then finds it rendered. An
+    interrupted render (``videos/`` or ``labels/`` without ``corpus.json``, which ``make-videos`` writes
+    last, and no process holding the lock) is redone from the start.
     """
-    from offenc_bench.data.corpus import make_videos
-
     console = console or Console(stderr=True)
     for index, block in enumerate(suite.config.corpora):
         if block_is_rendered(suite, index):
             continue
         folder = suite.resolve_path(block.dir)
-        partial = any((folder / name).exists() for name in ("videos", "labels"))
-        what = "re-rendering an interrupted corpus" if partial else "rendering the suite's corpus"
-        kind = ("in-domain (the suite's own env)" if block.in_domain else
-                f"transfer ({block.looks} shared looks)" if block.looks else "transfer (a look per video)")
-        console.print(f"corpus: {what}: {block.hours:g} h at {block.image_size} px from {block.env}, {kind}, "
-                      f"into {folder}", highlight=False)
-        try:
-            summary = make_videos(folder, block.hours, image_size=block.image_size, fps=block.fps,
-                                  seed=block.seed, env=block.env, video_seconds=block.video_seconds,
-                                  overwrite=partial, progress=progress, looks=block.looks,
-                                  in_domain=in_domain_setting(suite) if block.in_domain else None)
-        except (ValueError, FileExistsError) as err:
-            raise suite.error(corpus_loc(suite, index), str(err)) from None
-        console.print(f"corpus: {summary.videos} videos, {summary.frames} frames in {summary.out}",
-                      highlight=False)
+        with exclusive(folder, f"corpus {folder}", lambda line: console.print(line, highlight=False)):
+            if not block_is_rendered(suite, index):  # not rendered by the process we may have waited for
+                _render_block(suite, index, folder, console, progress)
     return corpus_dir(suite)
+
+
+def _render_block(suite: Suite, index: int, folder: Path, console: Console, progress: bool) -> None:
+    """Render block ``index`` into ``folder`` (its lock held), redoing an interrupted render."""
+    from offenc_bench.data.corpus import make_videos
+
+    block = suite.config.corpora[index]
+    partial = any((folder / name).exists() for name in ("videos", "labels"))
+    what = "re-rendering an interrupted corpus" if partial else "rendering the suite's corpus"
+    kind = ("in-domain (the suite's own env)" if block.in_domain else
+            f"transfer ({block.looks} shared looks)" if block.looks else "transfer (a look per video)")
+    console.print(f"corpus: {what}: {block.hours:g} h at {block.image_size} px from {block.env}, {kind}, "
+                  f"into {folder}", highlight=False)
+    try:
+        summary = make_videos(folder, block.hours, image_size=block.image_size, fps=block.fps,
+                              seed=block.seed, env=block.env, video_seconds=block.video_seconds,
+                              overwrite=partial, progress=progress, looks=block.looks,
+                              in_domain=in_domain_setting(suite) if block.in_domain else None)
+    except (ValueError, FileExistsError) as err:
+        raise suite.error(corpus_loc(suite, index), str(err)) from None
+    console.print(f"corpus: {summary.videos} videos, {summary.frames} frames in {summary.out}",
+                  highlight=False)

@@ -1,0 +1,59 @@
+"""One process at a time: an exclusive file lock around work that several processes may start together.
+
+Shards of one suite started at the same moment (``run --shard I/N``), or Ray tasks on nodes that share
+``--out``, each find a corpus to render, a checkpoint to pretrain or a probe reference to compute. The
+first takes the lock and does the work; the others wait for it, then find the work done. The lock is
+``flock`` on a small file beside the output (the holder's pid and host inside, for the waiting message): the
+kernel releases it when its holder dies, so an output whose lock is free and which is still incomplete
+really was interrupted. ``flock`` works across the machines of an NFSv4 mount (Linux maps it to POSIX
+locks there); on a platform without ``fcntl`` there is no lock and the work may be done twice.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no locking (documented above)
+    fcntl = None  # type: ignore[assignment]
+
+
+def lock_file(output: Path) -> Path:
+    """The lock beside ``output`` (a file or folder): ``.<name>.lock`` in the same folder."""
+    return output.parent / f".{output.name}.lock"
+
+
+@contextlib.contextmanager
+def exclusive(output: Path, what: str, say: Callable[[str], None] | None = None) -> Iterator[bool]:
+    """Hold the lock of ``output`` (see :func:`lock_file`) for the ``with`` block; yields whether another
+    process held it first (then the caller should look again whether the work is still to do). ``say``
+    gets one line when this process has to wait, naming ``what`` and the holder."""
+    path = lock_file(Path(output))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if fcntl is None:
+        yield False
+        return
+    with open(path, "a+", encoding="utf-8") as handle:
+        waited = False
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            if say is not None:
+                say(f"{what}: waiting for {holder}, which is making it")
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            waited = True
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+        handle.flush()
+        try:
+            yield waited
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
