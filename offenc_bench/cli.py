@@ -210,6 +210,17 @@ def _parser() -> argparse.ArgumentParser:
     verify.add_argument("--write-reference", type=Path, default=None, metavar="FILE",
                         help="write the reference from these results instead of comparing (maintainers)")
 
+    smoke = commands.add_parser(
+        "smoke", help="every stage once at a tiny size on a device: the first command on a new machine",
+        description="Render a tiny corpus, pretrain every built-in scheme, compute the probe's references, "
+                    "train, evaluate and probe a frozen run of each encoder, an end-to-end run and the state "
+                    "control, and build the report, all at 32 px and width 8 on --device; each stage is "
+                    "printed with its device and time. Exit 0 when every stage passed, 1 otherwise.")
+    smoke.add_argument("--device", default="auto", help="torch device: auto (cuda when available, else cpu), "
+                       "cpu, cuda, cuda:1, ... (default: auto)")
+    smoke.add_argument("--out", type=Path, default=None, help="keep the stages' files (and smoke.json, the "
+                       "table as data) here (default: a temporary folder, removed afterwards)")
+
     plugins = commands.add_parser("plugins", help="list installed plugins",
                                   description="List every registered encoder, head, env and algorithm.")
     plugins.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
@@ -293,6 +304,8 @@ def _main(argv: Sequence[str] | None) -> int:
             return _submit(args)
         if args.command == "verify":
             return _verify(registry, args)
+        if args.command == "smoke":
+            return _smoke(registry, args)
         return _run(registry, args)
     except (SuiteError, UsageError, CheckpointError, OutputError) as err:
         console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
@@ -300,7 +313,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 #: the output each command writes: a folder, or a file
-_OUTPUT_FOLDERS = {"run": "out", "verify": "out", "report": "out", "make-videos": "out", "submit": "leaderboard"}
+_OUTPUT_FOLDERS = {"run": "out", "verify": "out", "smoke": "out", "report": "out", "make-videos": "out", "submit": "leaderboard"}
 _OUTPUT_FILES = {"pretrain": "out", "export-onnx": "out"}
 
 
@@ -493,6 +506,41 @@ def _pretrain(registry, args) -> int:
           f"on {summary.get('device', '?')}")
     print(f"  curves: {out.with_name(out.stem + '.losses.csv')}, {out.with_name(out.stem + '.losses.png')}")
     return 0
+
+
+def _smoke(registry, args) -> int:
+    import dataclasses
+
+    from offenc_bench.pretrain.loop import resolve_device
+    from offenc_bench.run.identity import write_atomic
+    from offenc_bench.run.smoke import smoke, stage_table
+
+    try:
+        device = str(resolve_device(args.device))
+    except ValueError as err:
+        raise UsageError(f"--device {args.device}: {err}") from None
+    if device.startswith("cuda") and not torch_cuda_available():
+        raise UsageError(f"--device {args.device}: torch sees no CUDA device here (torch {torch_version()})")
+    stages = smoke(registry, device, args.out, console)
+    Console(width=max(Console().width, 120)).print(stage_table(stages))
+    if args.out is not None:
+        write_atomic(args.out / "smoke.json", json.dumps([dataclasses.asdict(s) for s in stages], indent=2) + "\n")
+    failed = [s for s in stages if not s.passed]
+    verdict = "[green]smoke: PASS[/]" if not failed else f"[red]smoke: FAIL[/] ({len(failed)} of {len(stages)} stages)"
+    console.print(f"{verdict} on {stages[0].device if stages else device}", highlight=False)
+    return 0 if not failed else 1
+
+
+def torch_cuda_available() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def torch_version() -> str:
+    import torch
+
+    return torch.__version__
 
 
 def _verify(registry, args) -> int:

@@ -15,6 +15,7 @@ ONNX:
 RL:
     ``EncodedVecEnv`` (the rsl-rl VecEnv adapter: frame stack, batched frozen encoder, head reduce,
     episode records), ``OBS_GROUP``, ``PIPELINES``, ``overlap_obstacles``, ``env_seed``, ``seed_everything``;
+    ``choose_by_measurement`` (``pipeline: auto``: the faster strategy on this machine, measured once);
     resuming a run (:mod:`offenc_bench.rl.resume`): ``save_state`` / ``load_state``, ``global_rng_state`` /
     ``set_global_rng_state``, ``ResumeMismatch`` (``EncodedVecEnv.resume_state`` and ``resume=``).
 Routes:
@@ -59,6 +60,7 @@ from offenc_bench.options import (
 from offenc_bench.pretrain.checkpoints import CheckpointError, load_pretrained
 from offenc_bench.pretrain.loop import ema_copy, ema_update
 from offenc_bench.pretrain.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
+from offenc_bench.rl.pipeline_choice import choose_by_measurement
 from offenc_bench.rl.resume import ResumeMismatch, global_rng_state, load_state, save_state, set_global_rng_state
 from offenc_bench.rl.seeding import env_seed, seed_everything
 from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
@@ -97,6 +99,7 @@ __all__ = [
     "VideoPlan",
     "check_value",
     "choice_option",
+    "choose_by_measurement",
     "flag_option",
     "int_option",
     "number_option",

@@ -2,6 +2,7 @@
 pytest-xdist hands the files out in (the README's test command runs one worker per core)."""
 
 import os
+import tempfile
 
 import pytest
 import torch
@@ -9,6 +10,8 @@ import torch
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+# pipeline: auto's measured choices go to a cache of this test session, not the user's home
+os.environ.setdefault("OFFENC_BENCH_CACHE", tempfile.mkdtemp(prefix="offenc-bench-cache-"))
 
 # Under pytest-xdist each worker gets its share of the cores: a worker with as many torch threads as the
 # machine has cores makes OpenMP spin against the other workers (several times slower, mostly system time).

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 #: Fields that say when, how fast and by which process a run was made, not what it computed.
-TIMING_AND_PROVENANCE = {"wall_time_s", "digest", "steps_per_s", "provenance"}
+TIMING_AND_PROVENANCE = {"wall_time_s", "digest", "steps_per_s", "provenance", "pipeline_rates"}
 #: Dotted paths that say where the inputs were on the machine that ran it (the Ray executor hands workers
 #: absolute paths; the local executor keeps the suite's relative ones).
 MACHINE_PATHS = {".probe.data"}

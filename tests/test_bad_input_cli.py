@@ -1,8 +1,14 @@
-"""Bad input, as a user meets it: each case runs ``offenc-bench`` as a child process and must end with
-exit 2 (130 for Ctrl-C), one message naming the path or field and the fix, no traceback, and no lost work."""
+"""Bad input, as a user meets it: each case runs ``offenc-bench``'s command line and must end with exit 2
+(130 for Ctrl-C), one message naming the path or field and the fix, no traceback, and no lost work.
+
+A case runs the console script's ``main`` in this process (its exit code, stdout and stderr, in the case's
+folder) unless it needs a process of its own: Ctrl-C, a plugin environment (``PYTHONPATH``), or warnings,
+which Python shows once per process. A child costs seconds of imports; ``main`` is what the child runs."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import pickle
@@ -34,9 +40,22 @@ SUITE = textwrap.dedent("""\
     """)
 
 
-def cli(tmp_path: Path, *args: str, timeout: float = 300, **env: str) -> subprocess.CompletedProcess:
-    return subprocess.run(cli_command(*args), cwd=tmp_path, env=cli_env(**env), capture_output=True, text=True,
-                          timeout=timeout)
+def cli(tmp_path: Path, *args: str, timeout: float = 300, child: bool = False,
+        **env: str) -> subprocess.CompletedProcess:
+    """``offenc-bench ARGS`` in ``tmp_path``: ``main`` here, or a child process (``child``, or any ``env``)."""
+    if child or env:
+        return subprocess.run(cli_command(*args), cwd=tmp_path, env=cli_env(**env), capture_output=True,
+                              text=True, timeout=timeout)
+    from offenc_bench.cli import main
+
+    out, err, before = io.StringIO(), io.StringIO(), Path.cwd()
+    os.chdir(tmp_path)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(list(args))
+    finally:
+        os.chdir(before)
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
 def refused(done: subprocess.CompletedProcess, *words: str, code: int = 2) -> str:
@@ -249,7 +268,7 @@ def test_damaged_frames_cost_their_clips_and_nothing_left_is_exit_2(tmp_path):
     (data / "good" / "frame7.png").write_bytes(b"\x89PNG truncated")
     train = ("pretrain", "--scheme", "moco", "--data", str(data), "--steps", "2",
              "--set", "image_size=16", "--set", "batch_size=4", "--set", "num_workers=0")
-    done = cli(tmp_path, *train, "--out", "moco.pt")
+    done = cli(tmp_path, *train, "--out", "moco.pt", child=True)  # a warning: its own process
     assert done.returncode == 0, done.stderr[-3000:]
     assert "Traceback" not in done.stderr
     [line] = [x for x in done.stderr.splitlines() if "did not decode" in x]
@@ -271,7 +290,8 @@ def test_a_partly_decodable_mp4_is_trained_on_around_its_damage(tmp_path):
     write_video(data / "a.mp4", index_frames(40, 0))
     damage(data / "a.mp4", 0.4, 0.5)
     done = cli(tmp_path, "pretrain", "--scheme", "moco", "--data", str(data), "--steps", "2", "--out", "moco.pt",
-               "--set", "image_size=16", "--set", "batch_size=4", "--set", "num_workers=1", "--set", "stride=1")
+               "--set", "image_size=16", "--set", "batch_size=4", "--set", "num_workers=1", "--set", "stride=1",
+               child=True)  # a warning: its own process
     assert done.returncode == 0, done.stderr[-3000:]
     assert "Traceback" not in done.stderr
     [line] = [x for x in done.stderr.splitlines() if "did not decode" in x]

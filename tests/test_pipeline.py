@@ -7,6 +7,8 @@ episode records.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -77,9 +79,20 @@ def test_ppo_on_highway_gives_the_same_episodes_with_either_pipeline(tmp_path):
     assert episodes["overlapped"] == episodes["sequential"]
 
 
-def test_auto_overlaps_frozen_cpu_runs_and_not_e2e(tmp_path, monkeypatch):
+def test_auto_measures_frozen_cpu_runs_once_and_keeps_e2e_sequential(tmp_path, monkeypatch):
+    from offenc_bench.rl import pipeline_choice
+
+    monkeypatch.setenv(pipeline_choice.CACHE_ENV_VAR, str(tmp_path / "cache"))
     job, _ = make_job(tmp_path, num_envs=4, budget=Budget(env_steps=4 * 32))
-    assert ppo.train(job).extra["pipeline"] == "overlapped"
+    measured = ppo.train(job).extra
+    rates = measured["pipeline_rates"]
+    assert set(rates) == {"sequential", "overlapped"} and min(rates.values()) > 0
+    assert measured["pipeline"] == max(rates, key=rates.get)  # the faster one here
+    sequential, _ = make_job(tmp_path, num_envs=4, budget=Budget(env_steps=4 * 32), options={"pipeline": "sequential"})
+    assert ppo.train(sequential).episodes == ppo.train(make_job(tmp_path, num_envs=4,
+                                                                budget=Budget(env_steps=4 * 32))[0]).episodes
+    cached = json.loads((tmp_path / "cache" / "pipelines.json").read_text())
+    assert len(cached) == 1 and next(iter(cached.values()))["rates"] == {k: round(v, 1) for k, v in rates.items()}
     job, _ = make_job(tmp_path, num_envs=4, budget=Budget(env_steps=4 * 32), e2e=True)
     assert ppo.train(job).extra["pipeline"] == "sequential"
     monkeypatch.setenv(ppo.PIPELINE_ENV_VAR, "sequential")

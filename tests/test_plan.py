@@ -120,3 +120,23 @@ def test_encoders_are_timed_on_the_runs_own_thread_count(tmp_path, monkeypatch):
     assert seen and set(seen) == {1}  # a one-core run's encoder, timed on one thread, not on both
     assert threads_after == 2  # and the machine's setting is given back
     assert result.measured_here["encoders timed on"] == "1 thread(s)"
+
+
+def test_plan_counts_the_corpus_the_probe_references_and_each_entrys_probe(tmp_path):
+    path = tmp_path / "suite.yaml"
+    path.write_text(SUITE.replace("seeds: [0, 1]\n", "seeds: [0, 1]\n"
+                                  "corpus: {dir: videos, hours: 0.01, image_size: 32}\n"
+                                  "probe: {data: videos, clips: 64, supervised_steps: 10}\n"))
+    suite = load_suite(path, registry=get_registry())
+    plan = plan_suite(suite, get_registry(), Machine(gpus=1, cpus=4))
+    work = {name: (seconds, basis) for name, seconds, basis in plan.side_work}
+    assert set(work) == {"corpus render", "probe references (width 8, 32 px)", "probe of random",
+                         "probe of e2e (2 runs, in all)"}, work
+    assert work["corpus render"][1].startswith("360 frames x")  # 0.01 h at 10 fps
+    assert "10 steps x 32 x 4 passes + 160 clips" in work["probe references (width 8, 32 px)"][1]
+    random_runs = [r for r in plan.runs if r.spec.encoder.name == "random"]
+    # the first random run computes the references and random's probe; the other seed reads both cached
+    assert random_runs[0].probe_s > 0 and random_runs[1].probe_s == 0
+    assert all(r.probe_s > 0 for r in plan.runs if r.spec.encoder.name == "e2e")  # probed after its training
+    assert all(r.probe_s == 0 for r in plan.runs if r.spec.control)
+    assert plan.seconds >= work["corpus render"][0]

@@ -110,6 +110,32 @@ class Venv:
         """``python -m offenc_bench ARGS`` in the venv."""
         return _run([self.python, "-m", "offenc_bench", *args], cwd=cwd)
 
+    def offenc_bench_calls(self, calls: list[tuple[list[str], Path]]) -> list[subprocess.CompletedProcess]:
+        """Several ``offenc-bench`` command lines (args, folder) in one child process of the venv: its
+        ``main`` called for each in turn (what ``python -m offenc_bench`` runs), one import instead of many."""
+        done = _run([self.python, "-c", MANY_CALLS, json.dumps([([str(a) for a in args], str(cwd)) for args, cwd in calls])])
+        assert done.returncode == 0, done.stdout + done.stderr
+        return [subprocess.CompletedProcess(args, r["code"], r["stdout"], r["stderr"])
+                for (args, _), r in zip(calls, json.loads(done.stdout.splitlines()[-1]), strict=True)]
+
+
+#: What :meth:`Venv.offenc_bench_calls` runs in the venv's interpreter.
+MANY_CALLS = """
+import contextlib, io, json, os, sys
+from offenc_bench.cli import main
+results = []
+for args, cwd in json.loads(sys.argv[1]):
+    out, err = io.StringIO(), io.StringIO()
+    os.chdir(cwd)
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(args)
+        except SystemExit as exit:
+            code = exit.code
+    results.append({"code": code, "stdout": out.getvalue(), "stderr": err.getvalue()})
+print(json.dumps(results))
+"""
+
 
 @pytest.fixture(scope="module")
 def venv(tmp_path_factory) -> Venv:
@@ -135,19 +161,31 @@ def test_the_examples_are_installed_into_the_fresh_venv_only(venv):
     assert found[("algorithm", "ppo")] == "offenc-bench"  # the built-ins still load beside them
 
 
+@pytest.fixture(scope="module")
+def checked(venv) -> dict[tuple[str, str], subprocess.CompletedProcess]:
+    """``check-plugin`` and ``validate`` of every example, run in one child process of the venv."""
+    calls = []
+    for folder, (_, name, _, options) in PACKAGES.items():
+        calls.append((("check", folder), ["check-plugin", name, *(arg for o in options for arg in ("--set", o))],
+                      venv.root))
+        suite = venv.examples / folder / "suite.yaml"
+        calls.append((("validate", folder), ["validate", str(suite)], suite.parent))
+    done = venv.offenc_bench_calls([(args, cwd) for _, args, cwd in calls])
+    return {key: result for (key, _, _), result in zip(calls, done, strict=True)}
+
+
 @pytest.mark.parametrize("folder", list(PACKAGES))
-def test_each_example_passes_check_plugin(venv, folder):
+def test_each_example_passes_check_plugin(checked, folder):
     _, name, kind, options = PACKAGES[folder]
-    done = venv.offenc_bench("check-plugin", name, *(arg for o in options for arg in ("--set", o)))
+    done = checked[("check", folder)]
     output = done.stdout + done.stderr
     assert done.returncode == 0, output
     assert f"PASS {kind} {name}: keeps the {kind} contract" in output and "FAIL" not in output, output
 
 
 @pytest.mark.parametrize("folder", list(PACKAGES))
-def test_each_tutorial_suite_validates(venv, folder):
-    suite = venv.examples / folder / "suite.yaml"
-    done = venv.offenc_bench("validate", suite, cwd=suite.parent)
+def test_each_tutorial_suite_validates(checked, folder):
+    done = checked[("validate", folder)]
     assert done.returncode == 0, done.stdout + done.stderr
     assert f"valid suite '{folder}'" in done.stdout, done.stdout
 

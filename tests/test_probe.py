@@ -373,3 +373,22 @@ def test_a_row_of_several_probes_takes_its_number_from_those_that_did_not_predic
     assert rows[0]["lateral_offset"] == pytest.approx(0.25)  # median of 0.2 and 0.3, not of -0.01 too
     assert rows[0]["lateral_offset_edge"] == "largest-some"  # board-sanity's "largest" means every probe did
     assert "| e2e | fmap | 0.250 (mean in some probes) |" in probe_markdown(rows)
+
+
+def test_paper_entries_named_by_preset_share_one_reference_task():
+    """paper.yaml's encoders set ``preset: paper``, not ``width``: their reference group is read from the
+    built encoder, so the Ray executor makes one references task for all of them, not one per run."""
+    import json
+    from pathlib import Path
+
+    from offenc_bench.plugins import get_registry
+    from offenc_bench.run.single_run import reference_group
+    from offenc_bench.suite.config import load_suite
+
+    registry = get_registry()
+    suite = load_suite(Path(__file__).resolve().parents[1] / "suites" / "paper.yaml", registry=registry)
+    one_per_entry = {r.encoder.name: r for r in suite.runs() if not r.control}
+    groups = {reference_group(r, registry) for r in one_per_entry.values()}
+    assert len(one_per_entry) == 7 and len(groups) == 1 and None not in groups
+    assert json.loads(groups.pop())["width"] == 64  # the paper preset's
+    assert all(reference_group(r, registry) is None for r in suite.runs() if r.control)

@@ -80,6 +80,7 @@ def test_ray_shared_and_driver_results_equal_the_local_executors(tmp_path):
         assert "Traceback" not in log
         assert "pretrain vae: done" in log and "probe references: done" in log
         assert "3 done, 0 running, 0 queued, 0 failed" in log  # the progress display's last state
+        assert ("every node reads the suite's inputs at these paths" in log) == (mode == "driver")
         assert len(run_folders(tmp_path / mode)) == 3
         assert same_results(tmp_path / "local", tmp_path / mode) == []
         # the pretrained checkpoint and the reference rows reached --out either way
@@ -213,3 +214,33 @@ def test_address_connects_to_a_running_cluster(tmp_path):
     finally:
         os.killpg(head.pid, signal.SIGTERM)
         head.wait(timeout=60)
+
+
+def test_task_devices_and_infrastructure_errors_without_a_cluster():
+    """What a task runs on (a zero-GPU task never looks for CUDA) and which failures Ray retries."""
+    import errno
+
+    import torch
+
+    from offenc_bench.rl.env_worker import EnvWorkerError
+    from offenc_bench.run.ray_executor import infrastructure_cause, task_device
+
+    assert task_device("auto", 0) == "cpu" and task_device("cpu", 0.5) == "cpu"
+    with pytest.raises(ValueError, match="resources give each task no GPU"):
+        task_device("cuda:1", 0)
+    if torch.cuda.is_available():
+        assert task_device("auto", 0.25) == "cuda"
+    assert infrastructure_cause(torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate"))
+    assert infrastructure_cause(EnvWorkerError("the env worker died (exit code -9)"))
+    assert "ESTALE" in infrastructure_cause(OSError(errno.ESTALE, "Stale file handle"))
+    for ours in (ValueError("bad option"), FileNotFoundError(errno.ENOENT, "no such file"),
+                 EnvWorkerError("env worker failed: KeyError: 'route_id'")):
+        assert infrastructure_cause(ours) is None
+
+
+def test_a_task_no_node_can_hold_is_refused_before_anything_is_submitted(tmp_path):
+    (tmp_path / "suite.yaml").write_text(LONG.replace("env_steps: 1500", "env_steps: 64"))
+    code, log = _finish(_cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--num-cpus", "2",
+                             "--gpus-per-run", "1", cwd=tmp_path))
+    assert code != 0 and "no node of the Ray cluster can run a run task" in log, log
+    assert "Traceback" not in log and not list((tmp_path / "out").glob("*/*/result.json"))

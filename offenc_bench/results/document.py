@@ -30,6 +30,7 @@ import functools
 import importlib.metadata as md
 import io
 import json
+import os
 import platform
 import subprocess
 from collections.abc import Sequence
@@ -101,6 +102,7 @@ def process_commit() -> str | None:
 
 
 def provenance() -> dict[str, Any]:
+    """Which code made a result and where: versions, commit, and the node (host, CPU, GPU, CUDA)."""
     import torch
 
     return {
@@ -109,7 +111,23 @@ def provenance() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "torch_threads": torch.get_num_threads(),
+        "node": node(),
     }
+
+
+def node() -> dict[str, Any]:
+    """The machine a result was computed on: host name, CPU model and cores, the GPUs torch sees (model
+    names) and the CUDA version torch was built with (None on a CPU build)."""
+    import socket
+
+    import torch
+
+    from offenc_bench.machine import cpu_model
+
+    gpus = ([torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
+            if torch.cuda.is_available() else [])
+    return {"host": socket.gethostname(), "cpu": cpu_model(), "cores": os.cpu_count(), "gpus": gpus,
+            "cuda": torch.version.cuda, "torch": torch.__version__}
 
 
 def curves_csv(episodes: Sequence[EpisodeRecord]) -> str:

@@ -18,6 +18,14 @@ The model (every number it uses is printed as its basis):
   episode limit when unset): env + encoder per step.
 - **pretraining**: steps x batch x clips per sample x 4 forward passes (forward, backward, a momentum
   encoder's forward) on the encoder's rate, one task per checkpoint, before the runs that need it.
+- **probe**: per encoder entry (its probe is cached for the other heads and seeds) and probe corpus, the
+  probe's clips (train plus a quarter held out) through the encoder; per reference group (corpus, width),
+  the supervised reference's ``supervised_steps`` x 32 clips x 4 passes and the references' probe, on a
+  ``random`` backbone of the group's width. Both are added to the first run that needs them.
+- **corpus**: a ``corpus:`` block not yet rendered costs its frames at the suite env's step time here
+  (the render is an env stepped by an autopilot), before anything else; video encoding is not counted.
+
+Video decoding (pretraining's loader, the probe) is not counted: on a CPU it can be most of a pretraining.
 
 A run's env steps are its ``budget.env_steps`` or, for an episode budget, ``episodes x episode.max_steps``
 (an upper bound: collisions end episodes sooner). Parts of a step run one after another (the sequential
@@ -85,13 +93,15 @@ class RunPlan:
     eval_steps: int
     cost: CellCost
     resources: ResourcesConfig
+    #: the probe (and reference rows) this run computes first, in seconds; 0 when others computed them
+    probe_s: float = 0.0
 
     @property
     def parts(self) -> dict[str, float]:
         """Predicted seconds of each part of the run."""
         c = self.cost
         return {"env": self.steps * c.env_s, "encoder": self.steps * c.encoder_s, "update": self.steps * c.update_s,
-                "evaluation": self.eval_steps * (c.env_s + c.encoder_s)}
+                "evaluation": self.eval_steps * (c.env_s + c.encoder_s), "probe": self.probe_s}
 
     @property
     def seconds(self) -> float:
@@ -106,6 +116,8 @@ class SuitePlan:
     slots: int
     seconds: float
     measured_here: dict[str, str]
+    #: (what, seconds, basis) of the probes, the reference rows and the corpus render
+    side_work: list[tuple[str, float, str]] = dataclasses.field(default_factory=list)
 
 
 def _timed(fn, repeats: int) -> float:
@@ -275,6 +287,11 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
                         basis=where)
         plans.append(RunPlan(run_id(spec), spec, _run_steps(spec), _eval_steps(spec, interval), cost, resources))
 
+    side_work = _probe_costs(suite, registry, plans, measurer, cpu_rate, resources, machine)
+    corpus_s, corpus_basis = _corpus_cost(suite, measurer, plans)
+    if corpus_s:
+        side_work.append(("corpus render", corpus_s, corpus_basis))
+
     pretrainings = []
     feeds: dict[int, Any] = {}  # pretraining index -> the encoder entry it trains
     for _, ref in suite.encoder_entries():  # the controls' too (the oracle pretrains)
@@ -302,12 +319,89 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
     for run in plans:  # a run waits for the pretraining of its encoder entry, as under the Ray executor
         needs = next((i for i, ref in feeds.items() if ref == run.spec.encoder), None)
         tasks.append(Task(run.seconds, resources.cpus, resources.gpus, needs))
-    seconds = schedule(tasks, machine)
+    seconds = corpus_s + schedule(tasks, machine)  # the driver renders the corpus before any task
     here = {"torch threads here": str(threads_here),
             "encoders timed on": f"{timing_threads} thread(s)",
             "CPU rate here": f"{measurer.cpu_rate() / 1e9:.1f} GFLOP/s (the fastest encoder forward on "
                              f"{timing_threads} thread(s))"}
-    return SuitePlan(plans, pretrainings, machine, slots, seconds, here)
+    return SuitePlan(plans, pretrainings, machine, slots, seconds, here, side_work)
+
+
+def _probe_costs(suite: Suite, registry: PluginRegistry, plans: list[RunPlan], measurer: Measurer,
+                 cpu_rate: float, resources: ResourcesConfig, machine: Machine) -> list[tuple[str, float, str]]:
+    """Each entry's probe and each reference group's rows, added to the first run that computes them."""
+    from offenc_bench.run.probe_references import SUPERVISED_BATCH, SUPERVISED_STEPS, encoder_width
+
+    rate = (machine.gpu_tflops * 1e12 * resources.gpus if resources.gpus > 0 else cpu_rate)
+    probes: dict[str, list] = {}  # entry -> [seconds in all, runs that probe, basis]
+    lines, seen_groups = [], set()
+    for run in plans:
+        spec = run.spec
+        if spec.probe is None or spec.control:
+            continue
+        clips = spec.probe.clips + max(8, spec.probe.clips // 4)
+        corpora = 2 if spec.probe_in_domain_data is not None else 1
+        entry = repr((spec.encoder.identity(), spec.checkpoint_id))
+        trainable = registry.get("encoder", spec.encoder.name).trainable  # probed after its own training
+        if entry not in probes or trainable:
+            seconds = corpora * clips * run.cost.encoder_gflop * 1e9 / rate
+            run.probe_s += seconds
+            total = probes.setdefault(entry, [0.0, 0, f"{corpora} corpus x {clips} clips x "
+                                                       f"{run.cost.encoder_gflop:.2f} GFLOP", spec.encoder.name])
+            total[0], total[1] = total[0] + seconds, total[1] + 1
+        frame = measurer.env(spec).frame_shape
+        width = encoder_width(spec.encoder.options, None if spec.encoder.options.get("width")
+                              else _options_holder(registry, spec))
+        group = repr((spec.probe.model_dump(), spec.probe_data, spec.probe_in_domain_data, width, frame))
+        if group in seen_groups:
+            continue
+        seen_groups.add(group)
+        reference_gflop = _reference_gflop(registry, width, frame)
+        steps = SUPERVISED_STEPS if spec.probe.supervised_steps is None else spec.probe.supervised_steps
+        flop = corpora * (steps * SUPERVISED_BATCH * PRETRAIN_PASSES + 2 * clips) * reference_gflop * 1e9
+        run.probe_s += flop / rate
+        lines.append((f"probe references (width {width}, {frame[0]} px)", flop / rate,
+                      f"{corpora} corpus x ({steps} steps x {SUPERVISED_BATCH} x {PRETRAIN_PASSES} passes + "
+                      f"{2 * clips} clips) x {reference_gflop:.2f} GFLOP"))
+    for seconds, count, basis, name in probes.values():
+        lines.append((f"probe of {name}" + (f" ({count} runs, in all)" if count > 1 else ""), seconds, basis))
+    return lines
+
+
+def _options_holder(registry: PluginRegistry, spec: RunSpec) -> Any:
+    """The entry's encoder built without weights, for its resolved ``width`` (a ``preset``)."""
+    try:
+        return build_encoder(registry, spec.encoder, None)[1]
+    except Exception:  # noqa: BLE001 - then the default width stands
+        return None
+
+
+def _reference_gflop(registry: PluginRegistry, width: int, frame: tuple[int, ...]) -> float:
+    """GFLOP per clip of the references' backbone: a ``random`` encoder of ``width`` at ``frame``."""
+    backbone = registry.get("encoder", "random").build(width=width).eval()
+    height, wide, channels = frame
+    return flops_of(backbone, torch.rand(1, channels, CLIP_FRAMES, height, wide)) / 1e9
+
+
+def _corpus_cost(suite: Suite, measurer: Measurer, plans: list[RunPlan]) -> tuple[float, str]:
+    """Seconds to render the suite's corpora that are not rendered yet, from the suite env's step time."""
+    from offenc_bench.suite.corpus import block_is_rendered
+
+    if not plans:
+        return 0.0, ""
+    env_s = plans[0].cost.env_s
+    frames = 0
+    for index, block in enumerate(suite.config.corpora):
+        try:
+            if block_is_rendered(suite, index):
+                continue
+        except Exception:  # noqa: BLE001 - a folder of other settings: validate says so; counted as to render
+            pass
+        frames += round(block.hours * 3600 * block.fps)
+    if not frames:
+        return 0.0, ""
+    return frames * env_s, (f"{frames:,} frames x {env_s * 1e3:.2f} ms per env step timed here (the suite env's; "
+                            "video encoding not counted)")
 
 
 def _slots(machine: Machine, resources: ResourcesConfig) -> int:

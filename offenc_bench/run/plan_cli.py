@@ -80,6 +80,8 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
                       "--cpus-per-run and --cpus equal)", highlight=False)
     for name, seconds, basis in plan.pretrainings:
         out.print(f"pretraining {name}: {hours(seconds)} ({basis})", highlight=False)
+    for name, seconds, basis in plan.side_work:
+        out.print(f"{name}: {hours(seconds)} ({basis})", highlight=False)
 
     table = Table(title="per run (seeds alike)", title_justify="left")
     for column in ("encoder", "head", "runs", "env steps", "GFLOP/clip", "env ms/step", "encoder ms/step",

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import json
 import os
 import tempfile
 import time
@@ -60,6 +61,73 @@ class RayUnavailableError(RuntimeError):
 
 class RayClusterError(RuntimeError):
     """The Ray cluster (its raylet, GCS or connection) failed under a suite; finished runs are kept."""
+
+
+class InfrastructureError(RuntimeError):
+    """A failure of the machine, not of the code: CUDA out of memory, an env worker killed by the system,
+    an I/O error of shared storage. Ray retries a task that raises it (``--max-retries``), and a retried run
+    continues from its last save; every other exception is ours, deterministic, and not retried."""
+
+
+#: ``errno`` values of an ``OSError`` that the storage, not the code, caused (NFS, a full or lost disk).
+TRANSIENT_ERRNOS = {"EIO", "ESTALE", "ETIMEDOUT", "ECONNRESET", "ENOSPC", "EAGAIN", "EHOSTUNREACH"}
+
+
+def infrastructure_cause(error: BaseException) -> str | None:
+    """Why ``error`` is the machine's failure (see :class:`InfrastructureError`), or None if it is ours."""
+    import errno
+
+    from offenc_bench.rl.env_worker import EnvWorkerError
+
+    name = type(error).__name__
+    if name == "OutOfMemoryError" or (isinstance(error, RuntimeError) and "CUDA out of memory" in str(error)):
+        return "CUDA out of memory"
+    if isinstance(error, EnvWorkerError) and "died" in str(error):
+        return "an env worker process died (killed by the system?)"
+    if isinstance(error, OSError) and errno.errorcode.get(error.errno or -1) in TRANSIENT_ERRNOS:
+        return f"an I/O error of the storage ({errno.errorcode[error.errno]})"
+    return None
+
+
+def _retry_infrastructure(work: Any) -> Any:
+    """Run ``work()``; an infrastructure failure is raised again as :class:`InfrastructureError`."""
+    try:
+        return work()
+    except Exception as error:
+        cause = infrastructure_cause(error)
+        if cause is None:
+            raise
+        raise InfrastructureError(f"{cause}: {type(error).__name__}: {error}") from error
+
+
+def task_device(device: str, gpus: float) -> str:
+    """The torch device of a task that holds ``gpus`` GPUs: ``auto`` is the CPU for a task with none (it
+    never looks for CUDA, whatever Ray's default for ``CUDA_VISIBLE_DEVICES`` is) and the task's GPU
+    otherwise (Ray restricts ``CUDA_VISIBLE_DEVICES`` to it, and the task runs in a fresh worker, so torch
+    sees that device first). A CUDA device named for a task without GPUs is refused."""
+    from offenc_bench.pretrain.loop import resolve_device
+
+    if not gpus:
+        if device == "auto":
+            return "cpu"
+        if device.startswith("cuda"):
+            raise ValueError(f"--device {device}, but the suite's resources give each task no GPU "
+                             "(set resources.gpus or --gpus-per-run)")
+        return device
+    return str(resolve_device("cuda" if device == "auto" else device))
+
+
+def check_cluster(ray: Any, needs: Mapping[str, tuple[float, float]]) -> None:
+    """Refuse, before anything is submitted, a task no alive node can hold: ``needs`` maps a task kind to
+    its (CPUs, GPUs). Ray would otherwise keep such a task waiting forever."""
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    for kind, (cpus, gpus) in needs.items():
+        if not any(n.get("CPU", 0) >= cpus and n.get("GPU", 0) >= gpus for n in nodes):
+            largest = max(nodes, key=lambda n: (n.get("GPU", 0), n.get("CPU", 0)), default={})
+            raise RayClusterError(
+                f"no node of the Ray cluster can run a {kind} task: it asks for {cpus:g} CPU(s) and {gpus:g} "
+                f"GPU(s), the largest node has {largest.get('CPU', 0):g} CPU(s) and {largest.get('GPU', 0):g} "
+                "GPU(s); lower resources (--cpus-per-run, --gpus-per-run, resources.pretrain_*) or add nodes")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,7 +194,8 @@ def pretrain_task(plan: PretrainPlan, path: str, out: str, mode: str, commit: st
     def on_step(done: int, total: int, loss: float, rate: float) -> None:
         post(force=done == total, done=done, total=total, text=f"loss {loss:.4f}  {rate:.1f} clips/s")
 
-    run_plan(plan, target, console=Console(file=io.StringIO()), progress=False, on_step=on_step)
+    _retry_infrastructure(lambda: run_plan(plan, target, console=Console(file=io.StringIO()), progress=False,
+                                           on_step=on_step))
     if mode == "shared":
         return str(target)
     # the checkpoint and its loss curve; not the resume state, which the driver's folder never needs
@@ -154,7 +223,6 @@ def run_task(spec: RunSpec, checkpoint: dict[str, bytes] | str | None, reference
              board: Any) -> dict[str, bytes] | None:
     """Train one run; in ``driver`` mode return its run folder's files (relative path -> bytes)."""
     from offenc_bench.plugins import get_registry
-    from offenc_bench.pretrain.loop import resolve_device
     from offenc_bench.run.single_run import PROBE_DIR, execute_run
 
     _worker_setup(commit, resources)
@@ -180,7 +248,8 @@ def run_task(spec: RunSpec, checkpoint: dict[str, bytes] | str | None, reference
         post(done=steps, total=total, text=f"reward (last 10) {sum(recent) / len(recent):.2f}  "
                                            f"{steps / max(time.perf_counter() - started, 1e-9):.0f} env steps/s")
 
-    execute_run(spec, get_registry(), target, on_episode=on_episode, device=str(resolve_device(device)))
+    _retry_infrastructure(lambda: execute_run(spec, get_registry(), target, on_episode=on_episode,
+                                              device=task_device(device, resources.gpus)))
     post(force=True, done=total, total=total, text="evaluated")
     if mode == "shared":
         return None
@@ -291,9 +360,13 @@ def run_on_ray(
     resources = run_resources(suite, options.cpus, options.gpus)
     runs, jobs = resolve_checkpoints(suite, registry, out, device, plans)
     chosen = [i for i in range(len(runs)) if positions is None or i in positions]
+    if options.results == "driver":  # the results come back; the inputs are read where each task runs
+        console.print("--ray-results driver: every node reads the suite's inputs at these paths, so each must "
+                      f"have them there (shared storage or a copy): {', '.join(map(str, needed_inputs(suite, runs, jobs)))}",
+                      highlight=False)
     started_here = _start(ray, options)
     try:
-        results, failures = _drive(ray, out, device, console, options, resources, runs, jobs, chosen)
+        results, failures = _drive(ray, out, device, console, options, resources, runs, jobs, chosen, registry)
         return [runs[i] for i in chosen], results, failures
     except Exception as err:
         if type(err).__module__.startswith("ray."):  # the cluster itself failed, not one of our tasks
@@ -305,16 +378,38 @@ def run_on_ray(
             ray.shutdown()
 
 
+def needed_inputs(suite: Suite, runs: list[RunSpec], jobs: list[PendingPretraining] = ()) -> list[Path]:
+    """The files and folders a task reads that the driver does not send: the route file, the pretraining
+    and probe corpora and the checkpoint files the suite names (pretrained ones travel through Ray)."""
+    paths = [Path(suite.route_file).resolve()] + [Path(job.plan.data).resolve() for job in jobs]
+    for spec in runs:
+        paths += [Path(p).resolve() for p in (spec.probe_data, spec.probe_in_domain_data) if p]
+        if spec.checkpoint and spec.checkpoint_id and spec.checkpoint_id.startswith("sha256:"):
+            paths.append(Path(spec.checkpoint).resolve())
+    return list(dict.fromkeys(paths))
+
+
+def _entry(spec: RunSpec) -> str:
+    """What a run's reference group depends on besides its encoder entry's width: one key per entry."""
+    return json.dumps({"encoder": spec.encoder.identity(), "probe": spec.probe.model_dump() if spec.probe else None,
+                       "data": spec.probe_data, "env": spec.env.model_dump(), "control": spec.control},
+                      sort_keys=True, default=str)
+
+
 def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptions,
            resources: ResourcesConfig, runs: list[RunSpec], jobs: list[PendingPretraining],
-           chosen: list[int]) -> tuple[list[dict], list[RunFailure]]:
+           chosen: list[int], registry: PluginRegistry) -> tuple[list[dict], list[RunFailure]]:
     """Submit the pretrainings, the probe references and the runs; collect them as they finish."""
     from offenc_bench.run.single_run import PROBE_DIR, reference_group
 
     commit = process_commit()
     mode, out_text = options.results, str(out)
+    # a GPU task gets a fresh worker (max_calls=1): a reused one would keep the CUDA device it saw first
     task_options = {"num_cpus": resources.cpus, "num_gpus": resources.gpus, "max_retries": options.max_retries,
-                    "retry_exceptions": False}
+                    "retry_exceptions": [InfrastructureError], **({"max_calls": 1} if resources.gpus else {})}
+    own = resources.for_pretraining()
+    check_cluster(ray, {"run": (resources.cpus, resources.gpus),
+                        **({"pretraining": (own.cpus, own.gpus)} if jobs else {})})
     board = ray.remote(num_cpus=0)(ProgressBoard).remote()
     common = (out_text, mode, commit, resources, board)
     # Side tasks (pretrainings, probe references) feed the runs: ref -> (display label, files' folder).
@@ -330,8 +425,8 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
         else:
             console.print(f"{job.plan.spec.name}: pretraining {job.plan.config.steps} steps on {job.plan.data} "
                           f"into {job.path} (a Ray task)", highlight=False)
-            own = resources.for_pretraining()
-            ref = ray.remote(pretrain_task).options(**{**task_options, "num_cpus": own.cpus, "num_gpus": own.gpus}
+            ref = ray.remote(pretrain_task).options(**{**task_options, "num_cpus": own.cpus, "num_gpus": own.gpus,
+                                                       **({"max_calls": 1} if own.gpus else {})}
                                                     ).remote(job.plan, str(job.path), out_text, mode, commit, own,
                                                              board)
             side[ref] = (f"pretrain {job.plan.spec.name}", job.path.parent)
@@ -350,8 +445,15 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
             queue.append(i)
 
     reference_refs: dict[str, Any] = {}  # one task per group of runs that read the same reference rows
+    by_entry: dict[str, str | None] = {}  # reference_group may build an encoder: once per entry, not per run
+    groups: dict[int, str | None] = {}
     for i in queue:
-        group = reference_group(runs[i])
+        entry = _entry(runs[i])
+        if entry not in by_entry:
+            by_entry[entry] = reference_group(runs[i], registry)
+        groups[i] = by_entry[entry]
+    for i in queue:
+        group = groups[i]
         if group is not None and group not in reference_refs:
             ref = ray.remote(references_task).options(**task_options).remote(runs[i], *common)
             reference_refs[group] = ref
@@ -367,7 +469,7 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
         while queue or active or side:
             while queue and len(active) < limit:
                 i = queue.pop(0)
-                group = reference_group(runs[i])
+                group = groups[i]
                 ref = remote_run.remote(runs[i], checkpoint_refs.get(i), reference_refs.get(group) if group else None,
                                         out_text, device, mode, commit, resources, board)
                 active[ref] = i

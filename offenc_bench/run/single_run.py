@@ -687,18 +687,37 @@ def _warn_collapse(label: str, probe: dict[str, Any], references: dict[str, Any]
         warnings.warn(f"{label} looks collapsed on {probe.get('data')}: {line}", ProbeWarning, stacklevel=2)
 
 
-def reference_group(spec: RunSpec) -> str | None:
-    """Runs with one key read the same probe reference rows (:func:`prepare_probe_references`); None for a
-    run without a probe, or whose reference width is known only once its encoder is built."""
-    if spec.probe is None or spec.control or not spec.encoder.options.get("width"):
+def reference_group(spec: RunSpec, registry: PluginRegistry | None = None) -> str | None:
+    """Runs with one key read the same probe reference rows (:func:`prepare_probe_references`): one per
+    corpus, probe settings, env and backbone width. None for a run without a probe or a control; an entry
+    that names no ``width`` (a ``preset``) is built through ``registry`` to read it (None without one)."""
+    if spec.probe is None or spec.control:
         return None
+    width = spec.encoder.options.get("width")
+    if not width:
+        if registry is None:
+            return None
+        from offenc_bench.run.probe_references import encoder_width
+
+        width = encoder_width(spec.encoder.options, _built_for_width(registry, spec.encoder))
     return json.dumps({"probe": spec.probe.model_dump(), "data": spec.probe_data,
-                       "width": spec.encoder.options["width"], "env": spec.env.model_dump()}, sort_keys=True)
+                       "width": width, "env": spec.env.model_dump()}, sort_keys=True)
 
 
-def prepare_probe_references(spec: RunSpec, registry: PluginRegistry, out: Path) -> None:
+def _built_for_width(registry: PluginRegistry, ref: PluginRef) -> torch.nn.Module | None:
+    """The entry's encoder built without weights (only its resolved options are read); None for an
+    encoder that cannot be built that way (one that needs its checkpoint)."""
+    try:
+        return build_encoder(registry, ref)[1]
+    except Exception:  # noqa: BLE001 - then the run computes its references itself, as before
+        return None
+
+
+def prepare_probe_references(spec: RunSpec, registry: PluginRegistry, out: Path,
+                             device: str | torch.device | None = None) -> None:
     """Compute (or find) in ``out/probes`` the probe's reference rows that ``spec``'s run will read, so runs
-    started in parallel (the Ray executor) find them cached instead of each training them."""
+    started in parallel (the Ray executor) find them cached instead of each training them; the supervised
+    reference trains on ``device`` (the runs' device; default the CPU)."""
     from offenc_bench.data import open_source
     from offenc_bench.run.probe_references import cached_references, encoder_width
 
@@ -709,7 +728,7 @@ def prepare_probe_references(spec: RunSpec, registry: PluginRegistry, out: Path)
         env.close()
     cached_references(spec.probe_data, spec.probe.clips, image_size, encoder_width(spec.encoder.options),
                       Path(out) / PROBE_DIR, open_source(spec.probe_data).fingerprint(),
-                      steps=spec.probe.supervised_steps, frame_interval=interval)
+                      steps=spec.probe.supervised_steps, frame_interval=interval, device=device)
 
 
 def evaluate_policy(

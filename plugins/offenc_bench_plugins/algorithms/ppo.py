@@ -99,9 +99,11 @@ option                  default      meaning
 
 ``pipeline`` (``auto``, ``sequential``, ``overlapped``; default ``auto`` or ``$OFFENC_BENCH_PIPELINE``) says how
 the rollout steps its envs: ``overlapped`` steps and encodes half of them in a forked worker process beside
-the other half (frozen encoders on the CPU with >= 4 envs; same episodes for a seed; speed-up on an idle
-2-core machine not yet measured), ``auto`` picks it where possible. It changes speed, not results, so it is not in ``DEFAULTS``
-and never in a run's id; a suite cannot set it (use the environment variable).
+the other half (frozen encoders on the CPU with >= 4 envs; same episodes for a seed). ``auto`` picks,
+where both are possible, the faster on this machine, measured once per setting on throwaway envs and
+cached (:mod:`offenc_bench.rl.pipeline_choice`; the rates go into the result's ``extra.pipeline_rates``).
+It changes speed, not results, so it is not in ``DEFAULTS`` and never in a run's id; a suite cannot set it
+(use the environment variable).
 """
 
 from __future__ import annotations
@@ -139,6 +141,7 @@ from offenc_bench.plugin_utils import (
     ResumeMismatch,
     check_value,
     choice_option,
+    choose_by_measurement,
     env_seed,
     flag_option,
     global_rng_state,
@@ -192,8 +195,8 @@ OPTIONS: dict[str, Option] = {
 DEFAULTS: dict[str, Any] = {name: option.default for name, option in OPTIONS.items()}
 
 #: Options that change how fast a run goes, never what it computes: not in ``DEFAULTS``, so they stay out
-#: of suites' resolved configs and run ids. ``pipeline``: ``"auto"`` (overlapped where possible, else
-#: sequential), ``"sequential"`` or ``"overlapped"`` (an error where impossible); see
+#: of suites' resolved configs and run ids. ``pipeline``: ``"auto"`` (the faster of the two where both are
+#: possible, by measurement, else sequential), ``"sequential"`` or ``"overlapped"`` (an error where impossible); see
 #: :class:`~offenc_bench.rl.vecenv.EncodedVecEnv`. Its default can be set with ``OFFENC_BENCH_PIPELINE``.
 #: ``env_workers``: step the envs in that many forked subprocesses (0: in this process); the harness sets
 #: it from the suite's ``resources.env_workers``; with it the pipeline is sequential (encoding in one batch).
@@ -578,9 +581,14 @@ def train(job: TrainJob) -> TrainResult:
     resume = saver.load() if saver is not None else None
     pipeline = choose_pipeline(opts.get("pipeline"))
     env_workers = min(int(opts["env_workers"] or 0), job.num_envs)
+    rates: dict[str, float] = {}
     if pipeline == "auto":  # subprocess envs encode in one batch here, so they never overlap
-        obstacles = overlap_obstacles(job.num_envs, trainable, device)
-        pipeline = "sequential" if env_workers or obstacles else "overlapped"
+        if env_workers or overlap_obstacles(job.num_envs, trainable, device):
+            pipeline = "sequential"
+        else:  # both are possible: the faster on this machine, measured once per setting
+            pipeline, rates, _ = choose_by_measurement(
+                lambda: [job.make_env(i) for i in range(job.num_envs)], job.encoder, job.head,
+                pipeline_setting(job), observation=job.encoder_spec.observation)
     start = time.perf_counter()
     env: EncodedVecEnv | None = None
     envs = [job.make_env(i) for i in range(job.num_envs)]
@@ -648,10 +656,25 @@ def train(job: TrainJob) -> TrainResult:
             "shared_encoder": alg.shared_encoder,
             "steps_per_s": env.total_steps / wall if wall > 0 else None,
             "pipeline": pipeline,
+            "pipeline_rates": rates or None,
             "env_workers": env_workers,
             "rsl_rl_config": cfg,
         },
     )
+
+
+def pipeline_setting(job: TrainJob) -> dict[str, Any]:
+    """What the faster pipeline depends on in a job: the env (its class and frame), the encoder (class and
+    size), the head and the number of envs (the machine is added by the measurement's cache key)."""
+    env = job.make_env(0)
+    try:
+        frame = list(env.observation_space.shape)
+        name = f"{type(env.unwrapped).__module__}.{type(env.unwrapped).__name__}"
+    finally:
+        env.close()
+    size = sum(p.numel() for p in job.encoder.parameters()) if isinstance(job.encoder, nn.Module) else None
+    return {"env": name, "frame": frame, "encoder": type(job.encoder).__name__, "parameters": size,
+            "encoder_name": job.encoder_spec.name, "head": job.head.name, "num_envs": job.num_envs}
 
 
 def choose_pipeline(option: str | None) -> str:
