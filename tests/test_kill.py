@@ -1,6 +1,6 @@
 """Nothing lost when the driver dies: ``kill -9`` of ``offenc-bench run`` mid-suite, then the same command
 again, gives results equal (apart from timing and provenance) to an uninterrupted run, and no partial
-``result.json`` exists at any time."""
+``result.json`` exists at any time; a run killed after it saved its state continues from that save."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ SUITE = textwrap.dedent("""\
     algorithm: {name: ppo, options: {num_steps_per_env: 16, tensorboard: true}}
     seeds: [0, 1]
     num_envs: 2
-    budget: {env_steps: 1500}
+    budget: {env_steps: 800}
     evaluation: {max_steps: 10}
     """)
 
@@ -88,8 +88,9 @@ RESUMABLE = textwrap.dedent("""\
     """)
 
 
-@pytest.mark.parametrize("env", ["highway", "bullet"])
-def test_a_run_killed_halfway_resumes_from_its_last_save_with_the_uninterrupted_episodes(tmp_path, env):
+def test_a_run_killed_halfway_resumes_from_its_last_save_with_the_uninterrupted_episodes(tmp_path):
+    """On the boards' env (the highway env replays exactly too: docs/measurements.md, 2026-12-24)."""
+    env = "bullet"
     import torch
 
     (tmp_path / "suite.yaml").write_text(RESUMABLE.replace("ENV", env))

@@ -79,7 +79,7 @@ def test_ray_shared_and_driver_results_equal_the_local_executors(tmp_path):
         assert code == 0, log
         assert "Traceback" not in log
         assert "pretrain vae: done" in log and "probe references: done" in log
-        assert "3 done, 0 running, 0 queued, 0 failed" in log  # the progress display's last state
+        assert "3 done, 0 running, 0 waiting, 0 queued, 0 failed" in log  # the progress display's last state
         assert ("every node reads the suite's inputs at these paths" in log) == (mode == "driver")
         assert len(run_folders(tmp_path / mode)) == 3
         assert same_results(tmp_path / "local", tmp_path / mode) == []
@@ -211,6 +211,11 @@ def test_address_connects_to_a_running_cluster(tmp_path):
                                  "127.0.0.1:6391", cwd=tmp_path))
         assert code == 0, log
         assert len(run_folders(tmp_path / "out")) == 2 and "Started a local Ray instance" not in log
+        # a run no node of the cluster can hold is refused before anything is submitted (Ray would wait)
+        code, log = _finish(_cli("run", "suite.yaml", "--out", "gpu", "--executor", "ray", "--address",
+                                 "127.0.0.1:6391", "--gpus-per-run", "1", cwd=tmp_path))
+        assert code == 1 and "no node of the Ray cluster can run a run task" in log, log
+        assert "Traceback" not in log and not list((tmp_path / "gpu").glob("*/*/result.json"))
     finally:
         os.killpg(head.pid, signal.SIGTERM)
         head.wait(timeout=60)
@@ -236,11 +241,3 @@ def test_task_devices_and_infrastructure_errors_without_a_cluster():
     for ours in (ValueError("bad option"), FileNotFoundError(errno.ENOENT, "no such file"),
                  EnvWorkerError("env worker failed: KeyError: 'route_id'")):
         assert infrastructure_cause(ours) is None
-
-
-def test_a_task_no_node_can_hold_is_refused_before_anything_is_submitted(tmp_path):
-    (tmp_path / "suite.yaml").write_text(LONG.replace("env_steps: 1500", "env_steps: 64"))
-    code, log = _finish(_cli("run", "suite.yaml", "--out", "out", "--executor", "ray", "--num-cpus", "2",
-                             "--gpus-per-run", "1", cwd=tmp_path))
-    assert code != 0 and "no node of the Ray cluster can run a run task" in log, log
-    assert "Traceback" not in log and not list((tmp_path / "out").glob("*/*/result.json"))

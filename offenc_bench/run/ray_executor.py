@@ -238,15 +238,18 @@ def run_task(spec: RunSpec, checkpoint: dict[str, bytes] | str | None, reference
     key = run_id(spec)
     post = _Poster(board, key)
     total = spec.budget.env_steps or 0
-    started, steps, recent = time.perf_counter(), 0, []
+    episodes_total = 0 if total else (spec.budget.episodes or 0)  # an episode budget counts episodes instead
+    started, steps, episodes, recent = time.perf_counter(), 0, 0, []
 
     def on_episode(episode: Any) -> None:
-        nonlocal steps
+        nonlocal steps, episodes
         steps += episode.steps
+        episodes += 1
         recent.append(episode.reward)
         del recent[:-10]
-        post(done=steps, total=total, text=f"reward (last 10) {sum(recent) / len(recent):.2f}  "
-                                           f"{steps / max(time.perf_counter() - started, 1e-9):.0f} env steps/s")
+        done, of = (steps, total) if total else (episodes, episodes_total)
+        post(done=done, total=of, text=f"reward (last 10) {sum(recent) / len(recent):.2f}  "
+                                       f"{steps / max(time.perf_counter() - started, 1e-9):.0f} env steps/s")
 
     _retry_infrastructure(lambda: execute_run(spec, get_registry(), target, on_episode=on_episode,
                                               device=task_device(device, resources.gpus)))
@@ -301,7 +304,7 @@ class _Display:
                                  TextColumn("{task.fields[text]}"), TimeElapsedColumn(), console=console)
         self.overall = self.progress.add_task("runs", total=total, text="")
         self.lines: dict[str, TaskID] = {}
-        self.env_steps, self.started = env_steps, time.perf_counter()
+        self.env_steps, self.started, self.runs = env_steps, time.perf_counter(), total
 
     def update(self, board: Mapping[str, Mapping[str, Any]], running: set[str], counts: Mapping[str, int],
                steps_done: int) -> None:
@@ -312,15 +315,21 @@ class _Display:
             fields = board.get(key, {})
             live += int(fields.get("done", 0)) if not key.startswith("pretrain ") else 0
             if key not in self.lines:
-                self.lines[key] = self.progress.add_task(f"  {key}", total=None, text="starting")
+                self.lines[key] = self.progress.add_task(f"  {key}", total=None, text="waiting for resources")
             self.progress.update(self.lines[key], completed=fields.get("done", 0), total=fields.get("total") or None,
-                                 text=fields.get("text", "starting"))
+                                 text=fields.get("text", "waiting for resources"))
         text = ", ".join(f"{n} {name}" for name, n in counts.items())
         elapsed = time.perf_counter() - self.started
         done = steps_done + live
         if self.env_steps and done > 0:
             rate = done / max(elapsed, 1e-9)
             text += f"; {rate:.0f} env steps/s in all, ~{_minutes((self.env_steps - done) / rate)} left"
+        elif not self.env_steps and self.runs:  # an episode budget: time left from the runs' fractions done
+            partial = sum(min(1.0, f.get("done", 0) / f["total"]) for k, f in board.items()
+                          if k in running and not k.startswith("pretrain ") and f.get("total"))
+            fraction = (counts.get("done", 0) + partial) / self.runs
+            if fraction > 0:
+                text += f"; ~{_minutes(elapsed * (1 - fraction) / fraction)} left"
         self.progress.update(self.overall, completed=counts.get("done", 0), text=text)
 
 
@@ -490,11 +499,14 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
                 finished_steps += spec.budget.env_steps or 0
                 completed += 1
             running = {run_id(runs[i]) for i in active.values()} | {label for label, _ in side.values()}
-            counts = {"done": completed, "running": len(active), "queued": len(queue), "failed": len(failures)}
             try:
                 snapshot = ray.get(board.snapshot.remote(), timeout=10)
             except Exception:  # noqa: BLE001 - the progress actor is a display; the runs go on without it
                 snapshot = {}
+            # submitted runs that have not posted yet wait for a worker or for resources Ray has not freed
+            started = sum(run_id(runs[i]) in snapshot for i in active.values())
+            counts = {"done": completed, "running": started, "waiting": len(active) - started, "queued": len(queue),
+                      "failed": len(failures)}
             display.update(snapshot, running, counts, finished_steps)
     for failure in failures:
         console.print(f"[red]failed:[/] {failure.run_id}: {escape(failure.error)}", highlight=False)
