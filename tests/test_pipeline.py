@@ -84,15 +84,16 @@ def test_auto_measures_frozen_cpu_runs_once_and_keeps_e2e_sequential(tmp_path, m
 
     monkeypatch.setenv(pipeline_choice.CACHE_ENV_VAR, str(tmp_path / "cache"))
     job, _ = make_job(tmp_path, num_envs=4, budget=Budget(env_steps=4 * 32))
-    measured = ppo.train(job).extra
-    rates = measured["pipeline_rates"]
+    first = ppo.train(job)  # measured here, then cached
+    rates = first.extra["pipeline_rates"]
     assert set(rates) == {"sequential", "overlapped"} and min(rates.values()) > 0
-    assert measured["pipeline"] == max(rates, key=rates.get)  # the faster one here
+    assert first.extra["pipeline"] == max(rates, key=rates.get)  # the faster one here
     sequential, _ = make_job(tmp_path, num_envs=4, budget=Budget(env_steps=4 * 32), options={"pipeline": "sequential"})
-    assert ppo.train(sequential).episodes == ppo.train(make_job(tmp_path, num_envs=4,
-                                                                budget=Budget(env_steps=4 * 32))[0]).episodes
-    cached = json.loads((tmp_path / "cache" / "pipelines.json").read_text())
-    assert len(cached) == 1 and next(iter(cached.values()))["rates"] == {k: round(v, 1) for k, v in rates.items()}
+    cached = ppo.train(make_job(tmp_path, num_envs=4, budget=Budget(env_steps=4 * 32))[0])
+    # measuring draws nothing the run draws: the measured, the cached and a sequential run are one run
+    assert first.episodes == ppo.train(sequential).episodes == cached.episodes
+    kept = json.loads((tmp_path / "cache" / "pipelines.json").read_text())
+    assert len(kept) == 1 and next(iter(kept.values()))["rates"] == {k: round(v, 1) for k, v in rates.items()}
     job, _ = make_job(tmp_path, num_envs=4, budget=Budget(env_steps=4 * 32), e2e=True)
     assert ppo.train(job).extra["pipeline"] == "sequential"
     monkeypatch.setenv(ppo.PIPELINE_ENV_VAR, "sequential")

@@ -586,9 +586,13 @@ def train(job: TrainJob) -> TrainResult:
         if env_workers or overlap_obstacles(job.num_envs, trainable, device):
             pipeline = "sequential"
         else:  # both are possible: the faster on this machine, measured once per setting
-            pipeline, rates, _ = choose_by_measurement(
-                lambda: [job.make_env(i) for i in range(job.num_envs)], job.encoder, job.head,
-                pipeline_setting(job), observation=job.encoder_spec.observation)
+            drawn = global_rng_state()  # building and stepping throwaway envs must not move the run's draws
+            try:
+                pipeline, rates, _ = choose_by_measurement(
+                    lambda: [job.make_env(i) for i in range(job.num_envs)], job.encoder, job.head,
+                    pipeline_setting(job), observation=job.encoder_spec.observation)
+            finally:
+                set_global_rng_state(drawn)
     start = time.perf_counter()
     env: EncodedVecEnv | None = None
     envs = [job.make_env(i) for i in range(job.num_envs)]
