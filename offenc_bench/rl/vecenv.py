@@ -24,8 +24,9 @@ import os
 
 os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # rsl_rl's logger imports GitPython; no git needed here
 
+import contextlib
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from functools import partial
 from typing import Any
 
@@ -241,6 +242,21 @@ class EncodedVecEnv(VecEnv):
     def step_infos(self) -> list[dict[str, Any]]:
         """Each env's ``info`` of the latest step (before any auto-reset), in env order."""
         return list(self.last_infos)
+
+    @contextlib.contextmanager
+    def between_steps(self) -> Iterator[None]:
+        """For work done while no env steps (PPO's update): the overlapped pipeline's worker is idle then,
+        so this process gets back the torch threads it had before the pipeline took them down to
+        ``threads``; elsewhere nothing changes."""
+        if self._worker is None or self._threads_before is None:
+            yield
+            return
+        during = torch.get_num_threads()
+        torch.set_num_threads(self._threads_before)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(during)
 
     def resume_state(self) -> dict[str, Any]:
         """Everything a new adapter needs to continue exactly from here (``resume=``): the episode log, the

@@ -724,7 +724,8 @@ def _iteration(alg: KLPenaltyPPO, env: EncodedVecEnv, obs: TensorDict, num_steps
         alg.compute_returns(obs)
     collect_time = time.perf_counter() - start
     start = time.perf_counter()
-    stats = alg.update()
+    with env.between_steps():  # the overlapped worker waits meanwhile: the update may use every thread
+        stats = alg.update()
     learn_time = time.perf_counter() - start
 
     for record in env.episodes[seen:]:
