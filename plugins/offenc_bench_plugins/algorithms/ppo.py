@@ -677,8 +677,10 @@ def pipeline_setting(job: TrainJob) -> dict[str, Any]:
     finally:
         env.close()
     size = sum(p.numel() for p in job.encoder.parameters()) if isinstance(job.encoder, nn.Module) else None
+    # the encoder by class and size, not by name: random and a pretrained entry of one architecture
+    # cost the same, so one measurement serves both
     return {"env": name, "frame": frame, "encoder": type(job.encoder).__name__, "parameters": size,
-            "encoder_name": job.encoder_spec.name, "head": job.head.name, "num_envs": job.num_envs}
+            "head": job.head.name, "num_envs": job.num_envs}
 
 
 def choose_pipeline(option: str | None) -> str:
