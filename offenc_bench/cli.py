@@ -511,6 +511,8 @@ def _pretrain(registry, args) -> int:
 def _smoke(registry, args) -> int:
     import dataclasses
 
+    import torch
+
     from offenc_bench.pretrain.loop import resolve_device
     from offenc_bench.run.identity import write_atomic
     from offenc_bench.run.smoke import smoke, stage_table
@@ -519,8 +521,8 @@ def _smoke(registry, args) -> int:
         device = str(resolve_device(args.device))
     except ValueError as err:
         raise UsageError(f"--device {args.device}: {err}") from None
-    if device.startswith("cuda") and not torch_cuda_available():
-        raise UsageError(f"--device {args.device}: torch sees no CUDA device here (torch {torch_version()})")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {args.device}: torch sees no CUDA device here (torch {torch.__version__})")
     stages = smoke(registry, device, args.out, console)
     Console(width=max(Console().width, 120)).print(stage_table(stages))
     if args.out is not None:
@@ -529,18 +531,6 @@ def _smoke(registry, args) -> int:
     verdict = "[green]smoke: PASS[/]" if not failed else f"[red]smoke: FAIL[/] ({len(failed)} of {len(stages)} stages)"
     console.print(f"{verdict} on {stages[0].device if stages else device}", highlight=False)
     return 0 if not failed else 1
-
-
-def torch_cuda_available() -> bool:
-    import torch
-
-    return torch.cuda.is_available()
-
-
-def torch_version() -> str:
-    import torch
-
-    return torch.__version__
 
 
 def _verify(registry, args) -> int:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -21,6 +22,10 @@ try:
     import fcntl
 except ImportError:  # not POSIX: no locking (documented above)
     fcntl = None  # type: ignore[assignment]
+
+
+def _to_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 def lock_file(output: Path) -> Path:
@@ -32,7 +37,7 @@ def lock_file(output: Path) -> Path:
 def exclusive(output: Path, what: str, say: Callable[[str], None] | None = None) -> Iterator[bool]:
     """Hold the lock of ``output`` (see :func:`lock_file`) for the ``with`` block; yields whether another
     process held it first (then the caller should look again whether the work is still to do). ``say``
-    gets one line when this process has to wait, naming ``what`` and the holder."""
+    gets one line when this process has to wait, naming ``what`` and the holder (default: stderr)."""
     path = lock_file(Path(output))
     path.parent.mkdir(parents=True, exist_ok=True)
     if fcntl is None:
@@ -45,8 +50,7 @@ def exclusive(output: Path, what: str, say: Callable[[str], None] | None = None)
         except BlockingIOError:
             handle.seek(0)
             holder = handle.read().strip() or "another process"
-            if say is not None:
-                say(f"{what}: waiting for {holder}, which is making it")
+            (say or _to_stderr)(f"{what}: waiting for {holder}, which is making it")
             fcntl.flock(handle, fcntl.LOCK_EX)
             waited = True
         handle.seek(0)

@@ -25,6 +25,7 @@ import torch
 
 from offenc_bench.contracts import HeadSpec
 from offenc_bench.machine import cpu_model
+from offenc_bench.results.atomic import atomic_open
 from offenc_bench.rl.resume import global_rng_state, set_global_rng_state
 from offenc_bench.rl.vecenv import PIPELINES, EncodedVecEnv
 
@@ -90,10 +91,8 @@ def choose_by_measurement(make_envs: Callable[[], Sequence[gym.Env]], encoder: t
     known[key] = {"choice": choice, "rates": {p: round(r, 1) for p, r in rates.items()},
                   "setting": json.loads(json.dumps(setting, default=str)), "machine": machine()}
     try:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        partial = cache.with_name(f".{cache.name}.{os.getpid()}")
-        partial.write_text(json.dumps(known, indent=1, sort_keys=True))
-        os.replace(partial, cache)
+        with atomic_open(cache) as handle:
+            handle.write(json.dumps(known, indent=1, sort_keys=True))
     except OSError:  # a read-only home: measured again next time, nothing else changes
         pass
     return choice, rates, False

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import os
 import random
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+
+from offenc_bench.results.atomic import atomic_open
 
 #: Bumped when the layout of :meth:`EncodedVecEnv.resume_state` changes; an older state is not resumed.
 RESUME_VERSION = 1
@@ -89,12 +90,8 @@ def set_global_rng_state(state: dict[str, Any]) -> None:
 
 def save_state(path: Path, state: dict[str, Any]) -> None:
     """Write ``state`` to ``path`` atomically (a kill during the write leaves the previous file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    torch.save(state, partial)
-    with open(partial, "rb") as handle:
-        os.fsync(handle.fileno())
-    os.replace(partial, path)
+    with atomic_open(path, "wb") as handle:
+        torch.save(state, handle)
 
 
 def load_state(path: Path) -> dict[str, Any]:

@@ -174,8 +174,7 @@ class EncodedVecEnv(VecEnv):
             if resume is None:
                 first = self._to_tensor([self._seen(*env.reset(seed=seed, options=options)) for env, seed, options
                                          in zip(self.envs, seeds, self.reset_options, strict=True)])
-                self._stack = (first if observation == "state"
-                               else first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1))
+                self._stack = self._first_stack(first)
             else:
                 first = self._resume(resume)
             self._obs = self._observe(self._stack)
@@ -349,6 +348,10 @@ class EncodedVecEnv(VecEnv):
             starts.append(start)
         return frames, rewards, terminated, truncated, infos, raw, starts
 
+    def _first_stack(self, first: torch.Tensor) -> torch.Tensor:
+        """The observations right after a reset: each env's first frame 4 times (a state vector as it is)."""
+        return first if self.observation == "state" else first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
+
     def _push(self, stack: torch.Tensor, new: torch.Tensor, terminated: np.ndarray,
               truncated: np.ndarray) -> torch.Tensor:
         """The stack after this step: each clip shifted by the new frame, or a new episode's first frame 4x."""
@@ -466,7 +469,8 @@ class EncodedVecEnv(VecEnv):
             reset = env.reset(options=options)
         else:
             raise ResumeMismatch(f"env {i} has no np_random generator, so its episode cannot be replayed")
-        frames = [self._to_tensor([self._seen(*reset)])[0]]
+        latest = self._to_tensor([self._seen(*reset)])  # a batch of this one env, as the stack rules take it
+        stack, going = self._first_stack(latest), np.zeros(1, dtype=bool)
         info: dict[str, Any] = {}
         for k, action in enumerate(saved["actions"]):
             frame, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
@@ -475,20 +479,17 @@ class EncodedVecEnv(VecEnv):
             if terminated or truncated:
                 raise ResumeMismatch(f"env {i} ended its episode at replayed step {k + 1} of "
                                      f"{len(saved['actions'])}: it does not replay as it ran")
-            frames.append(self._to_tensor([self._seen(frame, info)])[0])
+            latest = self._to_tensor([self._seen(frame, info)])
+            stack = self._push(stack, latest, going, going)
+        stack, latest = stack[0], latest[0]
         counted = (int(self._lengths[i]), float(self._returns[i]), int(self._lane_invasions[i]),
                    int(self._collisions[i]))
         expected = (saved["length"], saved["return"], saved["lane_invasions"], saved["collisions"])
-        if self.observation == "state":
-            stack = frames[-1]
-        else:
-            window = ([frames[0]] * CLIP_FRAMES + frames[1:])[-CLIP_FRAMES:]
-            stack = torch.stack(window, dim=1)
         if counted != expected or stack_digest(stack) != saved["stack_sha256"]:
             raise ResumeMismatch(f"env {i} replays to another episode (steps, return, lane invasions, "
                                  f"collisions {counted}, saved {expected}, or another frame): it keeps state "
                                  "outside its np_random, so it cannot be resumed")
-        return stack, frames[-1], info
+        return stack, latest, info
 
     # -- internals ---------------------------------------------------------------------------------------
 

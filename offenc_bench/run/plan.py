@@ -49,7 +49,13 @@ from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS
 from offenc_bench.data.frame_rate import env_frame_interval
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.resources import run_resources
-from offenc_bench.run.single_run import build_encoder, make_env_factory, probe_shapes, reduced_shape
+from offenc_bench.run.single_run import (
+    build_encoder,
+    make_env_factory,
+    probe_shapes,
+    reduced_shape,
+    reference_width,
+)
 from offenc_bench.suite.config import ResourcesConfig, RunSpec, Suite
 
 #: Assumed effective GPU throughput (TFLOP/s) where no GPU was measured: 50 TFLOP/s is ~1,800 paper-size
@@ -330,7 +336,7 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
 def _probe_costs(suite: Suite, registry: PluginRegistry, plans: list[RunPlan], measurer: Measurer,
                  cpu_rate: float, resources: ResourcesConfig, machine: Machine) -> list[tuple[str, float, str]]:
     """Each entry's probe and each reference group's rows, added to the first run that computes them."""
-    from offenc_bench.run.probe_references import SUPERVISED_BATCH, SUPERVISED_STEPS, encoder_width
+    from offenc_bench.run.probe_references import SUPERVISED_BATCH, SUPERVISED_STEPS
 
     rate = (machine.gpu_tflops * 1e12 * resources.gpus if resources.gpus > 0 else cpu_rate)
     probes: dict[str, list] = {}  # entry -> [seconds in all, runs that probe, basis]
@@ -350,8 +356,7 @@ def _probe_costs(suite: Suite, registry: PluginRegistry, plans: list[RunPlan], m
                                                        f"{run.cost.encoder_gflop:.2f} GFLOP", spec.encoder.name])
             total[0], total[1] = total[0] + seconds, total[1] + 1
         frame = measurer.env(spec).frame_shape
-        width = encoder_width(spec.encoder.options, None if spec.encoder.options.get("width")
-                              else _options_holder(registry, spec))
+        width = reference_width(registry, spec.encoder)
         group = repr((spec.probe.model_dump(), spec.probe_data, spec.probe_in_domain_data, width, frame))
         if group in seen_groups:
             continue
@@ -366,14 +371,6 @@ def _probe_costs(suite: Suite, registry: PluginRegistry, plans: list[RunPlan], m
     for seconds, count, basis, name in probes.values():
         lines.append((f"probe of {name}" + (f" ({count} runs, in all)" if count > 1 else ""), seconds, basis))
     return lines
-
-
-def _options_holder(registry: PluginRegistry, spec: RunSpec) -> Any:
-    """The entry's encoder built without weights, for its resolved ``width`` (a ``preset``)."""
-    try:
-        return build_encoder(registry, spec.encoder, None)[1]
-    except Exception:  # noqa: BLE001 - then the default width stands
-        return None
 
 
 def _reference_gflop(registry: PluginRegistry, width: int, frame: tuple[int, ...]) -> float:

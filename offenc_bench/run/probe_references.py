@@ -26,7 +26,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import sys
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -205,7 +204,7 @@ def cached_references(
     if file.is_file():
         return json.loads(file.read_text())
     # one process computes them; another that needs them meanwhile (a shard, a Ray run) waits, then reads
-    with exclusive(file, f"probe references {file.name}", lambda line: print(line, file=sys.stderr)):
+    with exclusive(file, f"probe references {file.name}"):
         if file.is_file():
             return json.loads(file.read_text())
         probe = load_probe_data(data, clips, image_size, frame_interval)

@@ -15,7 +15,6 @@ import dataclasses
 import hashlib
 import json
 import shutil
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -663,7 +662,7 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
     if file.is_file():
         return {**json.loads(file.read_text()), "references": references}
     # the runs of one entry (other heads, seeds, shards) read this probe: one computes it, the others wait
-    with exclusive(file, f"probe {file.name}", lambda line: print(line, file=sys.stderr)):
+    with exclusive(file, f"probe {file.name}"):
         if file.is_file():
             return {**json.loads(file.read_text()), "references": references}
         probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
@@ -697,11 +696,17 @@ def reference_group(spec: RunSpec, registry: PluginRegistry | None = None) -> st
     if not width:
         if registry is None:
             return None
-        from offenc_bench.run.probe_references import encoder_width
-
-        width = encoder_width(spec.encoder.options, _built_for_width(registry, spec.encoder))
+        width = reference_width(registry, spec.encoder)
     return json.dumps({"probe": spec.probe.model_dump(), "data": spec.probe_data,
                        "width": width, "env": spec.env.model_dump()}, sort_keys=True)
+
+
+def reference_width(registry: PluginRegistry, ref: PluginRef) -> int:
+    """The width of the probe's reference backbone for an encoder entry: its ``width`` option, else the
+    resolved width of its encoder built without weights (a ``preset``), else the references' default."""
+    from offenc_bench.run.probe_references import encoder_width
+
+    return encoder_width(ref.options, None if ref.options.get("width") else _built_for_width(registry, ref))
 
 
 def _built_for_width(registry: PluginRegistry, ref: PluginRef) -> torch.nn.Module | None:

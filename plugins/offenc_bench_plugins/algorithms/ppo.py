@@ -581,21 +581,20 @@ def train(job: TrainJob) -> TrainResult:
     resume = saver.load() if saver is not None else None
     pipeline = choose_pipeline(opts.get("pipeline"))
     env_workers = min(int(opts["env_workers"] or 0), job.num_envs)
+    start = time.perf_counter()
+    envs = [job.make_env(i) for i in range(job.num_envs)]
     rates: dict[str, float] = {}
+    measuring_s = 0.0  # not part of the run's own steps/s
     if pipeline == "auto":  # subprocess envs encode in one batch here, so they never overlap
         if env_workers or overlap_obstacles(job.num_envs, trainable, device):
             pipeline = "sequential"
-        else:  # both are possible: the faster on this machine, measured once per setting
-            drawn = global_rng_state()  # building and stepping throwaway envs must not move the run's draws
-            try:
-                pipeline, rates, _ = choose_by_measurement(
-                    lambda: [job.make_env(i) for i in range(job.num_envs)], job.encoder, job.head,
-                    pipeline_setting(job), observation=job.encoder_spec.observation)
-            finally:
-                set_global_rng_state(drawn)
-    start = time.perf_counter()
+        else:  # both are possible: the faster on this machine, measured once per setting on throwaway envs
+            began = time.perf_counter()
+            pipeline, rates, _ = choose_by_measurement(
+                lambda: [job.make_env(i) for i in range(job.num_envs)], job.encoder, job.head,
+                pipeline_setting(job, envs[0]), observation=job.encoder_spec.observation)
+            measuring_s = time.perf_counter() - began
     env: EncodedVecEnv | None = None
-    envs = [job.make_env(i) for i in range(job.num_envs)]
     try:
         env = EncodedVecEnv(
             envs,
@@ -635,7 +634,7 @@ def train(job: TrainJob) -> TrainResult:
             env.close()
         if writer is not None:
             writer.close()
-    wall = time.perf_counter() - start
+    wall = time.perf_counter() - start - measuring_s
     alg.eval_mode()
     actor = alg.actor
 
@@ -667,15 +666,12 @@ def train(job: TrainJob) -> TrainResult:
     )
 
 
-def pipeline_setting(job: TrainJob) -> dict[str, Any]:
-    """What the faster pipeline depends on in a job: the env (its class and frame), the encoder (class and
-    size), the head and the number of envs (the machine is added by the measurement's cache key)."""
-    env = job.make_env(0)
-    try:
-        frame = list(env.observation_space.shape)
-        name = f"{type(env.unwrapped).__module__}.{type(env.unwrapped).__name__}"
-    finally:
-        env.close()
+def pipeline_setting(job: TrainJob, env: Any) -> dict[str, Any]:
+    """What the faster pipeline depends on in a job: the env (the class and frame of ``env``, one of the
+    job's), the encoder (class and size), the head and the number of envs (the machine is added by the
+    measurement's cache key)."""
+    frame = list(env.observation_space.shape)
+    name = f"{type(env.unwrapped).__module__}.{type(env.unwrapped).__name__}"
     size = sum(p.numel() for p in job.encoder.parameters()) if isinstance(job.encoder, nn.Module) else None
     # the encoder by class and size, not by name: random and a pretrained entry of one architecture
     # cost the same, so one measurement serves both
