@@ -4,6 +4,7 @@ a run whose retries are spent is reported while the others finish."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -241,3 +242,74 @@ def test_task_devices_and_infrastructure_errors_without_a_cluster():
     for ours in (ValueError("bad option"), FileNotFoundError(errno.ENOENT, "no such file"),
                  EnvWorkerError("env worker failed: KeyError: 'route_id'")):
         assert infrastructure_cause(ours) is None
+
+
+# A pretraining long enough to be killed mid-way, with a run that waits on it.
+PRETRAIN = textwrap.dedent("""\
+    suite: ray-pretrain-kill
+    routes: {file: routes_training.xml, ids: ["31"]}
+    env: {name: highway, options: {image_size: 32}}
+    corpus: {dir: videos, hours: 0.005, image_size: 32, video_seconds: 6}
+    encoders:
+      - {name: vae, options: {width: 8}, pretrain: {data: videos, steps: 120, batch_size: 4, num_workers: 0,
+                                                    checkpoint_every: 5}}
+    heads: [avg1d_s]
+    algorithm: {name: ppo, options: {num_steps_per_env: 8, tensorboard: false}}
+    seeds: [0]
+    num_envs: 2
+    budget: {env_steps: 32}
+    evaluation: {max_steps: 10}
+    resources: {cpus: 1}
+    """)
+
+
+def test_driver_mode_pretraining_resumes_on_another_node_from_the_state_the_driver_kept(tmp_path):
+    """Killed after its state reached the driver's --out, with its node's scratch gone (as if the retry
+    landed on another node), the pretraining resumes from the kept state and continues its curve."""
+    import shutil
+
+    import torch
+
+    (tmp_path / "suite.yaml").write_text(PRETRAIN)
+    out = tmp_path / "driver"
+    process = _cli("run", "suite.yaml", "--out", "driver", "--executor", "ray", "--ray-results", "driver",
+                   "--max-retries", "1", "--num-cpus", "2", cwd=tmp_path)
+    end = time.monotonic() + 300
+    kept = None
+    while kept is None and time.monotonic() < end and process.poll() is None:
+        for state in out.glob("checkpoints/vae-*.state.pt"):
+            try:
+                if torch.load(state, weights_only=True)["step"] >= 10:
+                    kept = state
+            except (OSError, RuntimeError, EOFError):  # replaced while being read
+                continue
+        time.sleep(0.2)
+    assert kept is not None, "the driver never wrote a pretraining resume state into --out"
+    workers = [pid for pid in _descendants(process.pid)
+               if Path(f"/proc/{pid}/cmdline").exists()
+               and Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::pretrain_task")]
+    assert workers, "no Ray worker was pretraining"
+    os.kill(workers[0], signal.SIGKILL)
+    stem = kept.name.removesuffix(".state.pt")
+    # the retry finds no state of its node's own, as on another node
+    for scratch in Path(tempfile.gettempdir(), "offenc-bench-ray").glob("*/checkpoints"):
+        if any(scratch.glob(f"{stem}*")):
+            shutil.rmtree(scratch)
+    code, log = _finish(process)
+    assert code == 0, log
+    assert not list(out.glob("checkpoints/*.state.pt")), "the spent resume state was left in --out"
+    [checkpoint] = out.glob("checkpoints/vae-*.pt")
+    driver = torch.load(checkpoint, weights_only=True)
+    assert driver["summary"]["resumed_from_step"] >= 10, driver["summary"]
+    code, log = _finish(_cli("run", "suite.yaml", "--out", "local", cwd=tmp_path))
+    assert code == 0, log
+    local = torch.load(tmp_path / "local" / "checkpoints" / checkpoint.name, weights_only=True)
+    assert "resumed_from_step" not in local["summary"]
+    # the curve continued from the kept state: one row per step, and up to the resume the very rows of an
+    # uninterrupted pretraining (after it the loader draws a stream of its own, by design: no clip replayed)
+    rows = {name: list(csv.DictReader((folder / "checkpoints" / f"{stem}.losses.csv").open()))
+            for name, folder in (("driver", out), ("local", tmp_path / "local"))}
+    assert [int(r["step"]) for r in rows["driver"]] == list(range(1, 121))
+    start = driver["summary"]["resumed_from_step"]
+    assert [r["loss"] for r in rows["driver"][:start]] == [r["loss"] for r in rows["local"][:start]]
+    assert len(run_folders(out)) == 1

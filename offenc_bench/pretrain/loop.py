@@ -408,6 +408,9 @@ Batches = Iterator[Mapping[str, Any]] | Callable[[int], Iterator[Mapping[str, An
 #: ``on_step(steps_done, total_steps, smoothed_loss, clips_per_s)``, after every optimizer step (the Ray
 #: executor's progress display uses it where no progress bar can be drawn).
 StepCallback = Callable[[int, int, float, float], None]
+#: Called as ``on_state(path, step)`` after each resume state is written (the Ray executor's driver mode
+#: ships it to the driver, so a retry on another node resumes from it).
+StateCallback = Callable[[Path, int], None]
 
 
 class _Bar:
@@ -467,6 +470,7 @@ def pretrain(
     console: Console | None = None,
     progress: bool = True,
     on_step: StepCallback | None = None,
+    on_state: StateCallback | None = None,
 ) -> Path:
     """Pretrain ``spec``'s encoder with its scheme and write the encoder checkpoint ``out``.
 
@@ -487,6 +491,7 @@ def pretrain(
         console: where the progress bar goes (default: stderr).
         progress: show the progress bar.
         on_step: called after every optimizer step (see :data:`StepCallback`).
+        on_state: called after every resume state written (see :data:`StateCallback`).
 
     Returns:
         ``out``.
@@ -543,6 +548,8 @@ def pretrain(
             "history": history.columns, "elapsed_s": elapsed,
         }, state_path)
         history.write_csv(sidecar(out, LOSSES_CSV_SUFFIX))
+        if on_state is not None:
+            on_state(state_path, step)
 
     def snapshot(step: int) -> None:
         if cfg.snapshot_every and step % cfg.snapshot_every == 0 and not snapshot_path(out, step).exists():
@@ -609,6 +616,8 @@ def pretrain(
         "clips_per_s": clips_seen / session if clips_seen else math.nan,
         "device": str(device),
         "precision": str(amp_dtype).removeprefix("torch.") if amp_dtype else "fp32",
+        # a resumed pretraining says from where (its weights equal an uninterrupted one's)
+        **({"resumed_from_step": start} if start else {}),
     }
     save_atomic(encoder_checkpoint(
         scheme=spec.name, encoder_options=resolved, scheme_options=options, config=config,
@@ -816,7 +825,7 @@ def _run_config(cfg: LoopConfig, scheme: PretrainScheme, data_config: Mapping[st
 
 def run_plan(
     plan: PretrainPlan, out: str | Path, resume: bool = True, *, console: Console | None = None,
-    progress: bool = True, on_step: StepCallback | None = None,
+    progress: bool = True, on_step: StepCallback | None = None, on_state: StateCallback | None = None,
 ) -> Path:
     """Train ``plan`` into ``out`` with the data loader of :mod:`offenc_bench.data` (see :func:`pretrain`).
 
@@ -838,7 +847,7 @@ def run_plan(
             say(f"checkpoint {out}: trained by that process meanwhile; using it", highlight=False)
         return pretrain(plan.spec, plan.encoder_options, plan.scheme_options, plan.config, batches, out,
                         resume, data_fingerprint=plan.fingerprint, data_config=plan.data_config,
-                        console=console, progress=progress, on_step=on_step)
+                        console=console, progress=progress, on_step=on_step, on_state=on_state)
 
 
 def pretrain_from_data(

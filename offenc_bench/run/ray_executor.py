@@ -16,6 +16,8 @@ Where results go (``results``):
 - ``"driver"``: ``--out`` exists only where the driver runs. Workers train into a scratch folder of
   their own node and send the run folder's files (and each pretrained checkpoint) back as bytes; the
   driver writes them into ``--out`` atomically. Checkpoints reach the runs through Ray's object store.
+  A pretraining's resume states come back too (through the progress actor), so a retry on another node,
+  or a later driver, resumes it from its last save.
 
 Either way every node needs the same installation (offenc-bench and the plugins) and the suite's own
 inputs (route files, corpus, named checkpoints) at the same paths. Progress comes back through a small
@@ -187,6 +189,8 @@ def pretrain_task(plan: PretrainPlan, path: str, out: str, mode: str, commit: st
     """Train one checkpoint; returns its path (shared) or its files as bytes (driver)."""
     from offenc_bench.pretrain.loop import run_plan
 
+    from offenc_bench.pretrain.checkpoints import STATE_SUFFIX, sidecar
+
     _worker_setup(commit, resources)
     target = Path(path) if mode == "shared" else _scratch(out, "checkpoints") / Path(path).name
     post = _Poster(board, f"pretrain {plan.spec.name}")
@@ -194,8 +198,18 @@ def pretrain_task(plan: PretrainPlan, path: str, out: str, mode: str, commit: st
     def on_step(done: int, total: int, loss: float, rate: float) -> None:
         post(force=done == total, done=done, total=total, text=f"loss {loss:.4f}  {rate:.1f} clips/s")
 
+    on_state = None
+    if mode == "driver":  # resume from the newest state anywhere: this node's scratch or the one the driver keeps
+        kept = ray_get(board.latest_state.remote(target.name))
+        state = sidecar(target, STATE_SUFFIX)
+        if kept is not None and not target.exists() and kept[0] > _own_step(target):
+            write_bytes_atomic(state, kept[1])
+
+        def on_state(written: Path, step: int) -> None:
+            board.keep_state.remote(target.name, step, written.read_bytes())
+
     _retry_infrastructure(lambda: run_plan(plan, target, console=Console(file=io.StringIO()), progress=False,
-                                           on_step=on_step))
+                                           on_step=on_step, on_state=on_state))
     if mode == "shared":
         return str(target)
     # the checkpoint and its loss curve; not the resume state, which the driver's folder never needs
@@ -203,16 +217,34 @@ def pretrain_task(plan: PretrainPlan, path: str, out: str, mode: str, commit: st
             if not f.name.endswith(".state.pt")}
 
 
-def references_task(spec: RunSpec, out: str, mode: str, commit: str | None, resources: ResourcesConfig,
-                    board: Any) -> dict[str, bytes] | None:
-    """The probe's reference rows for ``spec``'s group of runs, once; in ``driver`` mode their cache files."""
+def _own_step(checkpoint: Path) -> int:
+    """The step of this node's own resume state for ``checkpoint`` (0 without one or with a damaged one)."""
+    from offenc_bench.pretrain.checkpoints import CheckpointError, resume_step
+
+    try:
+        return resume_step(checkpoint)
+    except CheckpointError:
+        return 0
+
+
+def ray_get(ref: Any) -> Any:
+    """``ray.get`` inside a task (imported there: the module loads without ray)."""
+    import ray
+
+    return ray.get(ref)
+
+
+def references_task(spec: RunSpec, device: str, out: str, mode: str, commit: str | None,
+                    resources: ResourcesConfig, board: Any) -> dict[str, bytes] | None:
+    """The probe's reference rows for ``spec``'s group of runs, once, on the runs' device; in ``driver``
+    mode their cache files."""
     from offenc_bench.plugins import get_registry
     from offenc_bench.run.single_run import PROBE_DIR, prepare_probe_references
 
     _worker_setup(commit, resources)
     target = Path(out) if mode == "shared" else _scratch(out, "out")
     _Poster(board, "probe references")(force=True, text="training the supervised reference row")
-    prepare_probe_references(spec, get_registry(), target)
+    prepare_probe_references(spec, get_registry(), target, device=task_device(device, resources.gpus))
     if mode == "shared":
         return None
     return {f.name: f.read_bytes() for f in (target / PROBE_DIR).glob("references-*.json")}
@@ -261,16 +293,35 @@ def run_task(spec: RunSpec, checkpoint: dict[str, bytes] | str | None, reference
 
 
 class ProgressBoard:
-    """The Ray actor workers post progress to: ``{task label: latest fields}``."""
+    """The Ray actor workers post progress to (``{task label: latest fields}``), and, in driver mode, the
+    keeper of each pretraining's latest resume state (``{checkpoint name: (step, bytes)}``): a retried
+    pretraining resumes from it on whichever node it lands, and the driver copies it into ``--out``."""
 
     def __init__(self) -> None:
         self.state: dict[str, dict[str, Any]] = {}
+        self.resume: dict[str, tuple[int, bytes]] = {}
+        self.unsent: set[str] = set()
 
     def post(self, key: str, fields: Mapping[str, Any]) -> None:
         self.state[key] = dict(fields)
 
     def snapshot(self) -> dict[str, dict[str, Any]]:
         return self.state
+
+    def keep_state(self, name: str, step: int, data: bytes, from_driver: bool = False) -> None:
+        if name not in self.resume or step > self.resume[name][0]:
+            self.resume[name] = (step, data)
+            if not from_driver:
+                self.unsent.add(name)
+
+    def latest_state(self, name: str) -> tuple[int, bytes] | None:
+        return self.resume.get(name)
+
+    def take_states(self) -> dict[str, tuple[int, bytes]]:
+        """The states kept since the last call (for the driver to write into ``--out``)."""
+        taken = {name: self.resume[name] for name in self.unsent}
+        self.unsent.clear()
+        return taken
 
 
 # -------------------------------------------------------------------------------------------- driver
@@ -425,6 +476,7 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
     side: dict[Any, tuple[str, Path]] = {}
 
     checkpoint_refs: dict[int, Any] = {}  # run index -> what its task gets for its checkpoint
+    shipped: dict[str, Path] = {}  # driver mode: checkpoint name -> its path in --out, for its resume states
     for job in jobs:
         reason = job.skip_reason(runs, out, set(chosen))
         if reason is not None:
@@ -434,11 +486,14 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
         else:
             console.print(f"{job.plan.spec.name}: pretraining {job.plan.config.steps} steps on {job.plan.data} "
                           f"into {job.path} (a Ray task)", highlight=False)
+            if mode == "driver":
+                _offer_state(board, job.path, console)
             ref = ray.remote(pretrain_task).options(**{**task_options, "num_cpus": own.cpus, "num_gpus": own.gpus,
                                                        **({"max_calls": 1} if own.gpus else {})}
                                                     ).remote(job.plan, str(job.path), out_text, mode, commit, own,
                                                              board)
             side[ref] = (f"pretrain {job.plan.spec.name}", job.path.parent)
+            shipped[job.path.name] = job.path
         for i in job.runs:
             checkpoint_refs[i] = ref
 
@@ -464,7 +519,7 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
     for i in queue:
         group = groups[i]
         if group is not None and group not in reference_refs:
-            ref = ray.remote(references_task).options(**task_options).remote(runs[i], *common)
+            ref = ray.remote(references_task).options(**task_options).remote(runs[i], device, *common)
             reference_refs[group] = ref
             side[ref] = ("probe references", out / PROBE_DIR)
 
@@ -483,6 +538,8 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
                                         out_text, device, mode, commit, resources, board)
                 active[ref] = i
             ready, _ = ray.wait([*active, *side], num_returns=1, timeout=POST_EVERY_S)
+            if shipped:
+                _write_states(ray, board, shipped)
             for ref in ready:
                 if ref in side:
                     _collect_side(ray, ref, *side.pop(ref), mode, console)
@@ -524,7 +581,38 @@ def _collect_side(ray: Any, ref: Any, label: str, folder: Path, mode: str, conso
     if mode == "driver" and isinstance(value, dict):
         for name, data in value.items():
             write_bytes_atomic(folder / name, data)
+        from offenc_bench.pretrain.checkpoints import STATE_SUFFIX, sidecar
+
+        for name in value:
+            if name.endswith(".pt"):  # the checkpoint is complete: the resume state the driver kept is spent
+                sidecar(folder / name, STATE_SUFFIX).unlink(missing_ok=True)
     console.print(f"{label}: done", highlight=False)
+
+
+def _offer_state(board: Any, checkpoint: Path, console: Console) -> None:
+    """Driver mode: a resume state in ``--out`` from an earlier driver goes to the keeper, so the task
+    resumes from it on whatever node it runs."""
+    from offenc_bench.pretrain.checkpoints import STATE_SUFFIX, sidecar
+
+    state = sidecar(checkpoint, STATE_SUFFIX)
+    step = _own_step(checkpoint)
+    if step:
+        board.keep_state.remote(checkpoint.name, step, state.read_bytes(), True)
+        console.print(f"{checkpoint.name}: resuming from step {step} ({state})", highlight=False)
+
+
+def _write_states(ray: Any, board: Any, shipped: Mapping[str, Path]) -> None:
+    """Driver mode: the resume states workers saved since the last look, into ``--out`` beside their
+    checkpoints (a later driver, or a retry on any node, resumes from them)."""
+    from offenc_bench.pretrain.checkpoints import STATE_SUFFIX, sidecar
+
+    try:
+        taken = ray.get(board.take_states.remote(), timeout=30)
+    except Exception:  # noqa: BLE001 - the next look takes them; the task keeps its own copy meanwhile
+        return
+    for name, (_, data) in taken.items():
+        if name in shipped and not shipped[name].exists():
+            write_bytes_atomic(sidecar(shipped[name], STATE_SUFFIX), data)
 
 
 def _write_run_files(directory: Path, files: Mapping[str, bytes]) -> None:

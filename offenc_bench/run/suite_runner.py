@@ -129,14 +129,17 @@ def _run_local(suite: Suite, registry: PluginRegistry, out: Path, device: str, c
                plans: dict, positions: set[int] | None, shard: tuple[int, int] | None,
                threads: int | None) -> tuple[list[RunSpec], list[dict]]:
     """The embedded executor: pretrainings, then each run in turn, in this process."""
+    import torch
+
+    declared = suite.config.resources if threads is None else None
+    if declared is not None:  # a pretraining's declared CPUs, as a Ray task of it gets (the same float path)
+        torch.set_num_threads(torch_threads(declared.for_pretraining()))
     runs = prepare_checkpoints(suite, registry, out, device=device, console=console, plans=plans,
                                positions=positions)
     if shard is not None:
         runs = shard_slice(runs, *shard)
-    if threads is None and suite.config.resources is not None:  # the run's declared CPUs
-        import torch
-
-        torch.set_num_threads(torch_threads(suite.config.resources))
+    if declared is not None:  # the run's declared CPUs
+        torch.set_num_threads(torch_threads(declared))
     results = []
     with _progress(console) as progress:
         for index, spec in enumerate(runs, start=1):
