@@ -70,20 +70,29 @@ def _finish(process: subprocess.Popen, timeout: float = 400) -> tuple[int, str]:
     return process.returncode, out + err
 
 
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
 def test_ray_shared_and_driver_results_equal_the_local_executors(tmp_path):
     (tmp_path / "suite.yaml").write_text(SUITE)
-    code, log = _finish(_cli("run", "suite.yaml", "--out", "local", cwd=tmp_path))
+    (tmp_path / "here").mkdir()
+    (tmp_path / "here" / "suite.yaml").write_text(SUITE)
+    code, log = _finish(_cli("run", "suite.yaml", "--out", "local", cwd=tmp_path / "here"))
     assert code == 0, log
     for mode in ("shared", "driver"):
         code, log = _finish(_cli("run", "suite.yaml", "--out", mode, "--executor", "ray", "--ray-results", mode,
                                  "--num-cpus", "2", cwd=tmp_path))
         assert code == 0, log
         assert "Traceback" not in log
+        if mode == "shared":  # the corpus rendered as Ray tasks, two videos at a time: the local one's bytes
+            assert "2 videos at a time" in " ".join(log.split()), log
+            assert _files(tmp_path / "videos") == _files(tmp_path / "here" / "videos")
         assert "pretrain vae: done" in log and "probe references: done" in log
         assert "3 done, 0 running, 0 waiting, 0 queued, 0 failed" in log  # the progress display's last state
         assert ("every node reads the suite's inputs at these paths" in log) == (mode == "driver")
         assert len(run_folders(tmp_path / mode)) == 3
-        assert same_results(tmp_path / "local", tmp_path / mode) == []
+        assert same_results(tmp_path / "here" / "local", tmp_path / mode) == []
         # the pretrained checkpoint and the reference rows reached --out either way
         assert list((tmp_path / mode / "checkpoints").glob("vae-*.pt"))
         assert list((tmp_path / mode / "probes").glob("references-*.json"))

@@ -58,7 +58,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -79,6 +79,87 @@ MAX_DISCARDS = 20
 VAL_EVERY = 4
 
 
+
+
+# -- one video ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class VideoJob:
+    """One video of a corpus to render: all its bytes depend on (picklable, for a worker process)."""
+
+    env: str
+    index: int
+    frames: int
+    image_size: int
+    fps: int
+    seed: int
+    min_frames: int  #: a video cut shorter than this (a crash) is discarded
+    looks: int | None = None
+    in_domain: InDomain | None = None
+    codec: str = "libx264"
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}-{self.index:05d}"
+
+
+@dataclass(frozen=True)
+class RenderedVideo:
+    """A rendered video's files as bytes (None when it was discarded) and its ``corpus.json`` entry."""
+
+    job: VideoJob
+    frames: int
+    meta: dict[str, Any]
+    ended: str
+    video: bytes | None
+    labels: bytes | None
+
+    def write(self, out: Path) -> None:
+        """Write the video and its labels into corpus folder ``out``."""
+        (out / "videos" / f"{self.job.name}.mp4").write_bytes(self.video or b"")
+        (out / "labels" / f"{self.job.name}.npz").write_bytes(self.labels or b"")
+
+    def entry(self) -> dict[str, Any]:
+        """The video's entry in ``corpus.json`` (``split`` is added once all videos are known)."""
+        return {"name": self.job.name, "file": f"{self.job.name}.mp4", "frames": self.frames,
+                "seed": [self.job.seed, self.job.index], "ended": self.ended, **self.meta}
+
+
+#: Renders jobs into videos, in order: :func:`make_videos`'s hook for rendering in parallel.
+VideoRenderer = Callable[[Sequence[VideoJob]], Sequence[RenderedVideo]]
+
+
+def render_video(job: VideoJob, on_frame: Callable[[], None] | None = None) -> RenderedVideo:
+    """Record and encode one video (in memory; nothing is written): a function of ``job`` alone, so a
+    video rendered in another process or on another node has the same bytes."""
+    import tempfile
+
+    recorder = recorders()[job.env]
+    plan = VideoPlan(
+        job.name, job.frames, job.image_size, job.fps, np.random.default_rng(np.random.SeedSequence([job.seed, job.index])),
+        in_domain=job.in_domain,
+        # the look's own stream: the same for every video of look k (a corpus' index, not its seed)
+        look_rng=None if job.looks is None else np.random.default_rng([job.seed, 1 << 20, job.index % job.looks]),
+    )
+    if job.looks is not None:
+        plan.meta["look"] = job.index % job.looks
+    with tempfile.TemporaryDirectory(prefix="offenc-bench-video-") as tmp:
+        path = Path(tmp, f"{job.name}.mp4")
+        writer = VideoWriter(path, job.image_size, job.fps, job.codec)
+        records: list[FrameRecord] = []
+        for record in recorder.record(plan):
+            writer.write(record.frame)
+            record.frame = None  # the video holds it; keep only the labels in memory
+            records.append(record)
+            if on_frame is not None:
+                on_frame()
+        writer.close()
+        if len(records) < job.min_frames:
+            return RenderedVideo(job, len(records), dict(plan.meta), plan.ended, None, None)
+        _save_labels(Path(tmp, f"{job.name}.npz"), records)
+        return RenderedVideo(job, len(records), dict(plan.meta), plan.ended, path.read_bytes(),
+                             Path(tmp, f"{job.name}.npz").read_bytes())
 
 
 # -- writing ---------------------------------------------------------------------------------------------
@@ -203,6 +284,8 @@ def make_videos(
     progress: bool = True,
     in_domain: InDomain | None = None,
     looks: int | None = None,
+    render_many: VideoRenderer | None = None,
+    render_parallel: int = 1,
 ) -> CorpusSummary:
     """Render ``hours`` of labelled driving video into ``out`` (layout in the module docstring).
 
@@ -222,6 +305,11 @@ def make_videos(
         looks: a pool of this many looks (appearance and camera mount), each shared by every video that
             draws it (video ``i`` takes look ``i mod looks``), so that videos of one look are each other's
             negatives and recognising the look does not solve a contrastive task; None: every video its own.
+        render_many: renders a list of :class:`VideoJob` into their :class:`RenderedVideo`, in order
+            (e.g. as parallel Ray tasks); None renders each video here, in turn. Either way the corpus is
+            the same, byte for byte: videos are rendered ahead at full length ``render_parallel`` at a time,
+            and the last one, cut to what is left, again.
+        render_parallel: how many videos ``render_many`` gets at once.
 
     Returns:
         a :class:`CorpusSummary`; open the corpus with :func:`offenc_bench.data.open_source`.
@@ -269,57 +357,48 @@ def make_videos(
     total = max(1, round(hours * 3600 * fps))
     per_video = max(round(video_seconds * fps), 2)
     min_frames = round(MIN_VIDEO_SECONDS * fps)
+
+    def job(index: int, frames: int) -> VideoJob:
+        return VideoJob(env, index, frames, image_size, fps, seed, min(min_frames, per_video), looks, in_domain,
+                        codec)
+
     entries: list[dict[str, Any]] = []
     done = index = discarded = 0
+    ahead: dict[int, RenderedVideo] = {}  # render_many's videos rendered ahead at full length, by index
     started = time.perf_counter()
     with _progress(progress) as bar:
         task = bar.add_task(f"make-videos {env}", total=total)
         while done < total:
-            name = f"{env}-{index:05d}"
-            video_seed = np.random.SeedSequence([seed, index])
-            plan = VideoPlan(
-                name, min(per_video, total - done), image_size, fps, np.random.default_rng(video_seed),
-                in_domain=in_domain,
-                # the look's own stream: the same for every video of look k (a corpus' index, not its seed)
-                look_rng=None if looks is None else np.random.default_rng([seed, 1 << 20, index % looks]),
-            )
-            if looks is not None:
-                plan.meta["look"] = index % looks
-            plan.frames = max(plan.frames, min(min_frames, per_video))
-            if done + plan.frames > total:  # a last video kept at its minimum length: the bar grows with it
-                bar.update(task, total=done + plan.frames)
-            writer = VideoWriter(out / "videos" / f"{name}.mp4", image_size, fps, codec)
-            records: list[FrameRecord] = []
-            for record in recorder.record(plan):
-                writer.write(record.frame)
-                record.frame = None  # the video holds it; keep only the labels in memory
-                records.append(record)
-                bar.advance(task)
-            writer.close()
+            # the serial rule: full videos, the last one cut to what is left (kept at its minimum length)
+            frames = max(min(per_video, total - done), min(min_frames, per_video))
+            if done + frames > total:  # a last video kept at its minimum length: the bar grows with it
+                bar.update(task, total=done + frames)
+            video = ahead.pop(index, None)
+            if video is None or video.job.frames != frames:
+                if render_many is None:
+                    video = render_video(job(index, frames), on_frame=lambda: bar.advance(task))
+                    bar.advance(task, -video.frames)  # counted again below, once it is kept
+                elif frames == per_video:  # a wave of full videos, as many as render_many renders at once
+                    width = max(1, render_parallel)
+                    ahead = dict(zip(range(index, index + width),
+                                     render_many([job(i, per_video) for i in range(index, index + width)])))
+                    video = ahead.pop(index)
+                else:
+                    [video] = render_many([job(index, frames)])
             index += 1
-            if len(records) < min_frames:  # a crash right after the start: not worth keeping
-                (out / "videos" / f"{name}.mp4").unlink(missing_ok=True)  # none when nothing was written
-                bar.advance(task, -len(records))
+            if video.video is None:  # a crash right after the start: not worth keeping
                 discarded += 1
                 if discarded >= MAX_DISCARDS:
                     raise RuntimeError(
                         f"{discarded} videos in a row ended within {MIN_VIDEO_SECONDS:g} s (last: "
-                        f"{plan.ended}); the {env!r} recorder cannot drive this setup"
+                        f"{video.ended}); the {env!r} recorder cannot drive this setup"
                     )
                 continue
             discarded = 0
-            _save_labels(out / "labels" / f"{name}.npz", records)
-            done += len(records)
-            entries.append(
-                {
-                    "name": name,
-                    "file": f"{name}.mp4",
-                    "frames": len(records),
-                    "seed": [seed, index - 1],
-                    "ended": plan.ended,
-                    **plan.meta,
-                }
-            )
+            video.write(out)
+            bar.advance(task, video.frames)
+            done += video.frames
+            entries.append(video.entry())
     elapsed = time.perf_counter() - started
     for k, entry in enumerate(entries):
         last_of_few = 2 <= len(entries) < VAL_EVERY and k == len(entries) - 1

@@ -1,7 +1,8 @@
 """The Ray executor: every pretraining and every run of a suite is a Ray task (``run --executor ray``).
 
-The driver (the ``offenc-bench run`` process) validates the suite, renders its corpus once, then submits
-one task per checkpoint still to pretrain and one per unfinished run; a run that needs a checkpoint
+The driver (the ``offenc-bench run`` process) validates the suite and renders its corpus as one-CPU
+tasks, a video each (the same bytes as a render in one process: :func:`~offenc_bench.data.corpus.make_videos`),
+which the driver writes into the corpus folder. It then submits one task per checkpoint still to pretrain and one per unfinished run; a run that needs a checkpoint
 takes the pretraining task's result as an argument, so Ray starts it only once that checkpoint exists.
 Each task asks for the suite's ``resources`` (CPUs, a share of a GPU) and sets its torch threads to its
 CPUs. A task whose worker dies (killed, out of memory, node lost) is retried up to ``max_retries``
@@ -26,6 +27,7 @@ Ray actor that workers post to; ``ray`` is imported only here (the extra ``offen
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -33,7 +35,7 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -292,6 +294,13 @@ def run_task(spec: RunSpec, checkpoint: dict[str, bytes] | str | None, reference
     return {str(f.relative_to(folder)): f.read_bytes() for f in sorted(folder.rglob("*")) if f.is_file()}
 
 
+def render_video_task(job: Any) -> Any:
+    """Render one corpus video (:func:`offenc_bench.data.corpus.render_video`); the driver writes it."""
+    from offenc_bench.data.corpus import render_video
+
+    return _retry_infrastructure(lambda: render_video(job))
+
+
 class ProgressBoard:
     """The Ray actor workers post progress to (``{task label: latest fields}``), and, in driver mode, the
     keeper of each pretraining's latest resume state (``{checkpoint name: (step, bytes)}``): a retried
@@ -345,6 +354,41 @@ def _start(ray: Any, options: RayOptions) -> bool:
     else:
         ray.init(num_cpus=options.num_cpus, include_dashboard=False, **kwargs)
     return True
+
+
+class RaySession:
+    """Ray, started (or connected to) once for a suite: the corpus render's tasks, then the runs'."""
+
+    def __init__(self, ray: Any, options: RayOptions) -> None:
+        self.ray, self.options = ray, options
+
+    @property
+    def parallel(self) -> int:
+        """How many videos to render at once: the cluster's CPUs."""
+        return max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+
+    def render_videos(self, jobs: Any) -> list[Any]:
+        """Each video a one-CPU task, rendered where Ray places it; the results come back in job order."""
+        task = self.ray.remote(render_video_task).options(
+            num_cpus=1, max_retries=self.options.max_retries, retry_exceptions=[InfrastructureError])
+        return self.ray.get([task.remote(job) for job in jobs])
+
+
+@contextlib.contextmanager
+def ray_session(options: RayOptions) -> Iterator[RaySession]:
+    """Start or connect to Ray for the whole suite (shut down at the end when started here)."""
+    ray = _import_ray()
+    started_here = _start(ray, options)
+    try:
+        yield RaySession(ray, options)
+    except Exception as err:
+        if type(err).__module__.startswith("ray."):  # the cluster itself failed, not one of our tasks
+            raise RayClusterError(f"the Ray cluster failed ({type(err).__name__}: {str(err).splitlines()[0]}); "
+                                  "rerun the same command when it is back: finished runs are skipped") from None
+        raise
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 class _Display:

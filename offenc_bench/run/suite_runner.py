@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections import deque
 from pathlib import Path
@@ -103,7 +104,20 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     """
     console = console or Console(stderr=True)
     process_commit()  # pin the commit now: a long suite's results name the code it started with
-    ensure_corpus(suite, console)  # before planning: the pretrain and probe blocks read it
+    with contextlib.ExitStack() as stack:
+        if ray is None:
+            ensure_corpus(suite, console)  # before planning: the pretrain and probe blocks read it
+        else:  # one Ray for the corpus's videos (parallel tasks) and then the runs
+            from offenc_bench.run.ray_executor import ray_session
+
+            session = stack.enter_context(ray_session(ray))
+            ensure_corpus(suite, console, render_many=session.render_videos, render_parallel=session.parallel)
+        return _run_planned(suite, registry, out, device, console, shard, ray, threads)
+
+
+def _run_planned(suite: Suite, registry: PluginRegistry, out: Path, device: str, console: Console,
+                 shard: tuple[int, int] | None, ray: RayOptions | None, threads: int | None) -> list[dict]:
+    """:func:`run_suite` once the corpus is there: plan the pretrainings, run, write the table."""
     plans = plan_suite_pretraining(suite, registry, device)
     check_suite(suite, registry, plans)
     positions = None

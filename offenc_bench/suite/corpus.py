@@ -22,11 +22,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 
 from offenc_bench.locking import exclusive
 from offenc_bench.suite.config import CorpusConfig, Suite
+
+if TYPE_CHECKING:
+    from offenc_bench.data.corpus import VideoRenderer
 
 #: The ``corpus:`` fields compared with what ``corpus.json`` records (suite field -> corpus.json key).
 RECORDED_FIELDS = {"env": "env", "seed": "seed", "hours": "hours_requested", "image_size": "image_size",
@@ -114,9 +118,11 @@ def is_pending_data(suite: Suite, data: str | Path) -> bool:
                for i, folder in enumerate(corpus_dirs(suite)))
 
 
-def ensure_corpus(suite: Suite, console: Console | None = None, progress: bool = True) -> Path | None:
+def ensure_corpus(suite: Suite, console: Console | None = None, progress: bool = True,
+                  render_many: VideoRenderer | None = None, render_parallel: int = 1) -> Path | None:
     """Render each of the suite's corpora unless it is there already; returns the first one's folder
-    (None without a block).
+    (None without a block). ``render_many`` renders videos elsewhere, ``render_parallel`` at a time (the Ray
+    executor's tasks; see :func:`~offenc_bench.data.corpus.make_videos`): the same corpus, byte for byte.
 
     A render holds the folder's lock (:func:`offenc_bench.locking.exclusive`): another process that needs
     the corpus meanwhile (a shard started at the same moment) waits for it and then finds it rendered. An
@@ -130,11 +136,12 @@ def ensure_corpus(suite: Suite, console: Console | None = None, progress: bool =
         folder = suite.resolve_path(block.dir)
         with exclusive(folder, f"corpus {folder}", lambda line: console.print(line, highlight=False)):
             if not block_is_rendered(suite, index):  # not rendered by the process we may have waited for
-                _render_block(suite, index, folder, console, progress)
+                _render_block(suite, index, folder, console, progress, render_many, render_parallel)
     return corpus_dir(suite)
 
 
-def _render_block(suite: Suite, index: int, folder: Path, console: Console, progress: bool) -> None:
+def _render_block(suite: Suite, index: int, folder: Path, console: Console, progress: bool,
+                  render_many: VideoRenderer | None, render_parallel: int) -> None:
     """Render block ``index`` into ``folder`` (its lock held), redoing an interrupted render."""
     from offenc_bench.data.corpus import make_videos
 
@@ -143,13 +150,15 @@ def _render_block(suite: Suite, index: int, folder: Path, console: Console, prog
     what = "re-rendering an interrupted corpus" if partial else "rendering the suite's corpus"
     kind = ("in-domain (the suite's own env)" if block.in_domain else
             f"transfer ({block.looks} shared looks)" if block.looks else "transfer (a look per video)")
+    where = f", {render_parallel} videos at a time" if render_many is not None else ""
     console.print(f"corpus: {what}: {block.hours:g} h at {block.image_size} px from {block.env}, {kind}, "
-                  f"into {folder}", highlight=False)
+                  f"into {folder}{where}", highlight=False)
     try:
         summary = make_videos(folder, block.hours, image_size=block.image_size, fps=block.fps,
                               seed=block.seed, env=block.env, video_seconds=block.video_seconds,
                               overwrite=partial, progress=progress, looks=block.looks,
-                              in_domain=in_domain_setting(suite) if block.in_domain else None)
+                              in_domain=in_domain_setting(suite) if block.in_domain else None,
+                              render_many=render_many, render_parallel=render_parallel)
     except (ValueError, FileExistsError) as err:
         raise suite.error(corpus_loc(suite, index), str(err)) from None
     console.print(f"corpus: {summary.videos} videos, {summary.frames} frames in {summary.out}",
