@@ -95,7 +95,11 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--gpus-per-run", type=float, default=None, metavar="G",
                       help="overrides the suite's resources.gpus")
     plan.add_argument("--gpu-tflops", type=float, default=None,
-                      help="effective TFLOP/s of one GPU (default: offenc_bench.run.plan.GPU_TFLOPS, an assumption)")
+                      help="effective TFLOP/s of one GPU (default: --calibration's, else "
+                           "offenc_bench.run.plan.GPU_TFLOPS, an assumption)")
+    plan.add_argument("--calibration", type=Path, default=None, metavar="FILE",
+                      help="calibration.json that `smoke --out DIR` wrote on the machine to plan for: its measured "
+                           "GPU rate and video codec cost replace the assumed ones")
 
     check = commands.add_parser("check-plugin", help="run the conformance checks on an installed plugin",
                                 description="Check that the plugin(s) registered under NAME keep the "

@@ -100,4 +100,6 @@ num_envs: 10
 budget:
   episodes: 1800
 resources: {cpus: 1, gpus: 0.125, pretrain_cpus: 8, pretrain_gpus: 1}
-compute_budget: {hours: 4, gpus: 8, cpus: 96, nodes: 1}
+compute_budget:  # the two machines it is meant for: one 8-GPU node, and one GPU with 16 cores
+  - {hours: 4, gpus: 8, cpus: 96, nodes: 1}
+  - {hours: 24, gpus: 1, cpus: 16, nodes: 1}

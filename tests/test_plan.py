@@ -83,7 +83,7 @@ def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp
     out = capsys.readouterr().out
     assert "busy" not in out
     assert "6 runs, each 1 CPU(s) and 0.5 GPU(s): 2 at once" in out and "(the suite's compute_budget)" in out
-    assert "predicted wall time:" in out and "basis: env steps timed here" in out
+    assert "predicted wall time:" in out and "measured here: env steps timed" in out
     assert "compute budget: 1000 h" in out and "fits" in out
     # timings taken beside other work are flagged (a busy 2-core machine made a 7-minute run read 3 hours)
     monkeypatch.setattr("offenc_bench.run.plan_cli.os.getloadavg", lambda: (1.5, 1.5, 1.5))
@@ -140,3 +140,80 @@ def test_plan_counts_the_corpus_the_probe_references_and_each_entrys_probe(tmp_p
     assert all(r.probe_s > 0 for r in plan.runs if r.spec.encoder.name == "e2e")  # probed after its training
     assert all(r.probe_s == 0 for r in plan.runs if r.spec.control)
     assert plan.seconds >= work["corpus render"][0]
+
+
+PRETRAINED = SUITE.replace(
+    "encoders: [{name: random, options: {width: 8}}, {name: e2e, options: {width: 8}}]",
+    "corpus: {dir: videos, hours: 0.01, image_size: 32}\n"
+    "encoders: [{name: random, options: {width: 8}},\n"
+    "           {name: moco, options: {width: 8}, pretrain: {data: videos, steps: 20000, batch_size: 64}}]")
+
+
+def _calibration(tmp_path, device="cuda:0 (NVIDIA H100 80GB HBM3)", tflops=123.0, decode_ms=2.0):
+    from offenc_bench.run.calibration import Calibration
+
+    path = tmp_path / "calibration.json"
+    Calibration(device=device, encoder_tflops=tflops, encoder_batch=32, image_size=128, encode_ms_per_frame=1.0,
+                decode_ms_per_clip=decode_ms, host="gpu-node-1", when="2026-12-24 10:00 UTC").write(path)
+    return path
+
+
+def test_pretraining_counts_decoding_in_its_loader_workers_beside_the_compute(tmp_path):
+    from offenc_bench.run.calibration import read_calibration
+
+    path = tmp_path / "suite.yaml"
+    path.write_text(PRETRAINED)
+    suite = load_suite(path, registry=get_registry())
+    slow = read_calibration(_calibration(tmp_path, decode_ms=200.0))  # decoding far slower than the GPU
+    fast = read_calibration(_calibration(tmp_path, decode_ms=0.001))
+    by = {}
+    for name, calibration in (("slow", slow), ("fast", fast)):
+        plan = plan_suite(suite, get_registry(), Machine(gpus=1, cpus=4), calibration=calibration)
+        [(scheme, seconds, basis)] = plan.pretrainings
+        by[name] = (seconds, basis)
+    # 20000 steps x 64 x 2 clips x 200 ms at 32 px (scaled from 128 px: 1/16); the loop's 2 loader workers
+    # share the task's one CPU (resources.cpus: 1), so they decode as one
+    assert by["slow"][0] == pytest.approx(20000 * 64 * 2 * 0.2 / 16, rel=1e-6)
+    assert "on 1 loader worker(s)" in by["slow"][1]
+    assert "decoding bounds it" in by["slow"][1] and "measured by smoke on gpu-node-1, scaled to 32 px" in by["slow"][1]
+    assert "compute bounds it" in by["fast"][1] and by["fast"][0] < by["slow"][0]
+
+
+def test_speed_up_names_factors_that_make_the_plan_fit(tmp_path):
+    from offenc_bench.run.plan import speed_up
+
+    path = tmp_path / "suite.yaml"
+    path.write_text(PRETRAINED)
+    plan = plan_suite(load_suite(path, registry=get_registry()), get_registry(), Machine(gpus=1, cpus=4))
+    budget = plan.seconds * 0.8
+    options = speed_up(plan, budget)
+    able = [(lever, factor) for lever, factor, _ in options if factor is not None]
+    assert able, options
+    for lever, factor in able:
+        assert plan.wall_time({lever: factor}) <= budget * (1 + 1e-6)  # enough
+        assert plan.wall_time({lever: factor * 0.98}) > budget  # and not much more than enough
+    assert [f for _, f in able] == sorted(f for _, f in able)
+    assert plan.wall_time() == pytest.approx(plan.seconds)
+
+
+def test_plan_reads_a_calibration_and_checks_every_declared_machine(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("offenc_bench.run.plan_cli.os.getloadavg", lambda: (0.1, 0.1, 0.1))
+    path = tmp_path / "suite.yaml"
+    path.write_text(SUITE.replace("compute_budget: {hours: 1000, gpus: 1, cpus: 4}",
+                                  "compute_budget:\n  - {hours: 1000, gpus: 1, cpus: 4}\n"
+                                  "  - {hours: 0.0001, gpus: 1, cpus: 2}"))
+    calibration = _calibration(tmp_path)
+    assert main(["plan", str(path), "--calibration", str(calibration)]) == 0
+    printed = capsys.readouterr()
+    out = " ".join(printed.out.split())
+    assert "calibration " in out and "123.00 TFLOP/s on cuda:0 (NVIDIA H100 80GB HBM3)" in out
+    assert "1 GPU(s) at 123 TFLOP/s each (measured by smoke on cuda:0 (NVIDIA H100 80GB HBM3)" in out
+    assert "compute budget: 1000 h on 1 x 4 CPUs, 1 GPUs: fits" in out
+    assert "compute budget: 0.0001 h on 1 x 2 CPUs, 1 GPUs: does not fit" in out and "to fit, " in out
+    assert printed.err.count("timing encoder random") == 1  # the second machine reuses what was timed
+    # without one, the GPU's rate is said to be assumed
+    assert main(["plan", str(path)]) == 0
+    assert "50 TFLOP/s each (assumed;" in " ".join(capsys.readouterr().out.split())
+    (tmp_path / "bad.json").write_text("{}")
+    assert main(["plan", str(path), "--calibration", str(tmp_path / "bad.json")]) == 2
+    assert "not an offenc-bench calibration" in capsys.readouterr().err

@@ -18,12 +18,18 @@ def test_smoke_on_the_cpu_passes_every_stage_and_names_its_device(tmp_path, caps
     assert main(["smoke", "--device", "cpu", "--out", str(tmp_path)]) == 0
     stages = json.loads((tmp_path / "smoke.json").read_text())
     names = [s["name"] for s in stages]
-    assert names[:2] == ["corpus render", "pretraining plan"] and names[-1] == "report"
+    assert names[:2] == ["corpus render", "pretraining plan"] and names[-2:] == [
+        "report", "calibration (encoder rate, video codec)"]
     assert {f"pretrain {scheme}" for scheme in smoke.SCHEMES} <= set(names)
     assert "probe references" in names
     for kind in ("frozen RL random", "frozen RL moco", "frozen RL yolopv2", "end-to-end RL e2e", "control RL state"):
         assert any(n.startswith(kind) for n in names), (kind, names)
     assert all(s["status"] == "ok" and s["device"] == "cpu" and s["seconds"] >= 0 for s in stages)
+    from offenc_bench.run.calibration import read_calibration
+
+    rates = read_calibration(tmp_path / "calibration.json")  # what plan --calibration reads
+    assert rates.device == "cpu" and not rates.on_gpu
+    assert rates.encoder_tflops > 0 and rates.decode_ms_per_clip > 0 and rates.encode_ms_per_frame > 0
     printed = capsys.readouterr()
     assert "smoke: PASS on cpu" in printed.err and "end-to-end RL e2e/avg1d_s" in printed.out
 

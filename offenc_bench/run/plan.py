@@ -23,9 +23,17 @@ The model (every number it uses is printed as its basis):
   the supervised reference's ``supervised_steps`` x 32 clips x 4 passes and the references' probe, on a
   ``random`` backbone of the group's width. Both are added to the first run that needs them.
 - **corpus**: a ``corpus:`` block not yet rendered costs its frames at the suite env's step time here
-  (the render is an env stepped by an autopilot), before anything else; video encoding is not counted.
+  (the render is an env stepped by an autopilot) plus the video encoding's time per frame, before
+  anything else; spread over every CPU of the cluster where runs go in parallel (Ray renders a video per
+  task), in turn otherwise.
+- **video decoding**: the pretraining loader decodes each clip it trains on, in ``num_workers`` worker
+  processes beside the training step, so a pretraining takes the longer of its compute and its decoding
+  (their sum without workers); the probe decodes its clips in the run.
 
-Video decoding (pretraining's loader, the probe) is not counted: on a CPU it can be most of a pretraining.
+The video codec's cost (ms per frame encoded, per clip decoded) and the GPU's FLOP rate are read from a
+calibration (:mod:`offenc_bench.run.calibration`: ``smoke --out DIR`` measures them on the machine it
+checks) where one is given; without one the codec is timed here on a synthetic video and the GPU's rate
+is assumed. ``plan`` prints which numbers are measured and which assumed.
 
 A run's env steps are its ``budget.env_steps`` or, for an episode budget, ``episodes x episode.max_steps``
 (an upper bound: collisions end episodes sooner). Parts of a step run one after another (the sequential
@@ -41,6 +49,7 @@ import heapq
 import math
 import time
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -49,9 +58,11 @@ from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS
 from offenc_bench.data.frame_rate import env_frame_interval
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.resources import run_resources
+from offenc_bench.pretrain.loop import LoopConfig
 from offenc_bench.run.single_run import (
     build_encoder,
     make_env_factory,
+    pretrain_loader_workers,
     probe_shapes,
     reduced_shape,
     reference_width,
@@ -78,6 +89,8 @@ class Machine:
     cpus: int = 1  #: per node
     nodes: int = 1
     gpu_tflops: float = GPU_TFLOPS
+    #: where ``gpu_tflops`` comes from: assumed, the command line, or a calibration's measurement
+    gpu_source: str = "assumed"
 
 
 @dataclasses.dataclass
@@ -101,6 +114,8 @@ class RunPlan:
     resources: ResourcesConfig
     #: the probe (and reference rows) this run computes first, in seconds; 0 when others computed them
     probe_s: float = 0.0
+    #: the pretraining (its index in :attr:`SuitePlan.pretrainings`) this run waits for
+    after: int | None = None
 
     @property
     def parts(self) -> dict[str, float]:
@@ -124,6 +139,50 @@ class SuitePlan:
     measured_here: dict[str, str]
     #: (what, seconds, basis) of the probes, the reference rows and the corpus render
     side_work: list[tuple[str, float, str]] = dataclasses.field(default_factory=list)
+    #: what was timed, for a plan of the same suite on another machine
+    measurer: Any = None
+    corpus_s: float = 0.0  #: the corpus render, before any task
+    pretrain_resources: ResourcesConfig | None = None
+
+    def wall_time(self, faster: dict[str, float] | None = None) -> float:
+        """The predicted wall time, with each part named in ``faster`` (a run part, ``pretraining`` or
+        ``corpus``) that many times faster (``math.inf``: free): what :func:`speed_up` asks."""
+        faster = faster or {}
+        own = self.pretrain_resources or ResourcesConfig()
+        tasks = [Task(seconds / faster.get("pretraining", 1.0), own.cpus, own.gpus)
+                 for _, seconds, _ in self.pretrainings]
+        for run in self.runs:
+            seconds = sum(part / faster.get(name, 1.0) for name, part in run.parts.items())
+            tasks.append(Task(seconds, run.resources.cpus, run.resources.gpus, run.after))
+        return self.corpus_s / faster.get("corpus", 1.0) + schedule(tasks, self.machine)
+
+
+#: The parts :func:`speed_up` weighs: a run's parts, the pretrainings and the corpus render.
+LEVERS = ("env", "encoder", "update", "evaluation", "probe", "pretraining", "corpus")
+
+
+def speed_up(plan: SuitePlan, budget_s: float) -> list[tuple[str, float | None, float]]:
+    """For each part: how many times faster it alone must get for ``plan`` to fit ``budget_s`` (None:
+    not even free would do), and the wall time with it free; the parts that can do it first, the
+    smallest factor first."""
+    found = []
+    for lever in LEVERS:
+        free = plan.wall_time({lever: math.inf})
+        if free >= plan.seconds * (1 - 1e-9):
+            continue  # the part takes no time on the critical path
+        if free > budget_s:
+            found.append((lever, None, free))
+            continue
+        low, high = 1.0, 2.0
+        while plan.wall_time({lever: high}) > budget_s:
+            low, high = high, high * 2
+            if high > 1e6:
+                break
+        for _ in range(40):  # bisect the factor to a few digits
+            middle = (low + high) / 2
+            low, high = (middle, high) if plan.wall_time({lever: middle}) > budget_s else (low, middle)
+        found.append((lever, high, free))
+    return sorted(found, key=lambda item: (item[1] is None, item[1] or 0.0, item[2]))
 
 
 def _timed(fn, repeats: int) -> float:
@@ -175,8 +234,10 @@ def flops_of(module: torch.nn.Module, inputs: torch.Tensor) -> float:
 class Measurer:
     """Measures each distinct env and (encoder, head) once, caching by configuration."""
 
-    def __init__(self, registry: PluginRegistry, console: Any = None, threads: int | None = None) -> None:
-        self.registry, self.console = registry, console
+    def __init__(self, registry: PluginRegistry, console: Any = None, threads: int | None = None,
+                 calibration: Any = None) -> None:
+        self.registry, self.console, self.calibration = registry, console, calibration
+        self.codec_cache: dict[int, tuple[float, float, str]] = {}
         #: torch threads the encoders are timed on: the run's own count, since a run on one core timed on
         #: all of a machine's threads and scaled down is off by their (far from linear) speed-up
         self.threads = threads or torch.get_num_threads()
@@ -221,6 +282,26 @@ class Measurer:
             self.encoder_cache[key] = (gflop, seconds, shapes, encoder_spec.trainable)
         return self.encoder_cache[key]
 
+    def codec(self, image_size: int) -> tuple[float, float, str]:
+        """(seconds per frame encoded, seconds per clip decoded, basis) at ``image_size`` px: the
+        calibration's numbers scaled by the pixels, else timed here."""
+        if image_size not in self.codec_cache:
+            if self.calibration is not None:
+                from offenc_bench.run.calibration import PAPER_IMAGE_SIZE
+
+                scale = (image_size / PAPER_IMAGE_SIZE) ** 2
+                self.codec_cache[image_size] = (
+                    self.calibration.encode_ms_per_frame * scale / 1e3, self.calibration.decode_ms_per_clip * scale / 1e3,
+                    f"measured by smoke on {self.calibration.host}" + (f", scaled to {image_size} px" if scale != 1 else ""))
+            else:
+                from offenc_bench.run.calibration import codec_cost
+
+                self._say(f"timing the video codec at {image_size} px ...")
+                encode_ms, decode_ms = codec_cost(image_size)
+                self.codec_cache[image_size] = (encode_ms / 1e3, decode_ms / 1e3,
+                                                f"timed here on a synthetic {image_size} px video")
+        return self.codec_cache[image_size]
+
     def cpu_rate(self) -> float:
         """The FLOP/s this machine's encoders reached on :attr:`threads` threads, the CPU's rate for every
         part."""
@@ -253,8 +334,11 @@ def _run_steps(spec: RunSpec) -> int:
 
 
 def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: Iterable[RunSpec] | None = None,
-               cpus: float | None = None, gpus: float | None = None, console: Any = None) -> SuitePlan:
-    """Predict ``suite``'s wall time on ``machine`` (see the module docstring for the model)."""
+               cpus: float | None = None, gpus: float | None = None, console: Any = None,
+               calibration: Any = None, measurer: Measurer | None = None) -> SuitePlan:
+    """Predict ``suite``'s wall time on ``machine`` (see the module docstring for the model); ``calibration``
+    (a :class:`~offenc_bench.run.calibration.Calibration`) gives the measured video codec's cost; a
+    ``measurer`` of an earlier plan of this suite is reused (nothing is timed twice)."""
     from offenc_bench.run.identity import run_id
 
     resources = run_resources(suite, cpus, gpus)
@@ -263,7 +347,8 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
         resources = resources.model_copy(update={"gpus": 0.0, "pretrain_gpus": 0.0})
     threads_here = torch.get_num_threads()
     timing_threads = max(1, min(threads_here, math.ceil(resources.cpus)))
-    measurer = Measurer(registry, console, threads=timing_threads)
+    if measurer is None or measurer.threads != timing_threads:
+        measurer = Measurer(registry, console, threads=timing_threads, calibration=calibration)
     chosen = list(runs if runs is not None else suite.runs())
     measured = []  # measure everything first: the CPU's rate is the fastest encoder's, known only then
     head_cache: dict[str, float] = {}
@@ -294,7 +379,8 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
         plans.append(RunPlan(run_id(spec), spec, _run_steps(spec), _eval_steps(spec, interval), cost, resources))
 
     side_work = _probe_costs(suite, registry, plans, measurer, cpu_rate, resources, machine)
-    corpus_s, corpus_basis = _corpus_cost(suite, measurer, plans)
+    slots = _slots(machine, resources)
+    corpus_s, corpus_basis = _corpus_cost(suite, measurer, plans, machine if slots > 1 else None)
     if corpus_s:
         side_work.append(("corpus render", corpus_s, corpus_basis))
 
@@ -314,23 +400,34 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
         own = resources.for_pretraining()
         rate = (machine.gpu_tflops * 1e12 * own.gpus if own.gpus > 0 and machine.gpus
                 else cpu_rate * max(1.0, own.cpus) / max(1.0, resources.cpus))
-        basis = (f"{steps} steps x {batch} x {clips_per_sample} clip(s) x {PRETRAIN_PASSES} passes x "
-                 f"{owner.cost.encoder_gflop:.2f} GFLOP; data decoding not counted")
-        pretrainings.append((ref.name, flop / rate, basis))
+        compute_s = flop / rate
+        # decoding: every clip trained on, in the loader's workers (at most the task's CPUs) beside the step
+        _, decode_s, codec_basis = measurer.codec(_corpus_size(
+            suite, suite.resolve_path(block["data"]) if block.get("data") else None))
+        declared = pretrain_loader_workers(suite, block.get("num_workers"))
+        workers = int(declared if declared is not None else LoopConfig.num_workers)
+        decoders = max(1, min(workers, math.floor(own.cpus))) if workers else 1
+        decoding_s = steps * batch * clips_per_sample * decode_s / decoders
+        seconds = max(compute_s, decoding_s) if workers else compute_s + decoding_s
+        basis = (f"{steps} steps x {batch} x {clips_per_sample} clip(s): compute {hours(compute_s)} ("
+                 f"{PRETRAIN_PASSES} passes x {owner.cost.encoder_gflop:.2f} GFLOP), decoding {hours(decoding_s)} ("
+                 f"{decode_s * 1e3:.2f} ms/clip, {codec_basis}, on {decoders} loader worker(s)"
+                 f"{'' if workers else ', in the training process'}); "
+                 f"{'decoding' if decoding_s > compute_s else 'compute'} bounds it")
+        pretrainings.append((ref.name, seconds, basis))
         feeds[len(pretrainings) - 1] = ref
 
-    slots = _slots(machine, resources)
     own = resources.for_pretraining()
-    tasks = [Task(seconds, own.cpus, own.gpus) for _, seconds, _ in pretrainings]
     for run in plans:  # a run waits for the pretraining of its encoder entry, as under the Ray executor
-        needs = next((i for i, ref in feeds.items() if ref == run.spec.encoder), None)
-        tasks.append(Task(run.seconds, resources.cpus, resources.gpus, needs))
-    seconds = corpus_s + schedule(tasks, machine)  # the driver renders the corpus before any task
+        run.after = next((i for i, ref in feeds.items() if ref == run.spec.encoder), None)
     here = {"torch threads here": str(threads_here),
             "encoders timed on": f"{timing_threads} thread(s)",
             "CPU rate here": f"{measurer.cpu_rate() / 1e9:.1f} GFLOP/s (the fastest encoder forward on "
                              f"{timing_threads} thread(s))"}
-    return SuitePlan(plans, pretrainings, machine, slots, seconds, here, side_work)
+    result = SuitePlan(plans, pretrainings, machine, slots, 0.0, here, side_work, measurer,
+                       corpus_s=corpus_s, pretrain_resources=own)
+    result.seconds = result.wall_time()
+    return result
 
 
 def _probe_costs(suite: Suite, registry: PluginRegistry, plans: list[RunPlan], measurer: Measurer,
@@ -350,10 +447,13 @@ def _probe_costs(suite: Suite, registry: PluginRegistry, plans: list[RunPlan], m
         entry = repr((spec.encoder.identity(), spec.checkpoint_id))
         trainable = registry.get("encoder", spec.encoder.name).trainable  # probed after its own training
         if entry not in probes or trainable:
-            seconds = corpora * clips * run.cost.encoder_gflop * 1e9 / rate
+            _, decode_s, _ = measurer.codec(_corpus_size(
+                suite, Path(spec.probe_data) if spec.probe_data else None))
+            seconds = corpora * clips * (run.cost.encoder_gflop * 1e9 / rate + decode_s)
             run.probe_s += seconds
-            total = probes.setdefault(entry, [0.0, 0, f"{corpora} corpus x {clips} clips x "
-                                                       f"{run.cost.encoder_gflop:.2f} GFLOP", spec.encoder.name])
+            total = probes.setdefault(entry, [0.0, 0, f"{corpora} corpus x {clips} clips x ("
+                                                       f"{run.cost.encoder_gflop:.2f} GFLOP + decoding "
+                                                       f"{decode_s * 1e3:.2f} ms)", spec.encoder.name])
             total[0], total[1] = total[0] + seconds, total[1] + 1
         frame = measurer.env(spec).frame_shape
         width = reference_width(registry, spec.encoder)
@@ -380,25 +480,46 @@ def _reference_gflop(registry: PluginRegistry, width: int, frame: tuple[int, ...
     return flops_of(backbone, torch.rand(1, channels, CLIP_FRAMES, height, wide)) / 1e9
 
 
-def _corpus_cost(suite: Suite, measurer: Measurer, plans: list[RunPlan]) -> tuple[float, str]:
-    """Seconds to render the suite's corpora that are not rendered yet, from the suite env's step time."""
+def _corpus_size(suite: Suite, data: Path | None) -> int:
+    """The frame size (px) of the videos a pretraining or probe reads: its ``corpus:`` block's, else the
+    paper's 128 (BDD100K and other footage are decoded at their own size, mostly larger)."""
+    from offenc_bench.suite.corpus import corpus_dirs
+
+    if data is not None:
+        target = data.resolve()
+        for folder, block in zip(corpus_dirs(suite), suite.config.corpora):
+            if folder.resolve() == target:
+                return block.image_size
+    return 128
+
+
+def _corpus_cost(suite: Suite, measurer: Measurer, plans: list[RunPlan],
+                 parallel: Machine | None) -> tuple[float, str]:
+    """Seconds to render the suite's corpora that are not rendered yet: the suite env's step time and the
+    video encoding per frame, spread over ``parallel``'s CPUs (Ray's tasks) or in turn (None)."""
     from offenc_bench.suite.corpus import block_is_rendered
 
     if not plans:
         return 0.0, ""
     env_s = plans[0].cost.env_s
-    frames = 0
+    seconds, frames, codec_basis = 0.0, 0, ""
     for index, block in enumerate(suite.config.corpora):
         try:
             if block_is_rendered(suite, index):
                 continue
         except Exception:  # noqa: BLE001 - a folder of other settings: validate says so; counted as to render
             pass
-        frames += round(block.hours * 3600 * block.fps)
+        count = round(block.hours * 3600 * block.fps)
+        encode_s, _, codec_basis = measurer.codec(block.image_size)
+        frames += count
+        seconds += count * (env_s + encode_s)
     if not frames:
         return 0.0, ""
-    return frames * env_s, (f"{frames:,} frames x {env_s * 1e3:.2f} ms per env step timed here (the suite env's; "
-                            "video encoding not counted)")
+    cpus = parallel.cpus * parallel.nodes if parallel is not None else 1
+    where = (f"as Ray tasks on {cpus} CPUs (in turn, with `run` alone: {hours(seconds)})" if cpus > 1
+             else "in turn, in the driver")
+    return seconds / cpus, (f"{frames:,} frames x ({env_s * 1e3:.2f} ms per env step timed here + the encoding, "
+                            f"{codec_basis}), {where}")
 
 
 def _slots(machine: Machine, resources: ResourcesConfig) -> int:

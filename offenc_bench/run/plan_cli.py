@@ -10,24 +10,55 @@ from rich.console import Console
 from rich.table import Table
 
 from offenc_bench.plugins import PluginRegistry
-from offenc_bench.run.plan import GPU_TFLOPS, Machine, bottleneck, hours, plan_suite
+from offenc_bench.run.plan import GPU_TFLOPS, Machine, bottleneck, hours, plan_suite, speed_up
 from offenc_bench.suite.config import load_suite
 
 
-def _machine(suite: Any, args: Any) -> tuple[Machine, str]:
-    declared = suite.config.compute_budget
-    gpus = args.gpus if args.gpus is not None else (declared.gpus if declared else 0)
-    cpus = args.cpus if args.cpus is not None else (declared.cpus if declared else os.cpu_count() or 1)
-    nodes = args.nodes if args.nodes is not None else (declared.nodes if declared else 1)
-    tflops = args.gpu_tflops if args.gpu_tflops is not None else GPU_TFLOPS
-    for flag, value, low in (("--gpus", gpus, 0), ("--cpus", cpus, 1), ("--nodes", nodes, 1)):
-        if value < low:
-            from offenc_bench.cli import UsageError
+def _machines(suite: Any, args: Any, calibration: Any) -> list[tuple[Machine, str, Any]]:
+    """The machines to predict for, each with where it comes from and the compute budget it is to fit:
+    the command line's (checked against the first budget), else every declared budget's, else this one."""
+    from offenc_bench.cli import UsageError
 
+    for flag, value, low in (("--gpus", args.gpus, 0), ("--cpus", args.cpus, 1), ("--nodes", args.nodes, 1)):
+        if value is not None and value < low:
             raise UsageError(f"{flag} {value}: must be at least {low}")
-    source = "the command line" if any(v is not None for v in (args.gpus, args.cpus, args.nodes)) else (
-        "the suite's compute_budget" if declared else "this machine")
-    return Machine(gpus=gpus, cpus=cpus, nodes=nodes, gpu_tflops=tflops), source
+    if args.gpu_tflops is not None:
+        tflops, gpu_source = args.gpu_tflops, "--gpu-tflops"
+    elif calibration is not None and calibration.on_gpu:
+        tflops, gpu_source = calibration.encoder_tflops, f"measured by smoke on {calibration.device}, {calibration.when}"
+    else:
+        tflops, gpu_source = GPU_TFLOPS, "assumed; measure it with smoke --out DIR on the GPU node, then --calibration"
+    budgets = suite.config.compute_budgets
+    if any(v is not None for v in (args.gpus, args.cpus, args.nodes)) or not budgets:
+        first = budgets[0] if budgets else None
+        gpus = args.gpus if args.gpus is not None else (first.gpus if first else 0)
+        cpus = args.cpus if args.cpus is not None else (first.cpus if first else os.cpu_count() or 1)
+        nodes = args.nodes if args.nodes is not None else (first.nodes if first else 1)
+        source = "the command line" if budgets else "this machine"
+        return [(Machine(gpus=gpus, cpus=cpus, nodes=nodes, gpu_tflops=tflops, gpu_source=gpu_source), source, first)]
+    return [(Machine(gpus=b.gpus, cpus=b.cpus, nodes=b.nodes, gpu_tflops=tflops, gpu_source=gpu_source),
+             "the suite's compute_budget", b) for b in budgets]
+
+
+def speed_up_text(plan: Any, budget_s: float) -> str:
+    """What to make faster for ``plan`` to fit ``budget_s``, with numbers: the parts that alone could do
+    it, with the factor each needs (a run part also in ms per env step), else the most a part can give."""
+    options = speed_up(plan, budget_s)
+    able = [(lever, factor) for lever, factor, _ in options if factor is not None]
+    if not able:
+        best = min(options, key=lambda item: item[2]) if options else None
+        return ("no single part can: " + (f"with the {best[0]} free it would still take {hours(best[2])}"
+                                          if best else "nothing shortens it"))
+    texts = []
+    for lever, factor in able[:3]:
+        text = f"the {lever} {factor:.1f}x faster"
+        per_step = {"env": "env_s", "encoder": "encoder_s", "update": "update_s"}.get(lever)
+        if per_step is not None and plan.runs:
+            steps = sum(r.steps for r in plan.runs) or 1
+            now = sum(getattr(r.cost, per_step) * r.steps for r in plan.runs) / steps
+            text += f" ({now * 1e3:.2f} -> {now / factor * 1e3:.2f} ms per env step)"
+        texts.append(text)
+    return "make " + ", or ".join(texts)
 
 
 def busy_warning(load: float, cores: int) -> str | None:
@@ -60,18 +91,41 @@ def recent_load() -> float | None:
 
 def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     suite = load_suite(args.suite, args.overrides, registry)
-    machine, source = _machine(suite, args)
+    calibration = None
+    if getattr(args, "calibration", None) is not None:
+        from offenc_bench.cli import UsageError
+        from offenc_bench.run.calibration import CalibrationError, read_calibration
+
+        try:
+            calibration = read_calibration(args.calibration)
+        except CalibrationError as err:
+            raise UsageError(f"--calibration: {err}") from None
     load = recent_load()  # before our own timing adds to it
     busy = None if load is None else busy_warning(load, usable_cores())
-    plan = plan_suite(suite, registry, machine, cpus=args.cpus_per_run, gpus=args.gpus_per_run, console=console)
     out = Console(width=max(Console().width, 140))
-    gpu_text = (f"{machine.gpus} GPU(s) at {machine.gpu_tflops:g} TFLOP/s each"
-                + (" (assumed, --gpu-tflops)" if args.gpu_tflops is None else "")) if machine.gpus else "no GPU"
-    resources = plan.runs[0].resources if plan.runs else None
-    out.print(f"plan: {args.suite} on {machine.nodes} node(s) x {machine.cpus} CPUs, {gpu_text} ({source})",
-              highlight=False)
     if busy is not None:
         out.print(f"[yellow]{busy}[/]", highlight=False)
+    if calibration is not None:
+        from offenc_bench.run.calibration import describe
+
+        facts = describe(calibration)
+        out.print(f"calibration {args.calibration}: encoder {facts['encoder']}; video {facts['codec']}; "
+                  f"{facts['measured']}", highlight=False)
+    measurer = None
+    for machine, source, budget in _machines(suite, args, calibration):
+        plan = plan_suite(suite, registry, machine, cpus=args.cpus_per_run, gpus=args.gpus_per_run, console=console,
+                          calibration=calibration, measurer=measurer)
+        measurer = plan.measurer  # the next machine reuses what was timed here
+        _print_plan(out, args, suite, plan, machine, source, budget)
+    return 0
+
+
+def _print_plan(out: Console, args: Any, suite: Any, plan: Any, machine: Machine, source: str, budget: Any) -> None:
+    gpu_text = (f"{machine.gpus} GPU(s) at {machine.gpu_tflops:.3g} TFLOP/s each ({machine.gpu_source})"
+                if machine.gpus else "no GPU")
+    resources = plan.runs[0].resources if plan.runs else None
+    out.print(f"\nplan: {args.suite} on {machine.nodes} node(s) x {machine.cpus} CPUs, {gpu_text} ({source})",
+              highlight=False)
     if resources is not None:
         out.print(f"{len(plan.runs)} runs, each {resources.cpus:g} CPU(s) and {resources.gpus:g} GPU(s): "
                   f"{plan.slots} at once", highlight=False)
@@ -104,17 +158,18 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
               f"ended and its resources are free; at most {plan.slots} runs at once); the bottleneck is the {part} "
               f"({share:.0%} of all run time)", highlight=False)
     basis = plan.runs[0].cost.basis if plan.runs else ""
-    out.print(f"basis: env steps timed here; encoder FLOPs counted; encoder and update on {basis}; "
+    out.print(f"measured here: env steps timed; encoder FLOPs counted; encoder and update on {basis}; "
               + "; ".join(f"{k} {v}" for k, v in plan.measured_here.items()), highlight=False)
-    declared = suite.config.compute_budget
-    if declared is not None:
-        fits = plan.seconds <= declared.hours * 3600
+    assumed = [f"GPU rate {machine.gpu_tflops:.3g} TFLOP/s ({machine.gpu_source})"] if machine.gpus else []
+    assumed.append("env steps run at this machine's per-core speed on the target")
+    out.print("assumed: " + "; ".join(assumed), highlight=False)
+    if budget is not None:
+        fits = plan.seconds <= budget.hours * 3600
         colour = "green" if fits else "red"
         where = ("" if source == "the suite's compute_budget" else
-                 f", declared for {declared.nodes} x {declared.cpus} CPUs, {declared.gpus} GPUs; predicted here for "
+                 f", declared for {budget.nodes} x {budget.cpus} CPUs, {budget.gpus} GPUs; predicted here for "
                  f"the machine above")
-        out.print(f"[{colour}]compute budget: {declared.hours:g} h on {declared.nodes} x {declared.cpus} CPUs, "
-                  f"{declared.gpus} GPUs: {'fits' if fits else 'does not fit'}[/] (predicted "
-                  f"{hours(plan.seconds)}{where}{'' if fits else f'; the {part} is what to speed up'})",
-                  highlight=False)
-    return 0
+        advice = "" if fits else f"; to fit, {speed_up_text(plan, budget.hours * 3600)}"
+        out.print(f"[{colour}]compute budget: {budget.hours:g} h on {budget.nodes} x {budget.cpus} CPUs, "
+                  f"{budget.gpus} GPUs: {'fits' if fits else 'does not fit'}[/] (predicted "
+                  f"{hours(plan.seconds)}{where}{advice})", highlight=False)

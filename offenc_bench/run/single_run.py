@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import shutil
 import time
 from collections.abc import Callable
@@ -166,6 +167,18 @@ def _remember_frame_interval(suite: Suite, env: Any) -> None:
     _FRAME_INTERVALS[_env_key(suite)] = env_frame_interval(env.metadata, f"env {suite.config.env.name!r}")
 
 
+def pretrain_loader_workers(suite: Suite, declared: int | None) -> int | None:
+    """A pretraining's data-loader workers: the block's ``num_workers``; else, where the suite declares
+    ``resources.pretrain_cpus``, all but one of them (decoding the clips bounds a paper-size pretraining:
+    ``plan``); else None (the loop's default). An execution setting: no checkpoint or run id depends on it."""
+    if declared is not None:
+        return declared
+    resources = suite.config.resources
+    if resources is not None and resources.pretrain_cpus:
+        return max(1, math.floor(resources.pretrain_cpus) - 1)
+    return None
+
+
 def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple[Path, dict[str, Any]]:
     """Entry ``index``'s (of :meth:`Suite.encoder_entries`) pretrain data folder (resolved) and its other
     settings, ``image_size`` defaulting to the env's so the encoder is pretrained at the resolution it
@@ -179,6 +192,9 @@ def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple
         settings["image_size"] = env_size
     if settings.get("frame_interval") is None:  # absent or null: the env's step
         settings["frame_interval"] = frame_interval
+    workers = pretrain_loader_workers(suite, settings.get("num_workers"))
+    if workers is not None:
+        settings["num_workers"] = workers
     given = settings["frame_interval"]
     if isinstance(given, int | float) and not isinstance(given, bool) and abs(given - frame_interval) > 1e-9:
         raise suite.error(

@@ -5,7 +5,9 @@ scheme, computes the probe's reference rows, trains a frozen run of every pretra
 end-to-end run, evaluates them, probes them and builds the report, each stage timed and printed with the
 device it ran on. Exit 0 only when every stage passed; a stage that fails prints its error in one line and
 the stages that need it are skipped. Sizes are tiny (32 px, width 8, a few steps), so it says whether
-the code runs on the device, not how fast or how well.
+the code runs on the device, not how fast or how well. Its last stage measures what ``plan`` needs to
+predict this machine's times (:mod:`offenc_bench.run.calibration`): the encoder's FLOP rate on the device
+at the paper's size and the video codec's cost, kept as ``calibration.json`` with ``--out``.
 """
 
 from __future__ import annotations
@@ -157,6 +159,10 @@ def _smoke(registry: PluginRegistry, device: str, out: Path, console: Console) -
             console.print(f"smoke: {run_id(spec)} done", highlight=False)
     if finished:
         stage("report", lambda: build_report(finished, out / "report"))
+    from offenc_bench.run.calibration import CALIBRATION_FILE, calibrate
+
+    # the rates plan reads (plan SUITE --calibration DIR/calibration.json): measured, not assumed
+    stage("calibration (encoder rate, video codec)", lambda: calibrate(device, shown).write(out / CALIBRATION_FILE))
     return stages
 
 

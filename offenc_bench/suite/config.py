@@ -333,7 +333,8 @@ class ControlRef(_Strict):
 #: Tags of the ``corpus`` union (one block or a list): pydantic puts them in error locations, which the
 #: suite's error messages leave out (``corpus.image_size``, ``corpus[1].fps``).
 _ONE_CORPUS, _CORPUS_LIST = "<one corpus block>", "<corpus list>"
-UNION_TAGS = frozenset({_ONE_CORPUS, _CORPUS_LIST})
+_ONE_BUDGET, _BUDGET_LIST = "<one compute budget>", "<compute budget list>"
+UNION_TAGS = frozenset({_ONE_CORPUS, _CORPUS_LIST, _ONE_BUDGET, _BUDGET_LIST})
 
 
 class SuiteConfig(_Strict):
@@ -358,7 +359,11 @@ class SuiteConfig(_Strict):
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     resources: ResourcesConfig | None = Field(None, description="per-run CPUs and GPUs (the Ray executor, "
                                               "torch threads); not part of run ids")
-    compute_budget: ComputeBudget | None = Field(None, description="what the suite should fit (offenc-bench plan)")
+    compute_budget: Annotated[
+        Annotated[ComputeBudget, Tag(_ONE_BUDGET)] | Annotated[list[ComputeBudget], Tag(_BUDGET_LIST)],
+        Discriminator(lambda value: _BUDGET_LIST if isinstance(value, list) else _ONE_BUDGET),
+    ] | None = Field(None, description="what the suite should fit (offenc-bench plan): one machine, or a list "
+                                       "of machines it should fit each of")
 
     @field_validator("encoders", "heads", mode="before")
     @classmethod
@@ -401,6 +406,13 @@ class SuiteConfig(_Strict):
                 raise ValueError(f"corpus {block.dir!r}: an in_domain corpus is recorded by the suite's env "
                                  f"{self.env.name!r}, not {block.env!r}; drop its env field")
         return self
+
+    @property
+    def compute_budgets(self) -> list[ComputeBudget]:
+        """The ``compute_budget`` blocks as a list (one machine or several)."""
+        if self.compute_budget is None:
+            return []
+        return list(self.compute_budget) if isinstance(self.compute_budget, list) else [self.compute_budget]
 
     @property
     def corpora(self) -> list[CorpusConfig]:
