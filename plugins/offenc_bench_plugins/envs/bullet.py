@@ -84,9 +84,9 @@ from typing import Any
 import numpy as np
 
 from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
-from offenc_bench.plugin_utils import Option, Route, int_option, number_option, validate_options
+from offenc_bench.plugin_utils import Option, Route, choice_option, int_option, number_option, validate_options
 from offenc_bench_plugins.envs.bullet_look import Appearance, sample_appearance
-from offenc_bench_plugins.envs.bullet_render import BulletRenderer, CarPose
+from offenc_bench_plugins.envs.bullet_render import BulletRenderer, CarPose, resolve_renderer
 from offenc_bench_plugins.envs.bullet_scene import RouteScene, SceneBuilder
 from offenc_bench_plugins.envs.bullet_traffic import Car, EgoCar, collides, path_gaps, step_all
 from offenc_bench_plugins.envs.common import RouteEnvMaker, register_gymnasium_env
@@ -113,6 +113,8 @@ OPTIONS: dict[str, Option] = {
     "spawn_jitter": number_option(0.5, 0.0, 2.0),
     "stopped_vehicle_ahead": number_option(0.0, 0.0, 500.0),
     "randomize_appearance": int_option(0, 0, 1),
+    # TinyRenderer on the CPU, or pybullet's EGL plugin (the GPU's OpenGL); auto: EGL where an NVIDIA GPU is
+    "renderer": choice_option("auto", ("auto", "tiny", "egl")),
 }
 
 
@@ -161,6 +163,8 @@ class BulletDrivingEnv(RouteDrivingEnv):
         self.base_appearance = appearance or Appearance()
         self.appearance = self.base_appearance
         self._renderer: BulletRenderer | None = None  # the pybullet client starts at the first reset
+        #: the camera's rasteriser, ``tiny`` or ``egl`` (the ``renderer`` option with ``auto`` resolved here)
+        self.renderer = resolve_renderer(self.options["renderer"])
         self.cars: list[Car] = []
 
     @property
@@ -192,6 +196,7 @@ class BulletDrivingEnv(RouteDrivingEnv):
                 o["camera_height"],
                 o["camera_pitch"],
                 o["view_distance"],
+                renderer=self.renderer,
             )
         self._renderer.set_scene(index, assets.scene, self.appearance)
 

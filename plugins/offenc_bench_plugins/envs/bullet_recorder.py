@@ -82,8 +82,9 @@ def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
         appearance=None if look is None else look.as_dict(),
     )
     warmup = warmup_steps(plan)
+    # TinyRenderer whatever the machine: a corpus is the same bytes on a GPU node and on a laptop
     env = BulletDrivingEnv(routes=[route], max_steps=plan.frames + warmup, appearance=look, labels=True,
-                           **options)
+                           **{**options, "renderer": "tiny"})
     yield from drive(env, plan, warmup, bullet_probe_targets)
 
 

@@ -1,4 +1,4 @@
-"""The ``bullet`` env's camera: a pybullet TinyRenderer world (DIRECT, headless) around the ego car.
+"""The ``bullet`` env's camera: a pybullet TinyRenderer (or EGL) world (DIRECT, headless) around the ego car.
 
 One :class:`BulletRenderer` owns one pybullet client. Per frame it
 
@@ -108,6 +108,11 @@ class BulletRenderer:
         camera_pitch: how far the camera looks down (degrees; negative looks up).
         view_distance: far plane (m); chunks and cars beyond it are not in the world.
         pool: how many moving cars can be drawn at once (the nearest ones).
+        renderer: ``"tiny"``, pybullet's TinyRenderer on this CPU core, or ``"egl"``, pybullet's EGL
+            plugin (OpenGL on the GPU where its driver offers EGL; Mesa's llvmpipe on a machine without
+            one). EGL ignores TinyRenderer's lighting arguments, so its frames differ slightly
+            (:data:`EGL_TOLERANCE`); mesh bodies go through OBJ files there, because the plugin crashes
+            on meshes given as arrays.
     """
 
     def __init__(
@@ -119,7 +124,11 @@ class BulletRenderer:
         camera_pitch: float,
         view_distance: float,
         pool: int = 16,
+        renderer: str = "tiny",
     ) -> None:
+        if renderer not in ("tiny", "egl"):
+            raise ValueError(f"renderer must be 'tiny' or 'egl', got {renderer!r}")
+        self.renderer = renderer
         self.size, self.fov = int(size), float(fov)
         self.camera_height, self.camera_pitch = float(camera_height), float(camera_pitch)
         self.view_distance, self.pool_size = float(view_distance), int(pool)
@@ -128,6 +137,9 @@ class BulletRenderer:
             self.client = BulletClient(connection_mode=pybullet.DIRECT)
         self._tmp = tempfile.mkdtemp(prefix="offenc-bullet-")
         self._finalizer = weakref.finalize(self, _shutdown, self.client, self._tmp)
+        self._meshes = 0  # OBJ files written (EGL)
+        if renderer == "egl":
+            load_egl(self.client)
         self.projection = self.client.computeProjectionMatrixFOV(self.fov, 1.0, NEAR, self.view_distance)
         self.look: Appearance | None = None
         self.scene: RouteScene | None = None
@@ -164,6 +176,9 @@ class BulletRenderer:
         path = os.path.join(self._tmp, "atlas.bmp")
         Image.fromarray(paint_atlas(look)).save(path)
         self.texture = c.loadTexture(path)
+        if self.renderer == "egl":  # the material the OBJ meshes name (the same atlas)
+            with open(os.path.join(self._tmp, "atlas.mtl"), "w") as handle:
+                handle.write("newmtl atlas\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd atlas.bmp\n")
         self.look = look
         shape = self._car_shape("car_paint")
         self._pool = [self._body(shape, KIND_CAR) for _ in range(self.pool_size)]
@@ -189,8 +204,17 @@ class BulletRenderer:
         if key not in self._shapes:
             mesh = MeshBuilder()
             car_mesh(mesh, paint=paint)
-            self._shapes[key] = self.client.createVisualShape(pybullet.GEOM_MESH, **mesh.arrays())
+            self._shapes[key] = self._mesh_shape(mesh.arrays())
         return self._shapes[key]
+
+    def _mesh_shape(self, arrays: dict[str, list]) -> int:
+        """A mesh visual shape: from the arrays (TinyRenderer), or from an OBJ file of them (EGL)."""
+        if self.renderer == "tiny":
+            return self.client.createVisualShape(pybullet.GEOM_MESH, **arrays)
+        self._meshes += 1
+        path = os.path.join(self._tmp, f"mesh-{self._meshes}.obj")
+        write_obj(path, arrays, material="atlas.mtl")
+        return self.client.createVisualShape(pybullet.GEOM_MESH, fileName=path)
 
     def _body(self, shape: int, kind: int, position=(0.0, 0.0, 0.0), orientation=(0, 0, 0, 1)) -> int:
         body = self.client.createMultiBody(
@@ -211,7 +235,7 @@ class BulletRenderer:
                 continue
             key = (self._scene_key, index, part)
             if key not in self._shapes:
-                self._shapes[key] = self.client.createVisualShape(pybullet.GEOM_MESH, **mesh.arrays())
+                self._shapes[key] = self._mesh_shape(mesh.arrays())
             bodies.append(self._body(self._shapes[key], _PART_KIND[part]))
         for x, y, heading, paint in chunk.parked:
             orientation = (0.0, 0.0, math.sin(heading / 2), math.cos(heading / 2))
@@ -285,7 +309,7 @@ class BulletRenderer:
             self.size,
             view,
             self.projection,
-            renderer=pybullet.ER_TINY_RENDERER,
+            renderer=pybullet.ER_TINY_RENDERER if self.renderer == "tiny" else pybullet.ER_BULLET_HARDWARE_OPENGL,
             flags=flags,
             **self._light,
         )
@@ -373,6 +397,58 @@ class BulletRenderer:
     def close(self) -> None:
         """Disconnect the pybullet client and delete the texture folder."""
         self._finalizer()
+
+
+#: How far an EGL frame may differ from TinyRenderer's: the mean absolute difference per channel (0-255
+#: levels) and the share of pixels whose largest channel difference exceeds 32 levels. Measured on 18
+#: frames of routes 31, 35 and 46 at 64 px under Mesa's llvmpipe: 6.3 and 9.1% (EGL filters the atlas'
+#: texture, TinyRenderer samples its nearest texel, and EGL ignores TinyRenderer's light arguments).
+EGL_TOLERANCE = {"mean_abs": 10.0, "share_over_32": 0.15}
+
+
+def egl_plugin() -> str | None:
+    """The path of pybullet's EGL renderer plugin, or None where this pybullet has none."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("eglRenderer")
+    return spec.origin if spec is not None else None
+
+
+def load_egl(client: BulletClient) -> None:
+    """Load the EGL plugin into ``client``; a plugin that does not load is an error that says what to do."""
+    path = egl_plugin()
+    with _silence_c_output():
+        plugin = client.loadPlugin(path, "_eglRendererPlugin") if path else -1
+    if plugin < 0:
+        raise RuntimeError("bullet env option renderer: 'egl', but pybullet's EGL plugin did not load "
+                           f"({path or 'this pybullet has no eglRenderer module'}); use renderer: 'tiny', or "
+                           "'auto' (EGL only where an NVIDIA GPU is)")
+
+
+def resolve_renderer(choice: str) -> str:
+    """``auto``: EGL where an NVIDIA GPU's device file and pybullet's EGL plugin exist, TinyRenderer
+    elsewhere; ``tiny`` and ``egl`` as given."""
+    if choice != "auto":
+        return choice
+    import glob
+
+    return "egl" if glob.glob("/dev/nvidia[0-9]*") and egl_plugin() else "tiny"
+
+
+def write_obj(path: str, arrays: dict[str, list], material: str | None = None) -> None:
+    """A mesh's vertices, texture coordinates, normals and triangles as a Wavefront OBJ file (one index per
+    vertex for all three, as pybullet's arrays have), textured by ``material``'s first material (EGL takes
+    a mesh's texture from its OBJ material, not from ``changeVisualShape``)."""
+    lines = [f"mtllib {material}", "usemtl atlas"] if material else []
+    lines += [f"v {x:.6g} {y:.6g} {z:.6g}" for x, y, z in arrays["vertices"]]
+    lines += [f"vt {u:.6g} {v:.6g}" for u, v in arrays["uvs"]]
+    lines += [f"vn {x:.6g} {y:.6g} {z:.6g}" for x, y, z in arrays["normals"]]
+    indices = arrays["indices"]
+    for i in range(0, len(indices), 3):
+        a, b, c = (k + 1 for k in indices[i:i + 3])
+        lines.append(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}")
+    with open(path, "w") as handle:
+        handle.write("\n".join(lines) + "\n")
 
 
 def _shutdown(client: BulletClient, folder: str) -> None:
