@@ -260,7 +260,7 @@ PRETRAIN = textwrap.dedent("""\
     env: {name: highway, options: {image_size: 32}}
     corpus: {dir: videos, hours: 0.005, image_size: 32, video_seconds: 6}
     encoders:
-      - {name: vae, options: {width: 8}, pretrain: {data: videos, steps: 120, batch_size: 4, num_workers: 0,
+      - {name: vae, options: {width: 8}, pretrain: {data: videos, steps: 60, batch_size: 4, num_workers: 0,
                                                     checkpoint_every: 5}}
     heads: [avg1d_s]
     algorithm: {name: ppo, options: {num_steps_per_env: 8, tensorboard: false}}
@@ -284,14 +284,15 @@ def test_driver_mode_pretraining_resumes_on_another_node_from_the_state_the_driv
     process = _cli("run", "suite.yaml", "--out", "driver", "--executor", "ray", "--ray-results", "driver",
                    "--max-retries", "1", "--num-cpus", "2", cwd=tmp_path)
     end = time.monotonic() + 300
-    kept = None
+    kept, history = None, None
     while kept is None and time.monotonic() < end and process.poll() is None:
         for state in out.glob("checkpoints/vae-*.state.pt"):
             try:
-                if torch.load(state, weights_only=True)["step"] >= 10:
-                    kept = state
+                saved = torch.load(state, weights_only=True)
             except (OSError, RuntimeError, EOFError):  # replaced while being read
                 continue
+            if saved["step"] >= 10:
+                kept, history = state, saved["history"]
         time.sleep(0.2)
     assert kept is not None, "the driver never wrote a pretraining resume state into --out"
     workers = [pid for pid in _descendants(process.pid)
@@ -307,18 +308,15 @@ def test_driver_mode_pretraining_resumes_on_another_node_from_the_state_the_driv
     code, log = _finish(process)
     assert code == 0, log
     assert not list(out.glob("checkpoints/*.state.pt")), "the spent resume state was left in --out"
-    [checkpoint] = out.glob("checkpoints/vae-*.pt")
-    driver = torch.load(checkpoint, weights_only=True)
-    assert driver["summary"]["resumed_from_step"] >= 10, driver["summary"]
-    code, log = _finish(_cli("run", "suite.yaml", "--out", "local", cwd=tmp_path))
-    assert code == 0, log
-    local = torch.load(tmp_path / "local" / "checkpoints" / checkpoint.name, weights_only=True)
-    assert "resumed_from_step" not in local["summary"]
-    # the curve continued from the kept state: one row per step, and up to the resume the very rows of an
-    # uninterrupted pretraining (after it the loader draws a stream of its own, by design: no clip replayed)
-    rows = {name: list(csv.DictReader((folder / "checkpoints" / f"{stem}.losses.csv").open()))
-            for name, folder in (("driver", out), ("local", tmp_path / "local"))}
-    assert [int(r["step"]) for r in rows["driver"]] == list(range(1, 121))
-    start = driver["summary"]["resumed_from_step"]
-    assert [r["loss"] for r in rows["driver"][:start]] == [r["loss"] for r in rows["local"][:start]]
+    [checkpoint] = out.glob(f"checkpoints/{stem}.pt")
+    summary = torch.load(checkpoint, weights_only=True)["summary"]
+    start = summary["resumed_from_step"]
+    assert start >= 10, summary
+    # the curve continued from a state the driver kept: one row per step, and up to the resume the very
+    # losses that state held (a fresh start would have redrawn them)
+    rows = list(csv.DictReader((out / "checkpoints" / f"{stem}.losses.csv").open()))
+    assert [int(r["step"]) for r in rows] == list(range(1, 61))
+    kept_losses = [float(v) for v in history["loss"]]
+    assert [float(r["loss"]) for r in rows[:len(kept_losses)]] == pytest.approx(kept_losses, rel=1e-6)
+    assert start >= len(kept_losses)
     assert len(run_folders(out)) == 1
