@@ -32,6 +32,20 @@ def test_recovers_a_linear_target_on_held_out_data():
     assert (fit.ridges > 0).all()
 
 
+def test_a_unit_nearly_constant_in_training_that_swings_on_held_out_clips_does_not_wreck_the_score():
+    """A unit almost dead on the training clips (1e-6 of a unit's spread, but in step with the target)
+    that takes large values on an unseen video: clipped to its training range, not extrapolated."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(500, 10))
+    y = (x @ rng.normal(size=10))[:, None] + 0.3 * rng.normal(size=(500, 1))
+    nearly_dead = 1e-6 * (y[:, 0] + 0.1 * rng.normal(size=500))
+    nearly_dead[400:] += 1.0  # the held-out video: a million training spreads away
+    features = np.column_stack([x, nearly_dead])
+    fit = linear_probe(features[:400], y[:400], features[400:], y[400:])
+    clean = linear_probe(x[:400], y[:400], x[400:], y[400:])
+    assert fit.r2[0] > 0.8 and fit.r2[0] > clean.r2[0] - 0.1, (fit.r2, clean.r2)
+
+
 def test_unrelated_features_score_near_zero():
     rng = np.random.default_rng(1)
     fit = linear_probe(rng.normal(size=(300, 50)), rng.normal(size=(300, 1)),

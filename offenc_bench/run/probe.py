@@ -110,8 +110,19 @@ def encode(encoder: torch.nn.Module, clips: Iterable[torch.Tensor]) -> dict[str,
     return {name: np.concatenate(values) for name, values in parts.items()}
 
 
-def _standardise(train: np.ndarray, test: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _standardise(train: np.ndarray, test: np.ndarray, clip: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Both sets in the training set's units; with ``clip`` the held-out values are first clipped to the
+    training range and a spread under 1/1000 of the median unit's is raised to that (features only, never
+    targets). Why: a unit almost constant on the training clips
+    that swings on an unseen video gets a standardised value of thousands there, and whatever weight
+    the ridge gave it makes the held-out R^2 meaningless (the encoder board's DPC at step 1500: R^2
+    -119 / -59 / -730 on lateral offset / heading / road offset; 0.11 / 0.30 / 0.70 with both guards)."""
+    if clip:
+        test = np.clip(test, train.min(axis=0), train.max(axis=0))
     mean, std = train.mean(axis=0), train.std(axis=0)
+    if clip:  # a unit whose spread is under 1/1000 of the typical unit's stays that small (all but dead)
+        live = std[std >= 1e-8]
+        std = np.maximum(std, 1e-3 * float(np.median(live))) if live.size else std
     std[std < 1e-8] = 1.0  # constant features carry nothing; keep them at zero instead of dividing by 0
     return (train - mean) / std, (test - mean) / std
 
@@ -194,7 +205,7 @@ def linear_probe(
     groups: np.ndarray | None = None, ridges: Sequence[float] = RIDGES,
 ) -> ProbeFit:
     """Held-out R^2 per target column with one ridge strength per target (``groups``: see :func:`cv_folds`)."""
-    train_x, test_x = _standardise(np.asarray(train_x, float), np.asarray(test_x, float))
+    train_x, test_x = _standardise(np.asarray(train_x, float), np.asarray(test_x, float), clip=True)
     train_y, test_y = _standardise(np.asarray(train_y, float), np.asarray(test_y, float))
     chosen = choose_ridges(train_x, train_y, ridges, groups=groups)
     prediction = np.empty_like(test_y)
