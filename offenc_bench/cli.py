@@ -27,6 +27,7 @@ from rich.console import Console  # noqa: E402
 from rich.markup import escape  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+from offenc_bench.console import log_console  # noqa: E402
 from offenc_bench.plugins import PluginError, build_registry, get_registry, unknown_name_message  # noqa: E402
 from offenc_bench.pretrain.checkpoints import CheckpointError  # noqa: E402
 from offenc_bench.results.atomic import OutputError, check_output_file, check_output_folder  # noqa: E402
@@ -34,7 +35,7 @@ from offenc_bench.suite.config import SuiteError, apply_overrides, load_suite, p
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for Ctrl-C
-console = Console(stderr=True, soft_wrap=True)  # errors stay one line: greppable, copyable
+console = log_console()  # errors stay one line, progress lines whole in a log: greppable, copyable
 
 
 class UsageError(ValueError):
@@ -710,7 +711,8 @@ def _run(registry, args) -> int:
     from offenc_bench.data.clips import NoUsableVideoError, worker_error_message
 
     try:
-        run_suite(suite, registry, args.out, device=device, shard=shard, ray=ray, threads=threads)
+        run_suite(suite, registry, args.out, device=device, console=console, shard=shard, ray=ray,
+                  threads=threads)
     except RayUnavailableError as err:
         raise UsageError(str(err)) from None
     except NoUsableVideoError as err:  # frames that scanned fine failed while pretraining

@@ -153,9 +153,11 @@ def noise_target_data():
 
 def test_a_pure_noise_target_is_flagged_at_the_edge_of_the_grid():
     x, y, videos, train, test = noise_target_data()
-    with pytest.warns(ProbeWarning, match="target road_offset.*largest of the grid"):
-        out = score_taps("a test", {"x": x[train]}, y[train], {"x": x[test]}, y[test], videos[train],
-                         videos[test])
+    with pytest.warns(ProbeWarning, match="probe of a test: the ridge strength is the largest of the grid for "
+                                          "x: road_offset; z: road_offset: the probe predicts about the training mean") as seen:
+        out = score_taps("a test", {"x": x[train], "z": x[train]}, y[train], {"x": x[test], "z": x[test]}, y[test],
+                         videos[train], videos[test])
+    assert len([w for w in seen if issubclass(w.category, ProbeWarning)]) == 1  # one line for both taps
     assert out["ridge_at_edge"]["x"] == {"road_offset": "largest"}
     assert out["ridges"]["x"]["road_offset"] == max(RIDGES) and out["r2"]["x"]["ridge"] == max(RIDGES)
     assert all(out["ridges"]["x"][t] < max(RIDGES) for t in ("lateral_offset", "heading_error", "gap_ahead"))

@@ -43,6 +43,7 @@ import torch
 from rich.console import Console
 from torch import nn
 
+from offenc_bench.console import log_console
 from offenc_bench.contracts import IDENTITY_FREE_LOOP_OPTIONS, EncoderSpec, PretrainScheme
 from offenc_bench.locking import exclusive
 from offenc_bench.options import unknown_option
@@ -431,7 +432,7 @@ class _Bar:
             TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
             TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]} clips/s"),
             TimeElapsedColumn(), TimeRemainingColumn(),
-            console=console or Console(stderr=True), disable=not enabled,
+            console=console or log_console(), disable=not enabled,
         )
         self.task = self.progress.add_task(label, total=total, completed=done, loss="-", rate="-")
         self.loss: float | None = None
@@ -841,7 +842,7 @@ def run_plan(
         seed = loader_seed(plan.config.seed, start)
         return iter(make_loader(plan.source, scheme.sampling, seed=seed, **plan.loader_options))
 
-    say = (console or Console(stderr=True)).print
+    say = (console or log_console()).print
     with exclusive(Path(out), f"checkpoint {out}", lambda line: say(line, highlight=False)) as waited:
         if waited and resume and Path(out).exists():
             say(f"checkpoint {out}: trained by that process meanwhile; using it", highlight=False)

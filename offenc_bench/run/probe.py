@@ -254,7 +254,8 @@ def edge_of_grid(ridge: float, ridges: Sequence[float] = RIDGES) -> str | None:
 
 
 EDGE_MEANING = {
-    "largest": "the probe predicts about the training mean for it (its R^2 says nothing about the features)",
+    "largest": "the probe predicts about the training mean there (that R^2 says nothing about the features; "
+               "the tables print 'mean' for it)",
     "smallest": "the grid may stop short of the best strength (the R^2 may be a little low)",
 }
 
@@ -267,8 +268,8 @@ def score_taps(
     """The probe of each feature tap: ``r2`` (per tap, ``ridge`` = the largest per-target strength of the
     counted targets and R^2 per target), ``ci`` (``[low, high]`` per tap and target, null with fewer than
     two held-out videos), ``ridges`` (per tap and target) and ``ridge_at_edge`` (per tap, the targets whose
-    strength is an end of the grid and which end); warns with :class:`ProbeWarning` for every such counted
-    target. ``label`` names what was probed, for the warnings. ``counted`` (default all of
+    strength is an end of the grid and which end); warns with one :class:`ProbeWarning` per end of the grid
+    that counted targets hit, naming each tap and target. ``label`` names what was probed, for the warnings. ``counted`` (default all of
     :data:`PROBE_TARGETS`) are the targets the summary counts; every target is still fitted and reported."""
     counted = list(counted or PROBE_TARGETS)
     out: dict[str, dict[str, Any]] = {"r2": {}, "ci": {}, "ridges": {}, "ridge_at_edge": {}}
@@ -292,14 +293,15 @@ def score_taps(
         out["ridges"][tap] = {t: float(v) for t, v in zip(PROBE_TARGETS, fit.ridges, strict=True)}
         edges = {t: edge for t, v in zip(PROBE_TARGETS, fit.ridges, strict=True) if (edge := edge_of_grid(v))}
         out["ridge_at_edge"][tap] = edges
-        for target, edge in edges.items():
-            if target not in counted:
-                continue  # a target the suite does not count (see its probe.targets): no warning
-            warnings.warn(
-                f"probe of {label}, tap {tap}, target {target}: the chosen ridge strength "
-                f"{out['ridges'][tap][target]:g} is the {edge} of the grid: {EDGE_MEANING[edge]}",
-                ProbeWarning, stacklevel=2,
-            )
+    # one line per probed encoder and grid end, naming every tap and counted target there (the suite's
+    # uncounted targets warn nothing): a log of a whole suite stays readable
+    for edge in ("largest", "smallest"):
+        where = [f"{tap}: {', '.join(t for t in edges if t in counted and edges[t] == edge)}"
+                 for tap, edges in out["ridge_at_edge"].items()
+                 if any(t in counted and e == edge for t, e in edges.items())]
+        if where:
+            warnings.warn(f"probe of {label}: the ridge strength is the {edge} of the grid for "
+                          f"{'; '.join(where)}: {EDGE_MEANING[edge]}", ProbeWarning, stacklevel=2)
     out["targets"] = counted
     return out
 

@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from rich.console import Console
 
+from offenc_bench.console import log_console
 from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS, EncoderSpec, EpisodeRecord, HeadSpec, TrainJob
 from offenc_bench.data.frame_rate import clip_stride, env_frame_interval, frame_stride
 from offenc_bench.locking import exclusive
@@ -506,7 +507,7 @@ def prepare_checkpoints(
     rerun skips it. With ``positions`` (indices into the suite's run order: a shard's slice) only the
     checkpoints those runs need are trained.
     """
-    console = console or Console(stderr=True)
+    console = console or log_console()
     runs, jobs = resolve_checkpoints(suite, registry, out, device, plans)
     for job in jobs:
         name = job.plan.spec.name

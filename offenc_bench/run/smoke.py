@@ -25,6 +25,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from offenc_bench.console import log_console
 from offenc_bench.plugins import PluginRegistry
 
 #: The schemes smoke pretrains: every built-in scheme with its own objective.
@@ -86,7 +87,7 @@ def smoke(registry: PluginRegistry, device: str, out: Path | None = None,
           console: Console | None = None) -> list[Stage]:
     """Run every stage into ``out`` (a temporary folder when None, removed afterwards) on ``device``;
     the stages in order, each with its device, time and outcome."""
-    console = console or Console(stderr=True)
+    console = console or log_console()
     if out is None:
         with tempfile.TemporaryDirectory(prefix="offenc-bench-smoke-") as scratch:
             return _smoke(registry, device, Path(scratch), console)

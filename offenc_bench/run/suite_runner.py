@@ -20,6 +20,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from offenc_bench.console import log_console
 from offenc_bench.contracts import EpisodeRecord
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results.document import load_result, process_commit
@@ -102,7 +103,7 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     what ``--threads`` set (the caller set it); without it the suite's ``resources.cpus`` sets torch's
     threads for the local executor.
     """
-    console = console or Console(stderr=True)
+    console = console or log_console()
     process_commit()  # pin the commit now: a long suite's results name the code it started with
     with contextlib.ExitStack() as stack:
         if ray is None:

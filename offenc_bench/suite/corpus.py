@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 from rich.console import Console
 
+from offenc_bench.console import log_console
 from offenc_bench.locking import exclusive
 from offenc_bench.suite.config import CorpusConfig, Suite
 
@@ -129,7 +130,7 @@ def ensure_corpus(suite: Suite, console: Console | None = None, progress: bool =
     interrupted render (``videos/`` or ``labels/`` without ``corpus.json``, which ``make-videos`` writes
     last, and no process holding the lock) is redone from the start.
     """
-    console = console or Console(stderr=True)
+    console = console or log_console()
     for index, block in enumerate(suite.config.corpora):
         if block_is_rendered(suite, index):
             continue

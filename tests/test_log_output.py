@@ -1,0 +1,31 @@
+"""Output a user reads in a log: piped into a file, progress lines and messages come out whole (rich would
+cut them at 80 columns), and the probe's ridge warnings are one line per encoder."""
+
+from __future__ import annotations
+
+import io
+
+from offenc_bench.console import LOG_WIDTH, log_console
+from offenc_bench.run.suite_runner import _progress
+
+
+def test_a_progress_line_in_a_log_is_written_whole():
+    console = log_console()  # pytest's stderr is not a terminal: a log
+    assert console.width == LOG_WIDTH and not console.is_terminal
+    console.file = io.StringIO()
+    label = "[2/3] random-avg2d_s-s0-a7ae250c1d (a run id long enough to be cut at 80 columns)"
+    with _progress(console) as progress:
+        task = progress.add_task(label, total=6400, unit="env steps", reward="-34.56", rate="107 env steps/s")
+        progress.update(task, completed=6400)
+    printed = console.file.getvalue()
+    assert label in printed and "mean reward (last 10) -34.56" in printed and "107 env steps/s" in printed
+    assert "…" not in printed
+    assert len(printed.strip().splitlines()) == 1  # one line, not wrapped
+
+
+def test_a_long_message_in_a_log_is_one_line():
+    console = log_console()
+    console.file = io.StringIO()
+    message = "corpus: rendering the suite's corpus: " + "x" * 300
+    console.print(message, highlight=False)
+    assert console.file.getvalue() == message + "\n"
