@@ -32,14 +32,11 @@ from offenc_bench.plugins import PluginError, build_registry, get_registry, unkn
 from offenc_bench.pretrain.checkpoints import CheckpointError  # noqa: E402
 from offenc_bench.results.atomic import OutputError, check_output_file, check_output_folder  # noqa: E402
 from offenc_bench.suite.config import SuiteError, apply_overrides, load_suite, parse_overrides  # noqa: E402
+from offenc_bench.usage import UsageError  # noqa: E402, F401 - raised by the handlers below; its old home
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for Ctrl-C
 console = log_console()  # errors stay one line, progress lines whole in a log: greppable, copyable
-
-
-class UsageError(ValueError):
-    """A bad command-line argument; the message names the flag and the fix."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -665,7 +662,7 @@ def _run(registry, args) -> int:
     import torch
 
     from offenc_bench.run.ray_executor import RayClusterError, RayUnavailableError
-    from offenc_bench.run.shards import parse_shard
+    from offenc_bench.results.shards import parse_shard
     from offenc_bench.run.suite_runner import RunsFailedError, run_suite
 
     try:

@@ -12,7 +12,7 @@ import pytest
 from offenc_bench.cli import main
 from offenc_bench.report.build import build_report
 from offenc_bench.report.load import ReportError
-from offenc_bench.run.shards import parse_shard, shard_slice
+from offenc_bench.results.shards import parse_shard, shard_slice
 
 SUITE = textwrap.dedent("""\
     suite: sharded

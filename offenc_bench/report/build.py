@@ -38,7 +38,7 @@ from offenc_bench.report.tables import (
     to_json,
     to_markdown,
 )
-from offenc_bench.run.identity import write_atomic
+from offenc_bench.results.layout import write_atomic
 
 __all__ = [
     "SUPPORTED_SCHEMA_VERSIONS",

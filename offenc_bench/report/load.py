@@ -27,7 +27,7 @@ from typing import Any
 from offenc_bench.report.stats import METRICS, last_window_means, run_window
 from offenc_bench.results.document import check_document
 from offenc_bench.results.schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, Scores
-from offenc_bench.run.identity import CURVES_FILE, RESULT_FILE
+from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE
 
 #: The ``result.json`` schema versions this report reads (those :mod:`offenc_bench.results.schema` reads).
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset(READABLE_VERSIONS)
@@ -637,9 +637,9 @@ def load_runs(paths: Iterable[Path], allow_mixed: bool = False) -> LoadedRuns:
     With ``allow_mixed`` duplicate runs keep the first file (sorted by path) and every issue is returned,
     so the report's metadata can list what it mixed. Folders written by ``run --shard I/N`` are merged
     through their shard files: only the runs they list, and gaps or overlaps among the shards are issues
-    (:func:`offenc_bench.run.shards.check_shards`).
+    (:func:`offenc_bench.results.shards.check_shards`).
     """
-    from offenc_bench.run.shards import check_shards, shard_run_dirs
+    from offenc_bench.results.shards import check_shards, shard_run_dirs
 
     paths = list(paths)
     shard_dirs = shard_run_dirs(paths)  # shard folders: the runs their shard files list

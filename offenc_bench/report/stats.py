@@ -25,30 +25,13 @@ from typing import Any
 import numpy as np
 import scipy.stats
 
-#: Episodes averaged at the end of a run for its leaderboard cell (the paper's smoothing window).
-LAST_WINDOW = 100
-
-#: The per-episode metrics every table reports.
-METRICS = ("reward", "steps", "lane_invasions", "collisions")
-
-
-def run_window(episodes: int, window: int = LAST_WINDOW) -> int:
-    """Episodes averaged for a run with ``episodes`` episodes: ``window``, or a third of them if fewer."""
-    return max(1, min(window, episodes // 3))
-
-
-def last_window_means(episodes: Sequence[Mapping[str, Any]], window: int = LAST_WINDOW) -> dict[str, float]:
-    """Mean of each metric over the last ``window`` episodes (all of them if fewer); NaN when none."""
-    tail = list(episodes)[-window:]
-    if not tail:
-        return {metric: float("nan") for metric in METRICS} | {"episodes": 0}
-    means = {metric: sum(float(e[metric]) for e in tail) / len(tail) for metric in METRICS}
-    return means | {"episodes": len(tail)}
-
-
-def first_window_means(episodes: Sequence[Mapping[str, Any]], window: int = LAST_WINDOW) -> dict[str, float]:
-    """Mean of each metric over the first ``window`` episodes (the learning-progress baseline)."""
-    return last_window_means(list(episodes)[:window], window)
+from offenc_bench.results.summary import (  # noqa: E402 - the record's summary rule, used here too
+    LAST_WINDOW,
+    METRICS,
+    first_window_means,
+    last_window_means,
+    run_window,
+)
 
 
 def moving_average(values: Sequence[float], window: int = LAST_WINDOW) -> list[float]:

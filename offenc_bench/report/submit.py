@@ -35,7 +35,7 @@ from offenc_bench.report.load import (
     read_results,
     suite_fingerprint,
 )
-from offenc_bench.run.identity import CURVES_FILE, RESULT_FILE, current_run_dirs
+from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE, current_run_dirs
 
 RUNS_DIR = "runs"
 SUBMISSIONS_DIR = "submissions"

@@ -40,7 +40,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from offenc_bench.contracts import EpisodeRecord
-from offenc_bench.report.stats import LAST_WINDOW, last_window_means, run_window
+from offenc_bench.results.summary import LAST_WINDOW, last_window_means, run_window
 from offenc_bench.results.schema import (
     READABLE_VERSIONS,
     SCHEMA_VERSION,
@@ -48,7 +48,7 @@ from offenc_bench.results.schema import (
     ResultDocument,
     canonical_digest,
 )
-from offenc_bench.run.identity import CURVES_FILE, RESULT_FILE, write_atomic, write_json_atomic
+from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE, write_atomic, write_json_atomic
 
 CURVE_FIELDS = tuple(Episode.model_fields)  # curves.csv columns: the schema's episode fields, in order
 _PACKAGES = ("offenc-bench", "torch", "rsl-rl-lib", "gymnasium", "highway-env", "pybullet", "numpy", "onnxruntime")

@@ -73,12 +73,21 @@ def read_calibration(path: Path) -> Calibration:
     return Calibration(**{name: data[name] for name in fields})
 
 
+def flops_of(module: torch.nn.Module, inputs: torch.Tensor) -> float:
+    """FLOPs of one forward pass (torch's counter: 2 per multiply-add of convolutions and matmuls)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter, torch.inference_mode():
+        module(inputs)
+    return float(counter.get_total_flops())
+
+
 def encoder_tflops(device: str, image_size: int = PAPER_IMAGE_SIZE, width: int = PAPER_WIDTH,
                    batch: int | None = None) -> tuple[float, int]:
     """TFLOP/s of a ``random`` encoder's batched forward pass on ``device`` (and the batch): a GPU runs
     a batch of 32 clips, the CPU one clip (a paper-size forward takes about a second there)."""
     from offenc_bench.plugins import get_registry
-    from offenc_bench.run.plan import flops_of
 
     target = torch.device(device)
     batch = batch or (32 if target.type == "cuda" else 1)

@@ -1,27 +1,23 @@
-"""Run identity and storage: content-hashed run ids, run directories, atomic writes, resume checks."""
+"""Run identity: content-hashed run ids and run directories (the record's files: :mod:`offenc_bench.results.layout`)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
-import re
 from pathlib import Path
-from typing import Any
 
-from offenc_bench.results.atomic import atomic_open
+from offenc_bench.results.layout import (  # noqa: F401 - the record's names, re-exported for run/'s callers
+    CURVES_FILE,
+    MANIFEST_FILE,
+    RESULT_FILE,
+    RESUME_FILE,
+    current_run_dirs,
+    file_stem,
+    is_finished,
+    write_atomic,
+    write_json_atomic,
+)
 from offenc_bench.suite.config import RunSpec
-
-RESULT_FILE = "result.json"
-CURVES_FILE = "curves.csv"
-#: Where an unfinished run keeps its resumable state (``TrainJob.state_file``), inside its folder; removed
-#: once the run's result is written.
-RESUME_FILE = "resume/state.pt"
-
-
-def file_stem(name: str) -> str:
-    """A plugin name as a file-name part: a class path's ``:`` (and anything else outside ``[\\w.-]``)
-    becomes ``_``; installed names are unchanged, so their run ids are too."""
-    return re.sub(r"[^\w.-]", "_", name)
 
 
 def run_id(spec: RunSpec) -> str:
@@ -37,44 +33,3 @@ def run_id(spec: RunSpec) -> str:
 def run_dir(out: Path, spec: RunSpec) -> Path:
     """``OUT/<suite>/<run id>``."""
     return out / spec.suite / run_id(spec)
-
-
-#: ``OUT/<suite>/runs.txt``: the run ids of the suite as it was last run, one a line (written by ``run``).
-MANIFEST_FILE = "runs.txt"
-
-
-def current_run_dirs(folder: Path) -> list[Path]:
-    """The runs of a suite output folder as last run: those ``runs.txt`` lists, or ``[folder]`` without one.
-
-    A suite folder also keeps runs of earlier versions of the suite (other options or encoder weights);
-    the manifest says which runs belong to the suite as it is now. Raises ``FileNotFoundError`` naming
-    the manifest when a listed run has no directory.
-    """
-    manifest = Path(folder) / MANIFEST_FILE
-    if not manifest.is_file():
-        return [Path(folder)]
-    dirs = [Path(folder) / line.strip() for line in manifest.read_text().splitlines() if line.strip()]
-    missing = [d.name for d in dirs if not d.is_dir()]
-    if missing:
-        raise FileNotFoundError(f"{manifest}: lists runs with no directory beside it: {', '.join(missing[:5])}; "
-                                "rerun the suite into this folder, or delete the manifest to take every run")
-    return dirs
-
-
-def is_finished(directory: Path) -> bool:
-    """A run is finished once its ``result.json`` exists and parses (it is written last, atomically)."""
-    try:
-        json.loads((directory / RESULT_FILE).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return True
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` so readers see the old file or the whole new one, never a torn one."""
-    with atomic_open(path, "w") as handle:
-        handle.write(text)
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    write_atomic(path, json.dumps(data, indent=2, sort_keys=False) + "\n")

@@ -59,6 +59,7 @@ from offenc_bench.data.frame_rate import env_frame_interval
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.resources import run_resources
 from offenc_bench.pretrain.loop import LoopConfig
+from offenc_bench.run.calibration import flops_of  # noqa: F401 - part of plan's API
 from offenc_bench.run.single_run import (
     build_encoder,
     make_env_factory,
@@ -219,16 +220,6 @@ def time_env(registry: PluginRegistry, spec: RunSpec, steps: int = ENV_STEPS) ->
         return EnvTiming((time.perf_counter() - start) / steps, frame_shape, interval)
     finally:
         env.close()
-
-
-def flops_of(module: torch.nn.Module, inputs: torch.Tensor) -> float:
-    """FLOPs of one forward pass (torch's counter: 2 per multiply-add of convolutions and matmuls)."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    counter = FlopCounterMode(display=False)
-    with counter, torch.inference_mode():
-        module(inputs)
-    return float(counter.get_total_flops())
 
 
 class Measurer:

@@ -12,13 +12,12 @@ from rich.table import Table
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.plan import GPU_TFLOPS, Machine, bottleneck, hours, plan_suite, speed_up
 from offenc_bench.suite.config import load_suite
+from offenc_bench.usage import UsageError
 
 
 def _machines(suite: Any, args: Any, calibration: Any) -> list[tuple[Machine, str, Any]]:
     """The machines to predict for, each with where it comes from and the compute budget it is to fit:
     the command line's (checked against the first budget), else every declared budget's, else this one."""
-    from offenc_bench.cli import UsageError
-
     for flag, value, low in (("--gpus", args.gpus, 0), ("--cpus", args.cpus, 1), ("--nodes", args.nodes, 1)):
         if value is not None and value < low:
             raise UsageError(f"{flag} {value}: must be at least {low}")
@@ -93,7 +92,6 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     suite = load_suite(args.suite, args.overrides, registry)
     calibration = None
     if getattr(args, "calibration", None) is not None:
-        from offenc_bench.cli import UsageError
         from offenc_bench.run.calibration import CalibrationError, read_calibration
 
         try:

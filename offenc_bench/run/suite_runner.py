@@ -26,7 +26,7 @@ from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results.document import load_result, process_commit
 from offenc_bench.run.identity import MANIFEST_FILE, is_finished, run_dir, run_id, write_atomic
 from offenc_bench.run.resources import torch_threads
-from offenc_bench.run.shards import shard_slice, write_shard_file
+from offenc_bench.results.shards import shard_slice, write_shard_file
 from offenc_bench.run.single_run import check_suite, execute_run, plan_suite_pretraining, prepare_checkpoints
 from offenc_bench.suite.config import RunSpec, Suite
 from offenc_bench.suite.corpus import ensure_corpus
@@ -96,7 +96,7 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     :func:`~offenc_bench.run.single_run.prepare_checkpoints`). At the end the leaderboard is printed and
     written to ``out/leaderboard.md``, the run ids to ``out/<suite>/runs.txt`` and the report of these
     runs (not of older runs left in the folder) to ``out/report``. With ``shard=(I, N)`` only the I-th of
-    N round-robin slices of the runs is run (:mod:`offenc_bench.run.shards`), with the checkpoints it needs,
+    N round-robin slices of the runs is run (:mod:`offenc_bench.results.shards`), with the checkpoints it needs,
     and ``out/<suite>/shard-I-of-N.json`` replaces ``runs.txt``. With ``ray`` every pretraining and run
     is a Ray task (:mod:`offenc_bench.run.ray_executor`); runs that fail there are reported and raise
     :class:`RunsFailedError` after the others have finished and the table is written. ``threads`` is

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from offenc_bench.run.identity import RESULT_FILE, write_json_atomic
+from offenc_bench.results.layout import RESULT_FILE, write_json_atomic
 
 T = TypeVar("T")
 
