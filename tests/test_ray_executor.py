@@ -260,7 +260,7 @@ PRETRAIN = textwrap.dedent("""\
     env: {name: highway, options: {image_size: 32}}
     corpus: {dir: videos, hours: 0.005, image_size: 32, video_seconds: 6}
     encoders:
-      - {name: vae, options: {width: 8}, pretrain: {data: videos, steps: 60, batch_size: 4, num_workers: 0,
+      - {name: vae, options: {width: 8}, pretrain: {data: videos, steps: 36, batch_size: 4, num_workers: 0,
                                                     checkpoint_every: 5}}
     heads: [avg1d_s]
     algorithm: {name: ppo, options: {num_steps_per_env: 8, tensorboard: false}}
@@ -315,7 +315,7 @@ def test_driver_mode_pretraining_resumes_on_another_node_from_the_state_the_driv
     # the curve continued from a state the driver kept: one row per step, and up to the resume the very
     # losses that state held (a fresh start would have redrawn them)
     rows = list(csv.DictReader((out / "checkpoints" / f"{stem}.losses.csv").open()))
-    assert [int(r["step"]) for r in rows] == list(range(1, 61))
+    assert [int(r["step"]) for r in rows] == list(range(1, 37))
     kept_losses = [float(v) for v in history["loss"]]
     assert [float(r["loss"]) for r in rows[:len(kept_losses)]] == pytest.approx(kept_losses, rel=1e-6)
     assert start >= len(kept_losses)

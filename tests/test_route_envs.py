@@ -229,5 +229,9 @@ def test_module_docstring_documents_every_option_with_its_default(env_name):
     for line in module.__doc__.splitlines():
         match = re.match(r"``(\w+)``\s+(\S+)\s", line)
         if match:
-            table[match[1]] = float(match[2])
-    assert table == {name: float(option.default) for name, option in module.OPTIONS.items()}
+            try:
+                table[match[1]] = float(match[2])
+            except ValueError:  # a choice, e.g. a renderer's name
+                table[match[1]] = match[2]
+    assert table == {name: option.default if isinstance(option.default, str) else float(option.default)
+                     for name, option in module.OPTIONS.items()}

@@ -71,6 +71,8 @@ option                     default  meaning
 ``stopped_vehicle_ahead``  0.0      a stopped car this far (m) ahead in the ego's lane, in [0, 500];
                                     0 = none (the autopilot's braking test case)
 ``randomize_appearance``   0        1 = a random look every episode, 0 = the fixed look; 0 or 1
+``renderer``               auto     ``tiny`` (TinyRenderer, this CPU core), ``egl`` (pybullet's EGL
+                                    plugin: the GPU's OpenGL) or ``auto`` (EGL where an NVIDIA GPU is)
 =========================  =======  ================================================================
 """
 
