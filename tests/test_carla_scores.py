@@ -32,7 +32,7 @@ def test_a_clean_timed_out_drive_scores_its_completion():
 def test_a_completed_route_is_completed():
     record = route_record(episode(completion=0.995), 0, 2000.0)
     assert record["status"] == "Completed" and record["infractions"]["route_timeout"] == []
-    assert record["scores"]["score_route"] == pytest.approx(99.5)
+    assert record["scores"]["score_route"] == 100.0  # exactly, as the leaderboard's ROUTE_COMPLETED sets it
 
 
 @pytest.mark.parametrize(("hit", "key", "factor"), [
@@ -67,14 +67,12 @@ def test_penalties_multiply_and_composed_is_route_times_penalty():
 
 def leaderboard_global_infractions(records):
     """The leaderboard 1.0 formula (statistics_manager.compute_global_statistics), written out: per kind,
-    the sum over routes with score_route > 0 of count / (score_route / 100 * route_length / 1000)."""
+    the sum over every route of count / max(score_route / 100 * route_length / 1000, 0.001)."""
     totals = {}
     for record in records:
         for key, entries in record["infractions"].items():
             totals.setdefault(key, 0.0)
-            if record["scores"]["score_route"] == 0:
-                continue
-            km = record["scores"]["score_route"] / 100 * record["meta"]["route_length"] / 1000
+            km = max(record["scores"]["score_route"] / 100 * record["meta"]["route_length"] / 1000, 0.001)
             totals[key] += len(entries) / km
     return totals
 
@@ -88,7 +86,7 @@ def three_routes():
         # 80 % of 500 m = 0.4 km: timed out, 10 % outside the lanes, 2 lane invasions; score 80 x 0.90 = 72
         route_record(episode(completion=0.8, events=[{**lanes[0], "count": 2}], distance=400.0, outside=40.0,
                              route="2"), 1, 500.0),
-        # never moved (score_route 0): its pedestrian collision is not counted; score 0 (penalty 0.50)
+        # never moved (score_route 0): its pedestrian collision counts over the 0.001 km floor; score 0
         route_record(episode(completion=0.0, terminated=True, events=[collision("pedestrian")], distance=0.0,
                              route="3"), 2, 1000.0),
     ]
@@ -100,13 +98,13 @@ def test_global_record_is_the_leaderboards_compute_global_statistics():
     rates = summary["infractions"]
     assert rates == pytest.approx(leaderboard_global_infractions(records))
     # by hand: vehicle 1 / 1.0 km; outside lanes and timeout 1 / 0.4 km each; lane invasions 3/1.0 + 2/0.4;
-    # the pedestrian collision of the route that never moved adds nothing (total count / odometer would
+    # the pedestrian collision of the route that never moved: 1 / 0.001 km (total count / odometer would
     # give 1 / 1.3 km)
     assert rates["collisions_vehicle"] == pytest.approx(1.0)
     assert rates["outside_route_lanes"] == pytest.approx(2.5)
     assert rates["route_timeout"] == pytest.approx(2.5)
     assert rates["lane_invasions"] == pytest.approx(8.0)
-    assert rates["collisions_pedestrian"] == 0.0 and rates["collisions_layout"] == 0.0
+    assert rates["collisions_pedestrian"] == pytest.approx(1000.0) and rates["collisions_layout"] == 0.0
     # scores: means over the 3 routes; scores_std_dev: sample standard deviations (n - 1)
     assert summary["scores"] == pytest.approx(
         {"score_route": 130.0 / 3, "score_penalty": 2.0 / 3, "score_composed": 34.0}, abs=1e-4)
@@ -134,14 +132,29 @@ def test_one_route_has_nan_std_dev_and_total_routes_divides_the_means():
     assert summary["scores_std_dev"] == dict.fromkeys(("score_route", "score_penalty", "score_composed"), "NaN")
     # the leaderboard divides by the routes it was asked to drive: a missing one counts as 0
     halved = global_record([record], total_routes=2)
-    assert halved["scores"]["score_route"] == pytest.approx(99.5 / 2)
-    assert halved["scores_std_dev"]["score_route"] == pytest.approx(math.sqrt((99.5 - 49.75) ** 2 / 1))
+    assert halved["scores"]["score_route"] == pytest.approx(100.0 / 2)
+    assert halved["scores_std_dev"]["score_route"] == pytest.approx(math.sqrt((100.0 - 50.0) ** 2 / 1))
     with pytest.raises(ValueError, match="total_routes"):
         global_record([record, record], total_routes=1)
 
 
-def test_no_route_moved_gives_zero_rates_and_no_records_the_empty_record():
+def test_the_leaderboards_rules_at_their_edges():
+    """Worked out from the official rule, max(score_route / 100 * route_length / 1000, 0.001) km per route
+    and no route skipped: a route never started, a half-done 1 km route, a sub-metre route."""
     still = route_record(episode(completion=0.0, terminated=True, events=[collision("vehicle")]), 0, 1000.0)
+    half = route_record(episode(completion=0.5, terminated=True, events=[collision("vehicle")]), 1, 1000.0)
+    # 1 / 0.001 km + 1 / 0.5 km (the project used to skip the first route and give 2.0)
+    assert global_record([still, half])["infractions"]["collisions_vehicle"] == pytest.approx(1002.0)
+    # a 0.4 m route driven to its end with a collision: 0.0004 km completed, floored at 0.001 km
+    tiny = route_record(episode(completion=1.0, events=[collision("layout")], distance=0.4), 0, 0.4)
+    assert tiny["scores"]["score_route"] == 100.0
+    assert global_record([tiny])["infractions"]["collisions_layout"] == pytest.approx(1000.0)
+    # two routes never started: each collision counts 1,000 per km, not 0
+    assert global_record([still, still])["infractions"]["collisions_vehicle"] == pytest.approx(2000.0)
+
+
+def test_no_route_moved_without_infractions_gives_zero_rates_and_no_records_the_empty_record():
+    still = route_record(episode(completion=0.0, terminated=True, events=[]), 0, 1000.0)
     assert set(global_record([still, still])["infractions"].values()) == {0.0}
     empty = global_record([])
     assert empty["scores"] == {"score_route": 0.0, "score_penalty": 0.0, "score_composed": 0.0}

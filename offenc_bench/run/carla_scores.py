@@ -4,7 +4,8 @@ The record vocabulary is the leaderboard's (``route_id``, ``status``, ``infracti
 ``meta``), so anyone who reads CARLA results reads ours. The rules are the leaderboard 1.0 statistics
 manager's:
 
-* ``score_route``: the percentage of the route completed (0-100).
+* ``score_route``: the percentage of the route completed (0-100); exactly 100 for a completed route
+  (the leaderboard's ``ROUTE_COMPLETED`` event sets it so).
 * ``score_penalty``: the product of one factor per infraction: 0.50 per pedestrian collision, 0.60 per
   vehicle collision, 0.65 per layout (static) collision, and ``1 - p/100`` for driving ``p`` percent of
   the distance outside the route's lanes. (The leaderboard's red-light 0.70 and stop-sign 0.80 factors
@@ -21,11 +22,11 @@ The global record (:func:`global_record`) is the leaderboard 1.0's ``compute_glo
   ``scores_std_dev``: the sample standard deviation over routes, ``sqrt(sum (x - mean)^2 / (n - 1))``,
   and the string ``"NaN"`` for every score when there is a single route.
 * ``infractions``: per infraction kind, the sum over routes of that route's rate per km,
-  ``count / (score_route / 100 * route_length / 1000)``: the route's infractions per km of route the
-  leaderboard reckons it completed (not its odometer). Routes with ``score_route == 0`` add nothing (the
-  leaderboard's guard against infractions of a car that never moved), so every rate is 0 when no route
-  moved. A sum of per-route rates, not total count over total distance: with several routes it grows with
-  their number.
+  ``count / max(score_route / 100 * route_length / 1000, 0.001)``: the route's infractions per km of route
+  the leaderboard reckons it completed (not its odometer), with the leaderboard's floor of 0.001 km and no
+  route skipped, so a collision of a car that never moved counts 1,000 per km, as in the leaderboard's own
+  global record. A sum of per-route rates, not total count over total distance: with several routes it
+  grows with their number.
 * ``status``: ``"Completed"`` when every route is, else ``"Failed"``; ``meta.exceptions`` lists
   ``[route_id, index, status]`` of each route that did not complete; ``meta.total_length`` is the sum of
   the routes' ``route_length``. ``route_id`` and ``index`` are -1.
@@ -55,6 +56,9 @@ INFRACTION_KEYS = ("collisions_pedestrian", "collisions_vehicle", "collisions_la
                    "stop_infraction", "outside_route_lanes", "route_dev", "route_timeout", "vehicle_blocked",
                    "lane_invasions")
 
+#: The leaderboard's floor on a route's completed km in the global infraction rates.
+KM_FLOOR = 0.001
+
 #: Route completion at or above which a route counts as completed (the env stops just short of the end).
 COMPLETED = 0.99
 
@@ -62,14 +66,13 @@ RULES = ("CARLA leaderboard 1.0: score_route = % of the route completed; score_p
          "pedestrian, 0.60 per vehicle, 0.65 per layout collision, x (1 - % driven outside route lanes / 100); "
          "score_composed = max(score_route x score_penalty, 0); our episodes end at a collision; global "
          "record: mean scores and their sample std dev over routes, infractions = sum over routes of count "
-         "per km of route completed (score_route / 100 x route_length)")
+         "per km of route completed (max(score_route / 100 x route_length, 0.001 km))")
 
 #: How :func:`global_record` aggregates the route records (leaderboard 1.0 ``compute_global_statistics``).
 GLOBAL_RULES = ("CARLA leaderboard 1.0 global record: scores = mean over routes, scores_std_dev = sample "
-                "std over routes (n - 1; 'NaN' for one route); infractions = sum over routes with "
-                "score_route > 0 of count / (score_route / 100 x route_length / 1000) (per km of route "
-                "completed, route_length = straight lines between the route file's waypoints), not total "
-                "count / total km")
+                "std over routes (n - 1; 'NaN' for one route); infractions = sum over every route of "
+                "count / max(score_route / 100 x route_length / 1000, 0.001) (per km of route completed, "
+                "route_length = straight lines between the route file's waypoints), not total count / total km")
 
 _COLLIDED_WITH = {"vehicle": "collisions_vehicle", "pedestrian": "collisions_pedestrian", "layout": "collisions_layout"}
 
@@ -115,7 +118,7 @@ def route_record(episode: EvaluationEpisode, index: int, route_length_m: float,
     else:
         status = "Failed - Agent timed out"
         infractions["route_timeout"].append(f"Route timeout after {episode.steps} steps")
-    score_route = 100.0 * completion
+    score_route = 100.0 if status == "Completed" else 100.0 * completion
     return {
         "index": index,
         "route_id": f"RouteScenario_{episode.route_id}",
@@ -158,10 +161,8 @@ def global_record(records: Sequence[dict[str, Any]], total_routes: int | None = 
     if records:
         infractions = {key: 0.0 for key in INFRACTION_KEYS}
         for record in records:
-            completed = record["scores"]["score_route"]
-            if completed == 0:  # a car that never moved: the infractions are the leaderboard's, not its own
-                continue
-            km = completed / 100.0 * record["meta"]["route_length"] / 1000.0
+            # the leaderboard's floor, not a skip: a route never started still counts its infractions
+            km = max(record["scores"]["score_route"] / 100.0 * record["meta"]["route_length"] / 1000.0, KM_FLOOR)
             for key in INFRACTION_KEYS:
                 infractions[key] += len(record["infractions"].get(key, [])) / km
         scores = {key: sum(r["scores"][key] for r in records) / routes for key in score_keys}
