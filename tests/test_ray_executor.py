@@ -281,8 +281,10 @@ def test_driver_mode_pretraining_resumes_on_another_node_from_the_state_the_driv
 
     (tmp_path / "suite.yaml").write_text(PRETRAIN)
     out = tmp_path / "driver"
+    # one CPU: the pretraining and its run go one after the other anyway, and the other pytest worker's
+    # tests keep the second core
     process = _cli("run", "suite.yaml", "--out", "driver", "--executor", "ray", "--ray-results", "driver",
-                   "--max-retries", "1", "--num-cpus", "2", cwd=tmp_path)
+                   "--max-retries", "1", "--num-cpus", "1", cwd=tmp_path)
     end = time.monotonic() + 300
     kept, history = None, None
     while kept is None and time.monotonic() < end and process.poll() is None:
