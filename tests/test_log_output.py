@@ -29,3 +29,21 @@ def test_a_long_message_in_a_log_is_one_line():
     message = "corpus: rendering the suite's corpus: " + "x" * 300
     console.print(message, highlight=False)
     assert console.file.getvalue() == message + "\n"
+
+
+def test_a_log_gets_a_whole_progress_line_while_a_bar_would_show_nothing(monkeypatch):
+    from offenc_bench.console import LogTicker
+
+    console = log_console()
+    console.file = io.StringIO()
+    tick = LogTicker(console, every_s=0.0)
+    with _progress(console) as progress:
+        progress.add_task("[1/1] run", total=10, unit="env steps", reward="-", rate="")
+        tick("[1/1] run: 5/10 env steps, mean reward (last 10) -3.00, 99 env steps/s")
+        assert console.file.getvalue() == "[1/1] run: 5/10 env steps, mean reward (last 10) -3.00, 99 env steps/s\n"
+    quiet = LogTicker(console, every_s=3600.0)  # at most one line an hour: none yet
+    quiet("not yet")
+    assert "not yet" not in console.file.getvalue()
+    monkeypatch.setattr(type(console), "is_terminal", property(lambda self: True))
+    LogTicker(console, every_s=0.0)("a terminal's bar is live: no line")
+    assert "no line" not in console.file.getvalue()

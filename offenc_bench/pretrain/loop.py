@@ -43,7 +43,7 @@ import torch
 from rich.console import Console
 from torch import nn
 
-from offenc_bench.console import log_console
+from offenc_bench.console import LogTicker, log_console
 from offenc_bench.contracts import IDENTITY_FREE_LOOP_OPTIONS, EncoderSpec, PretrainScheme
 from offenc_bench.locking import exclusive
 from offenc_bench.options import unknown_option
@@ -435,6 +435,8 @@ class _Bar:
             console=console or log_console(), disable=not enabled,
         )
         self.task = self.progress.add_task(label, total=total, completed=done, loss="-", rate="-")
+        self.label = label
+        self.tick = LogTicker(self.progress.console) if enabled else None
         self.loss: float | None = None
         self.rate: float | None = None
         self.total, self.done, self.on_step = total, done, on_step
@@ -453,6 +455,8 @@ class _Bar:
         self.rate = rate if self.rate is None else 0.9 * self.rate + 0.1 * rate
         self.progress.update(self.task, advance=1, loss=f"{self.loss:.4f}", rate=f"{self.rate:.1f}")
         self.done += 1
+        if self.tick is not None:
+            self.tick(f"{self.label}: step {self.done:,}/{self.total:,}, loss {self.loss:.4f}, {self.rate:.1f} clips/s")
         if self.on_step is not None:
             self.on_step(self.done, self.total, self.loss, self.rate)
 

@@ -20,7 +20,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from offenc_bench.console import log_console
+from offenc_bench.console import LogTicker, log_console
 from offenc_bench.contracts import EpisodeRecord
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results.document import load_result, process_commit
@@ -60,15 +60,21 @@ def _train_with_progress(progress: Progress, label: str, spec: RunSpec, registry
     task = progress.add_task(label, total=total, unit="episodes" if by_episodes else "env steps", reward="-",
                              rate="")
     recent: deque[float] = deque(maxlen=10)
-    started, steps = time.perf_counter(), 0
+    started, steps, episodes = time.perf_counter(), 0, 0
+    tick = LogTicker(progress.console)
 
     def on_episode(episode: EpisodeRecord) -> None:
-        nonlocal steps
+        nonlocal steps, episodes
         recent.append(episode.reward)
         steps += episode.steps  # env steps of finished episodes: the loop's rate, however long episodes are
+        episodes += 1
         rate = steps / max(time.perf_counter() - started, 1e-9)
-        progress.update(task, advance=1 if by_episodes else episode.steps,
-                        reward=f"{sum(recent) / len(recent):.2f}", rate=f"{rate:.0f} env steps/s")
+        reward = f"{sum(recent) / len(recent):.2f}"
+        progress.update(task, advance=1 if by_episodes else episode.steps, reward=reward,
+                        rate=f"{rate:.0f} env steps/s")
+        done = episodes if by_episodes else steps
+        tick(f"{label}: {done:,}/{total:,} {'episodes' if by_episodes else 'env steps'}, mean reward (last 10) "
+             f"{reward}, {rate:.0f} env steps/s")
 
     result = execute_run(spec, registry, out, on_episode=on_episode, device=device)
     progress.update(task, completed=total)
