@@ -70,9 +70,10 @@ from offenc_bench.run.single_run import (
 )
 from offenc_bench.suite.config import ResourcesConfig, RunSpec, Suite
 
-#: Assumed effective GPU throughput (TFLOP/s) where no GPU was measured: 50 TFLOP/s is ~1,800 paper-size
-#: clips/s (28 GFLOP each), the issue's "a few thousand clips/s on one modern GPU"; an H100's dense fp32
-#: (TF32) peak is ~10x that, so real numbers may be better.
+#: Assumed effective GPU throughput (TFLOP/s) where no GPU was measured (``smoke`` measures it:
+#: ``plan --calibration``): 50 TFLOP/s is ~1,800 DPC clips/s at 128 px (28 GFLOP each: no stem max-pool)
+#: and ~6,400 clips/s of the other paper-preset encoders (7.8 GFLOP: ResNet18's stem max-pool); an H100's
+#: dense TF32 peak is ~10x that, so real numbers may be better.
 GPU_TFLOPS = 50.0
 #: Env steps timed per distinct env.
 ENV_STEPS = 200
