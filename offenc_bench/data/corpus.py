@@ -359,8 +359,7 @@ def make_videos(
     min_frames = round(MIN_VIDEO_SECONDS * fps)
 
     def job(index: int, frames: int) -> VideoJob:
-        return VideoJob(env, index, frames, image_size, fps, seed, min(min_frames, per_video), looks, in_domain,
-                        codec)
+        return VideoJob(env, index, frames, image_size, fps, seed, min_frames, looks, in_domain, codec)
 
     entries: list[dict[str, Any]] = []
     done = index = discarded = 0

@@ -621,7 +621,8 @@ def pretrain(
         "clips_per_s": clips_seen / session if clips_seen else math.nan,
         "device": str(device),
         "precision": str(amp_dtype).removeprefix("torch.") if amp_dtype else "fp32",
-        # a resumed pretraining says from where (its weights equal an uninterrupted one's)
+        # a resumed pretraining says from where (run_plan's loader is reseeded there, so its weights are
+        # not an uninterrupted run's: see loader_seed)
         **({"resumed_from_step": start} if start else {}),
     }
     save_atomic(encoder_checkpoint(

@@ -189,9 +189,8 @@ class _Poster:
 def pretrain_task(plan: PretrainPlan, path: str, out: str, mode: str, commit: str | None,
                   resources: ResourcesConfig, board: Any) -> dict[str, bytes] | str:
     """Train one checkpoint; returns its path (shared) or its files as bytes (driver)."""
-    from offenc_bench.pretrain.loop import run_plan
-
     from offenc_bench.pretrain.checkpoints import STATE_SUFFIX, sidecar
+    from offenc_bench.pretrain.loop import run_plan
 
     _worker_setup(commit, resources)
     target = Path(path) if mode == "shared" else _scratch(out, "checkpoints") / Path(path).name
@@ -202,7 +201,9 @@ def pretrain_task(plan: PretrainPlan, path: str, out: str, mode: str, commit: st
 
     on_state = None
     if mode == "driver":  # resume from the newest state anywhere: this node's scratch or the one the driver keeps
-        kept = ray_get(board.latest_state.remote(target.name))
+        import ray
+
+        kept = ray.get(board.latest_state.remote(target.name))
         state = sidecar(target, STATE_SUFFIX)
         if kept is not None and not target.exists() and kept[0] > _own_step(target):
             write_bytes_atomic(state, kept[1])
@@ -227,13 +228,6 @@ def _own_step(checkpoint: Path) -> int:
         return resume_step(checkpoint)
     except CheckpointError:
         return 0
-
-
-def ray_get(ref: Any) -> Any:
-    """``ray.get`` inside a task (imported there: the module loads without ray)."""
-    import ray
-
-    return ray.get(ref)
 
 
 def references_task(spec: RunSpec, device: str, out: str, mode: str, commit: str | None,
@@ -460,7 +454,6 @@ def run_on_ray(
 ) -> tuple[list[RunSpec], list[dict], list[RunFailure]]:
     """Pretrain and run ``suite`` as Ray tasks; returns the runs (of ``positions``, all by default), the
     result documents of those that finished, and the failures."""
-    ray = _import_ray()
     resources = run_resources(suite, options.cpus, options.gpus)
     runs, jobs = resolve_checkpoints(suite, registry, out, device, plans)
     chosen = [i for i in range(len(runs)) if positions is None or i in positions]
@@ -468,18 +461,10 @@ def run_on_ray(
         console.print("--ray-results driver: every node reads the suite's inputs at these paths, so each must "
                       f"have them there (shared storage or a copy): {', '.join(map(str, needed_inputs(suite, runs, jobs)))}",
                       highlight=False)
-    started_here = _start(ray, options)
-    try:
-        results, failures = _drive(ray, out, device, console, options, resources, runs, jobs, chosen, registry)
-        return [runs[i] for i in chosen], results, failures
-    except Exception as err:
-        if type(err).__module__.startswith("ray."):  # the cluster itself failed, not one of our tasks
-            raise RayClusterError(f"the Ray cluster failed ({type(err).__name__}: {str(err).splitlines()[0]}); "
-                                  "rerun the same command when it is back: finished runs are skipped") from None
-        raise
-    finally:
-        if started_here:
-            ray.shutdown()
+    with ray_session(options) as session:  # the suite's session when run_suite opened one, else its own
+        results, failures = _drive(session.ray, out, device, console, options, resources, runs, jobs, chosen,
+                                   registry)
+    return [runs[i] for i in chosen], results, failures
 
 
 def needed_inputs(suite: Suite, runs: list[RunSpec], jobs: list[PendingPretraining] = ()) -> list[Path]:

@@ -24,9 +24,9 @@ from offenc_bench.console import LogTicker, log_console
 from offenc_bench.contracts import EpisodeRecord
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results.document import load_result, process_commit
+from offenc_bench.results.shards import shard_slice, write_shard_file
 from offenc_bench.run.identity import MANIFEST_FILE, is_finished, run_dir, run_id, write_atomic
 from offenc_bench.run.resources import torch_threads
-from offenc_bench.results.shards import shard_slice, write_shard_file
 from offenc_bench.run.single_run import check_suite, execute_run, plan_suite_pretraining, prepare_checkpoints
 from offenc_bench.suite.config import RunSpec, Suite
 from offenc_bench.suite.corpus import ensure_corpus
