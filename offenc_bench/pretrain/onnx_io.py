@@ -12,7 +12,7 @@ The ONNX encoder contract (what :func:`export_encoder` writes and :func:`load_on
 * normalisation (mean/std) happens inside the graph, so the file is self-contained.
 
 :func:`export_encoder` uses torch's TorchScript-based exporter (``dynamo=False``): it gives opset 17 and
-a dynamic batch axis (measured: README, Benchmarks), and dynamic H and W with ``dynamic_spatial=True``.
+a dynamic batch axis (measured: docs/benchmarks.md), and dynamic H and W with ``dynamic_spatial=True``.
 Files carry ``metadata_props`` saying where they came from.
 """
 

@@ -5,7 +5,7 @@ can run side by side is *two groups of envs*: :class:`~offenc_bench.rl.vecenv.En
 first envs in its own process and hands the others to one worker, which steps them, stacks their frames
 and runs the frozen encoder and ``head.reduce`` on them, while the main process does the same for its own
 group. Each process runs torch with ``threads`` threads (default 1): two processes with 2 threads each on
-2 cores slow each other badly (measured: README, Benchmarks), and at the CPU suites' sizes one thread per process loses
+2 cores slow each other badly (measured: docs/benchmarks.md), and at the CPU suites' sizes one thread per process loses
 little on the encoder.
 
 The worker is *forked* from the adapter after the first reset, so it inherits the envs (their state and

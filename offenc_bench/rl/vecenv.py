@@ -12,7 +12,7 @@ baseline, never float frames. For a state encoder (the ``state`` control, ``obse
 frame is not used: each env's ``info["driving_state"]`` (from ``reset`` and every step, as float32
 ``(D,)``) goes through the encoder and ``head.reduce`` instead, one vector per env and no stack. The envs
 are stepped in this process: on 2 cores a subprocess vector env
-gains only ~1.2-1.6x (measured: README, Benchmarks), while one batched encoder call for all envs gains ~3-4x.
+gains only ~1.2-1.6x (measured: docs/benchmarks.md), while one batched encoder call for all envs gains ~3-4x.
 
 Episode accounting (rewards, lane invasions, collisions) happens here too, because only the adapter sees
 each env's ``info``; every finished episode becomes an :class:`EpisodeRecord` passed to ``on_episode``.
