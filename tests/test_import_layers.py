@@ -77,3 +77,54 @@ def test_report_and_results_import_nothing_from_run_and_results_nothing_from_rep
                         and target.startswith("offenc_bench.run"))
                     or (module.startswith("offenc_bench.results") and target.startswith("offenc_bench.report")))
     assert upward == []
+
+
+#: The stages from the bottom up: a module may import from its own stage and those below it. The
+#: foundation (contracts, hooks, options, the package's public names) is imported by everything; the
+#: pipeline's stages follow the data path; the facades that plugins and users import (plugin_utils,
+#: testing) and the command line sit on top.
+STAGES = (
+    ("offenc_bench.usage", "offenc_bench.console", "offenc_bench.options", "offenc_bench.locking",
+     "offenc_bench.machine", "offenc_bench.contracts", "offenc_bench.hookspecs", "offenc_bench",
+     "offenc_bench.plugins"),
+    ("offenc_bench.data",),
+    ("offenc_bench.suite",),
+    ("offenc_bench.results",),
+    ("offenc_bench.pretrain",),
+    ("offenc_bench.rl",),
+    ("offenc_bench.report",),
+    ("offenc_bench.run",),
+    ("offenc_bench.plugin_utils", "offenc_bench.testing"),
+    ("offenc_bench.cli", "offenc_bench.__main__"),
+)
+#: The one import that still climbs: contracts.py names the recorder contract's type (under
+#: ``TYPE_CHECKING`` only) that data/recording.py defines. At most 2 may.
+KNOWN_UPWARD = [("offenc_bench.contracts", "offenc_bench.data.recording")]
+
+
+def stage_of(module: str) -> int:
+    """The index in :data:`STAGES` of the longest prefix naming ``module``'s stage."""
+    best, length = None, -1
+    for index, prefixes in enumerate(STAGES):
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > length:
+                best, length = index, len(prefix)
+    if best is None:
+        raise AssertionError(f"{module} is in no stage of STAGES: add it")
+    return best
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    return sorted((module, target) for module, targets in graph.items() for target in targets
+                  if stage_of(target) > stage_of(module))
+
+
+def test_the_stages_stack_with_at_most_two_imports_climbing():
+    upward = upward_imports(import_graph())
+    assert upward == KNOWN_UPWARD
+    assert len(upward) <= 2
+
+
+def test_the_stage_check_finds_a_climbing_import():
+    graph = {"offenc_bench.data.corpus": {"offenc_bench.run.probe"}, "offenc_bench.run.probe": {"offenc_bench.data"}}
+    assert upward_imports(graph) == [("offenc_bench.data.corpus", "offenc_bench.run.probe")]

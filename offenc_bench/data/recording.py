@@ -26,9 +26,12 @@ import numpy as np
 #: ``gap_ahead`` is capped here (m): about the farthest the camera sees ahead.
 GAP_CAP = 30.0
 
-#: The label arrays that hold the linear probe's targets (:mod:`offenc_bench.run.probe`), in the units the
-#: recorder's frame shows them in; every recorder writes them.
-PROBE_LABELS = ("probe_lateral_offset", "probe_heading_error", "probe_gap_ahead", "probe_road_offset")
+#: The ground truth a corpus carries for the linear probe (:mod:`offenc_bench.run.probe`), in result order:
+#: defined here, with the labels that hold it, so the suite schema and the probe both read it from below.
+PROBE_TARGETS = ("lateral_offset", "heading_error", "gap_ahead", "road_offset")
+#: The label arrays that hold those targets, in the units the recorder's frame shows them in; every
+#: recorder writes them.
+PROBE_LABELS = tuple(f"probe_{target}" for target in PROBE_TARGETS)
 
 
 @dataclass

@@ -51,6 +51,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from offenc_bench.data.recording import PROBE_TARGETS  # the corpus's probe targets, in result order
+
 #: Ridge strengths tried by cross-validation (on standardised features, per sample). The largest, 1e4,
 #: is a mean predictor at our feature counts (board-sanity flags a probe that picks it).
 RIDGES: tuple[float, ...] = tuple(10.0**k for k in range(-5, 5))
@@ -61,8 +63,6 @@ SIGNIFICANCE = 2.0
 RESAMPLES = 1000
 CONFIDENCE = 0.95
 BOOTSTRAP_SEED = 0
-#: The ground truth a make-videos corpus carries for the probe, in result order (labels ``probe_<name>``).
-PROBE_TARGETS = ("lateral_offset", "heading_error", "gap_ahead", "road_offset")
 #: The taps probed, in result order (those an encoder returns).
 PROBE_TAPS = ("proj", "fmap")
 RULE = ("ridge regression on standardised features, one ridge strength per target by 5-fold CV on the "

@@ -216,7 +216,7 @@ class ProbeConfig(_Strict):
                                   "supervised reference row (offenc_bench.run.probe_references); 0: no "
                                   "supervised row, the raw-pixel reference alone")
     targets: list[str] | None = Field(None, min_length=1, description="the targets the probe's summary counts "
-                                      "(mean R^2, ridge, warnings); default all of offenc_bench.run.probe.PROBE_TARGETS")
+                                      "(mean R^2, ridge, warnings); default all of offenc_bench.data.recording.PROBE_TARGETS")
     in_domain: str | None = Field(None, description="an in-domain corpus folder (a corpus block with in_domain: "
                                   "true): the same probe on clips of the suite's own env, split by episode; the "
                                   "result's probe is then this one (what the leaderboard reads) and the probe of "
@@ -225,7 +225,7 @@ class ProbeConfig(_Strict):
     @field_validator("targets")
     @classmethod
     def _known_targets(cls, value: list[str] | None) -> list[str] | None:
-        from offenc_bench.run.probe import PROBE_TARGETS
+        from offenc_bench.data.recording import PROBE_TARGETS
 
         if value is not None:
             unknown = [t for t in value if t not in PROBE_TARGETS]
