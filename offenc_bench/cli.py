@@ -94,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
                       help="overrides the suite's resources.gpus")
     plan.add_argument("--gpu-tflops", type=float, default=None,
                       help="effective TFLOP/s of one GPU (default: --calibration's, else "
-                           "offenc_bench.run.plan.GPU_TFLOPS, an assumption)")
+                           "offenc_bench.run.tools.plan.GPU_TFLOPS, an assumption)")
     plan.add_argument("--calibration", type=Path, default=None, metavar="FILE",
                       help="calibration.json that `smoke --out DIR` wrote on the machine to plan for: its measured "
                            "GPU rate and video codec cost replace the assumed ones")
@@ -285,7 +285,7 @@ def _main(argv: Sequence[str] | None) -> int:
         if args.command == "check-plugin":
             return _check_plugin(registry, args)
         if args.command == "plan":
-            from offenc_bench.run.plan_cli import plan_command
+            from offenc_bench.run.tools.plan_cli import plan_command
 
             return plan_command(registry, args, console)
         if args.command == "pretrain":
@@ -297,7 +297,7 @@ def _main(argv: Sequence[str] | None) -> int:
         if args.command == "export-onnx":
             return _export_onnx(registry, args)
         if args.command == "probe-curve":
-            from offenc_bench.run.probe_curve import command as probe_curve_command
+            from offenc_bench.run.probe.curve import command as probe_curve_command
 
             return probe_curve_command(registry, args)
         if args.command == "report":
@@ -411,7 +411,7 @@ def _plugins(registry, as_json: bool) -> int:
 
 
 def _validate(registry, args) -> int:
-    from offenc_bench.run.single_run import check_suite
+    from offenc_bench.run.preflight import check_suite
     from offenc_bench.suite.corpus import block_is_rendered, corpus_dirs
 
     suite = load_suite(args.suite, args.overrides, registry)
@@ -517,7 +517,7 @@ def _smoke(registry, args) -> int:
 
     from offenc_bench.pretrain.loop import resolve_device
     from offenc_bench.run.identity import write_atomic
-    from offenc_bench.run.smoke import smoke, stage_table
+    from offenc_bench.run.tools.smoke import smoke, stage_table
 
     try:
         device = str(resolve_device(args.device))
@@ -538,9 +538,9 @@ def _smoke(registry, args) -> int:
 def _verify(registry, args) -> int:
     from offenc_bench.report.load import ReportError
     from offenc_bench.results.document import process_commit
+    from offenc_bench.run.execution.suite_runner import run_suite
     from offenc_bench.run.identity import write_atomic
-    from offenc_bench.run.suite_runner import run_suite
-    from offenc_bench.run.verify import (
+    from offenc_bench.run.tools.verify import (
         SUITE_RESOURCE,
         compare,
         format_checks,
@@ -661,9 +661,9 @@ def _check_plugin(registry, args) -> int:
 def _run(registry, args) -> int:
     import torch
 
-    from offenc_bench.run.ray_executor import RayClusterError, RayUnavailableError
     from offenc_bench.results.shards import parse_shard
-    from offenc_bench.run.suite_runner import RunsFailedError, run_suite
+    from offenc_bench.run.execution.ray_executor import RayClusterError, RayUnavailableError
+    from offenc_bench.run.execution.suite_runner import RunsFailedError, run_suite
 
     try:
         shard = parse_shard(args.shard) if args.shard is not None else None
@@ -680,7 +680,7 @@ def _run(registry, args) -> int:
     suite = load_suite(args.suite, args.overrides, registry)
     ray = None
     if args.executor == "ray":
-        from offenc_bench.run.ray_executor import RayOptions
+        from offenc_bench.run.execution.ray_executor import RayOptions
 
         if args.max_parallel is not None and args.max_parallel < 1:
             raise UsageError(f"--max-parallel {args.max_parallel}: must be at least 1")

@@ -61,7 +61,13 @@ from offenc_bench.pretrain.checkpoints import CheckpointError, load_pretrained
 from offenc_bench.pretrain.loop import ema_copy, ema_update
 from offenc_bench.pretrain.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
 from offenc_bench.rl.pipeline_choice import choose_by_measurement
-from offenc_bench.rl.resume import ResumeMismatch, global_rng_state, load_state, save_state, set_global_rng_state
+from offenc_bench.rl.resume import (
+    ResumeMismatch,
+    global_rng_state,
+    load_state,
+    save_state,
+    set_global_rng_state,
+)
 from offenc_bench.rl.seeding import env_seed, seed_everything
 from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
 from offenc_bench.suite.routes import (

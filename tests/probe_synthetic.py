@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-from offenc_bench.run.probe import PROBE_TARGETS, ProbeData
+from offenc_bench.run.probe.linear import PROBE_TARGETS, ProbeData
 
 SIZE = 32
 

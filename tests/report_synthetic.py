@@ -107,7 +107,7 @@ def records(skill: float, seed: int) -> list[dict[str, Any]]:
 
 
 def probe(skill: float) -> dict[str, Any]:
-    """A ``probe`` entry shaped like :func:`offenc_bench.run.probe.run_probe` writes it."""
+    """A ``probe`` entry shaped like :func:`offenc_bench.run.probe.linear.run_probe` writes it."""
     return {
         "rule": "synthetic",
         "data": "synthetic",

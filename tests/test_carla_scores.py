@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from offenc_bench.run.carla_scores import global_record, route_record
-from offenc_bench.run.evaluation import EvaluationEpisode
+from offenc_bench.run.scoring.carla_scores import global_record, route_record
+from offenc_bench.run.scoring.evaluation import EvaluationEpisode
 from offenc_bench.suite.routes import load_routes, select_routes
 
 

@@ -156,7 +156,7 @@ def test_our_warnings_print_as_one_line_and_the_hook_is_restored(monkeypatch, ca
     import warnings
 
     import offenc_bench.cli as cli
-    import offenc_bench.run.probe as probe
+    import offenc_bench.run.probe.linear as probe
 
     def fake_main(argv):
         warnings.warn_explicit("probe of encoder x: ridge at the edge", probe.ProbeWarning, probe.__file__, 1)

@@ -22,8 +22,8 @@ from offenc_bench_plugins.envs.highway_recorder import GAP_CAP_FRACTION
 
 from offenc_bench.data import AugmentConfig, UnreadableVideoWarning, make_loader, open_source
 from offenc_bench.data.augment import ClipAugment, apply_colour, centre_box, crop_boxes, crop_mask, draw
-from offenc_bench.data.corpus import CORPUS_VERSION, GAP_CAP, PROBE_LABELS, make_videos
 from offenc_bench.data.clips import NoUsableVideoError, worker_error_message
+from offenc_bench.data.corpus import CORPUS_VERSION, GAP_CAP, PROBE_LABELS, make_videos
 from offenc_bench.data.scan import frame_ranges, good_runs
 from offenc_bench.data.sources import Box, FrameReader, Video
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from offenc_bench.results.diagnostics import collapse_warnings
-from offenc_bench.run.diagnostics import feature_diagnostics
+from offenc_bench.run.probe.diagnostics import feature_diagnostics
 
 VIDEOS = np.repeat(np.arange(10), 20)  # 10 videos of 20 clips
 

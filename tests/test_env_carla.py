@@ -359,7 +359,7 @@ def test_a_suite_on_carla_without_the_package_fails_validation_with_exit_2(tmp_p
     err = capsys.readouterr().err
     assert "carla.yaml:3: env.options: env 'carla' needs the CARLA client package" in err
     from offenc_bench.plugins import get_registry
-    from offenc_bench.run.single_run import check_suite
+    from offenc_bench.run.preflight import check_suite
     from offenc_bench.suite.config import SuiteError, load_suite
 
     registry = get_registry()

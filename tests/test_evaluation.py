@@ -8,7 +8,7 @@ import torch
 
 from offenc_bench.contracts import RewardCoefficients
 from offenc_bench.plugins import get_registry
-from offenc_bench.run.evaluation import run_evaluation
+from offenc_bench.run.scoring.evaluation import run_evaluation
 from offenc_bench.suite.routes import load_routes, resolve_route_file
 
 ROUTES = load_routes(resolve_route_file("routes_training.xml"))

@@ -11,7 +11,8 @@ from offenc_bench.contracts import RewardCoefficients
 from offenc_bench.data.frame_rate import clip_stride, env_frame_interval, frame_stride, source_fps
 from offenc_bench.data.sources import Video, VideoSource
 from offenc_bench.plugins import get_registry
-from offenc_bench.run.single_run import check_suite, plan_suite_pretraining
+from offenc_bench.run.preflight import check_suite
+from offenc_bench.run.pretraining import plan_suite_pretraining
 from offenc_bench.suite.config import SuiteError, load_suite
 
 

@@ -126,5 +126,5 @@ def test_the_stages_stack_with_at_most_two_imports_climbing():
 
 
 def test_the_stage_check_finds_a_climbing_import():
-    graph = {"offenc_bench.data.corpus": {"offenc_bench.run.probe"}, "offenc_bench.run.probe": {"offenc_bench.data"}}
-    assert upward_imports(graph) == [("offenc_bench.data.corpus", "offenc_bench.run.probe")]
+    graph = {"offenc_bench.data.corpus": {"offenc_bench.run.probe.linear"}, "offenc_bench.run.probe.linear": {"offenc_bench.data"}}
+    assert upward_imports(graph) == [("offenc_bench.data.corpus", "offenc_bench.run.probe.linear")]

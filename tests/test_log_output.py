@@ -6,7 +6,7 @@ from __future__ import annotations
 import io
 
 from offenc_bench.console import LOG_WIDTH, log_console
-from offenc_bench.run.suite_runner import _progress
+from offenc_bench.run.execution.suite_runner import _progress
 
 
 def test_a_progress_line_in_a_log_is_written_whole():

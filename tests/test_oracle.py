@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import pytest
 import torch
+from offenc_bench_plugins.encoders import oracle
 
-from offenc_bench.pretrain.loop import pretrain
 from offenc_bench.plugins import get_registry
-from offenc_bench.run.single_run import plan_suite_pretraining, resolve_checkpoints
+from offenc_bench.pretrain.loop import pretrain
+from offenc_bench.run.pretraining import plan_suite_pretraining, resolve_checkpoints
 from offenc_bench.suite.config import load_suite
 from offenc_bench.suite.corpus import ensure_corpus
-from offenc_bench_plugins.encoders import oracle
 
 
 def labelled_batches(size: int = 16, batch: int = 8, seed: int = 0):
@@ -100,7 +100,7 @@ def test_snapshots_and_the_probe_curve_of_a_pretraining(tmp_path):
     from offenc_bench.data.corpus import make_videos
     from offenc_bench.pretrain.checkpoints import read_encoder_checkpoint
     from offenc_bench.pretrain.loop import snapshots
-    from offenc_bench.run.probe_curve import flattened
+    from offenc_bench.run.probe.curve import flattened
 
     make_videos(tmp_path / "c", 0.01, image_size=32, env="highway", video_seconds=5, progress=False)
     common = ["pretrain", "--scheme", "vae", "--data", str(tmp_path / "c"), "--set", "steps=4", "--set",

@@ -9,7 +9,7 @@ import pytest
 
 from offenc_bench.cli import main
 from offenc_bench.plugins import get_registry
-from offenc_bench.run.plan import Machine, Task, _slots, bottleneck, flops_of, plan_suite, schedule
+from offenc_bench.run.tools.plan import Machine, Task, _slots, bottleneck, flops_of, plan_suite, schedule
 from offenc_bench.suite.config import ResourcesConfig, load_suite
 
 SUITE = textwrap.dedent("""\
@@ -77,8 +77,8 @@ def test_plan_measures_each_cell_and_predicts_from_its_parts(tmp_path):
 def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp_path, capsys, monkeypatch):
     path = tmp_path / "suite.yaml"
     path.write_text(SUITE)
-    monkeypatch.setattr("offenc_bench.run.plan_cli.usable_cores", lambda: 2)
-    monkeypatch.setattr("offenc_bench.run.plan_cli.os.getloadavg", lambda: (0.1, 0.1, 0.1))
+    monkeypatch.setattr("offenc_bench.run.tools.plan_cli.usable_cores", lambda: 2)
+    monkeypatch.setattr("offenc_bench.run.tools.plan_cli.os.getloadavg", lambda: (0.1, 0.1, 0.1))
     assert main(["plan", str(path)]) == 0
     out = capsys.readouterr().out
     assert "busy" not in out
@@ -86,7 +86,7 @@ def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp
     assert "predicted wall time:" in out and "measured here: env steps timed" in out
     assert "compute budget: 1000 h" in out and "fits" in out
     # timings taken beside other work are flagged (a busy 2-core machine made a 7-minute run read 3 hours)
-    monkeypatch.setattr("offenc_bench.run.plan_cli.os.getloadavg", lambda: (1.5, 1.5, 1.5))
+    monkeypatch.setattr("offenc_bench.run.tools.plan_cli.os.getloadavg", lambda: (1.5, 1.5, 1.5))
     assert main(["plan", str(path), "--set", "compute_budget.hours=0.0001"]) == 0
     out = capsys.readouterr().out
     assert "does not fit" in out
@@ -98,7 +98,7 @@ def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp
 def test_encoders_are_timed_on_the_runs_own_thread_count(tmp_path, monkeypatch):
     import torch
 
-    from offenc_bench.run import plan
+    from offenc_bench.run.tools import plan
 
     seen: list[int] = []
     real = plan._timed
@@ -150,7 +150,7 @@ PRETRAINED = SUITE.replace(
 
 
 def _calibration(tmp_path, device="cuda:0 (NVIDIA H100 80GB HBM3)", tflops=123.0, decode_ms=2.0):
-    from offenc_bench.run.calibration import Calibration
+    from offenc_bench.run.tools.calibration import Calibration
 
     path = tmp_path / "calibration.json"
     Calibration(device=device, encoder_tflops=tflops, encoder_batch=32, image_size=128, encode_ms_per_frame=1.0,
@@ -159,7 +159,7 @@ def _calibration(tmp_path, device="cuda:0 (NVIDIA H100 80GB HBM3)", tflops=123.0
 
 
 def test_pretraining_counts_decoding_in_its_loader_workers_beside_the_compute(tmp_path):
-    from offenc_bench.run.calibration import read_calibration
+    from offenc_bench.run.tools.calibration import read_calibration
 
     path = tmp_path / "suite.yaml"
     path.write_text(PRETRAINED)
@@ -180,7 +180,7 @@ def test_pretraining_counts_decoding_in_its_loader_workers_beside_the_compute(tm
 
 
 def test_speed_up_names_factors_that_make_the_plan_fit(tmp_path):
-    from offenc_bench.run.plan import speed_up
+    from offenc_bench.run.tools.plan import speed_up
 
     path = tmp_path / "suite.yaml"
     path.write_text(PRETRAINED)
@@ -197,7 +197,7 @@ def test_speed_up_names_factors_that_make_the_plan_fit(tmp_path):
 
 
 def test_plan_reads_a_calibration_and_checks_every_declared_machine(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("offenc_bench.run.plan_cli.os.getloadavg", lambda: (0.1, 0.1, 0.1))
+    monkeypatch.setattr("offenc_bench.run.tools.plan_cli.os.getloadavg", lambda: (0.1, 0.1, 0.1))
     path = tmp_path / "suite.yaml"
     path.write_text(SUITE.replace("compute_budget: {hours: 1000, gpus: 1, cpus: 4}",
                                   "compute_budget:\n  - {hours: 1000, gpus: 1, cpus: 4}\n"

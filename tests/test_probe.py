@@ -7,7 +7,7 @@ import pytest
 import torch
 from probe_synthetic import synthetic_batches, synthetic_probe
 
-from offenc_bench.run.probe import (
+from offenc_bench.run.probe.linear import (
     PROBE_TARGETS,
     RIDGES,
     ProbeWarning,
@@ -112,7 +112,7 @@ def test_a_random_resnet_reads_the_lateral_offset_better_than_the_training_mean(
 
 
 def test_the_supervised_reference_beats_random_features_and_raw_pixels(synthetic):
-    from offenc_bench.run.probe_references import reference_probes
+    from offenc_bench.run.probe.references import reference_probes
 
     references = reference_probes("synthetic", synthetic, width=8, image_size=32, steps=80,
                                   batches=synthetic_batches())
@@ -127,7 +127,7 @@ def test_the_supervised_reference_beats_random_features_and_raw_pixels(synthetic
 
 
 def test_zero_supervised_steps_leave_the_pixel_reference_alone(synthetic):
-    from offenc_bench.run.probe_references import reference_probes
+    from offenc_bench.run.probe.references import reference_probes
 
     def no_batches():
         raise AssertionError("nothing is trained with steps=0")
@@ -355,7 +355,7 @@ def test_the_probe_feeds_the_encoder_on_its_own_device_and_reads_the_features_ba
     be on that device; before, the probe fed it CPU batches and failed after the run had trained."""
     import torch
 
-    from offenc_bench.run.probe import encode
+    from offenc_bench.run.probe.linear import encode
 
     class DeviceCheckingEncoder(torch.nn.Module):
         def __init__(self) -> None:
@@ -398,7 +398,7 @@ def test_paper_entries_named_by_preset_share_one_reference_task():
     from pathlib import Path
 
     from offenc_bench.plugins import get_registry
-    from offenc_bench.run.single_run import reference_group
+    from offenc_bench.run.probe.cached import reference_group
     from offenc_bench.suite.config import load_suite
 
     registry = get_registry()

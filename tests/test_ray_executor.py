@@ -238,7 +238,7 @@ def test_task_devices_and_infrastructure_errors_without_a_cluster():
     import torch
 
     from offenc_bench.rl.env_worker import EnvWorkerError
-    from offenc_bench.run.ray_executor import infrastructure_cause, task_device
+    from offenc_bench.run.execution.ray_executor import infrastructure_cause, task_device
 
     assert task_device("auto", 0) == "cpu" and task_device("cpu", 0.5) == "cpu"
     with pytest.raises(ValueError, match="resources give each task no GPU"):

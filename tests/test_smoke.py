@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from offenc_bench.cli import main
-from offenc_bench.run import smoke
+from offenc_bench.run.tools import smoke
 
 pytestmark = pytest.mark.slow
 
@@ -25,7 +25,7 @@ def test_smoke_on_the_cpu_passes_every_stage_and_names_its_device(tmp_path, caps
     for kind in ("frozen RL random", "frozen RL moco", "frozen RL yolopv2", "end-to-end RL e2e", "control RL state"):
         assert any(n.startswith(kind) for n in names), (kind, names)
     assert all(s["status"] == "ok" and s["device"] == "cpu" and s["seconds"] >= 0 for s in stages)
-    from offenc_bench.run.calibration import read_calibration
+    from offenc_bench.run.tools.calibration import read_calibration
 
     rates = read_calibration(tmp_path / "calibration.json")  # what plan --calibration reads
     assert rates.device == "cpu" and not rates.on_gpu

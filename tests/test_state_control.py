@@ -21,7 +21,8 @@ from offenc_bench.plugins import get_registry
 from offenc_bench.report.aggregate import improvement
 from offenc_bench.report.build import Settings, build_report
 from offenc_bench.rl.vecenv import EncodedVecEnv
-from offenc_bench.run.single_run import check_suite, probe_shapes, reduced_shape
+from offenc_bench.run.components import probe_shapes, reduced_shape
+from offenc_bench.run.preflight import check_suite
 from offenc_bench.run.taps import check_taps
 from offenc_bench.suite.config import SuiteError, load_suite
 from offenc_bench.suite.routes import select_routes

@@ -15,7 +15,7 @@ from offenc_bench.plugins import get_registry
 from offenc_bench.report.aggregate import probe_tap
 from offenc_bench.report.build import Settings, build_report
 from offenc_bench.run.identity import run_id
-from offenc_bench.run.single_run import check_suite
+from offenc_bench.run.preflight import check_suite
 from offenc_bench.run.taps import check_taps, pooling_of_fmap
 from offenc_bench.suite.config import SuiteError, load_suite
 

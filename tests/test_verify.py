@@ -8,7 +8,7 @@ import json
 import pytest
 
 from offenc_bench.cli import main
-from offenc_bench.run.verify import (
+from offenc_bench.run.tools.verify import (
     REFERENCE_RESOURCE,
     SUITE_RESOURCE,
     TOLERANCES,

@@ -65,7 +65,14 @@ from typing import Any
 
 import numpy as np
 
-from offenc_bench.data.recording import GAP_CAP, PROBE_LABELS, CorpusRecorder, FrameRecord, InDomain, VideoPlan
+from offenc_bench.data.recording import (
+    GAP_CAP,
+    PROBE_LABELS,
+    CorpusRecorder,
+    FrameRecord,
+    InDomain,
+    VideoPlan,
+)
 from offenc_bench.data.sources import CORPUS_FORMAT
 
 #: 2: the autopilot weaves, lapses, follows traffic and warms up; probe labels in image units; val 1 in 4.
@@ -431,7 +438,7 @@ def make_videos(
             "lane": "int8 (N,) 0 = rightmost",
             **{key: f"float32 (N,) {text}" for key, (_, text) in recorder.probe_units.items()},
         },
-        # The unit of each probe target (offenc_bench.run.probe reads it into its results).
+        # The unit of each probe target (offenc_bench.run.probe.linear reads it into its results).
         "probe_units": {key.removeprefix("probe_"): unit for key, (unit, _) in recorder.probe_units.items()},
         "appearance_note": recorder.appearance_note if in_domain is None else "in-domain: every video is an "
                            "episode of the RL env in its own look, camera and options, on the suite's routes",

@@ -26,7 +26,7 @@ import numpy as np
 #: ``gap_ahead`` is capped here (m): about the farthest the camera sees ahead.
 GAP_CAP = 30.0
 
-#: The ground truth a corpus carries for the linear probe (:mod:`offenc_bench.run.probe`), in result order:
+#: The ground truth a corpus carries for the linear probe (:mod:`offenc_bench.run.probe.linear`), in result order:
 #: defined here, with the labels that hold it, so the suite schema and the probe both read it from below.
 PROBE_TARGETS = ("lateral_offset", "heading_error", "gap_ahead", "road_offset")
 #: The label arrays that hold those targets, in the units the recorder's frame shows them in; every

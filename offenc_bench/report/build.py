@@ -16,6 +16,7 @@ from offenc_bench.report.aggregate import (
     pairwise_head_improvements,
     pairwise_improvements,
 )
+from offenc_bench.report.diagnostics_table import diagnostics_rows
 from offenc_bench.report.figures import Figure, write_figures
 from offenc_bench.report.html import to_html
 from offenc_bench.report.load import (
@@ -26,7 +27,6 @@ from offenc_bench.report.load import (
     load_runs,
     read_result,
 )
-from offenc_bench.report.diagnostics_table import diagnostics_rows
 from offenc_bench.report.probe_table import probe_rows, probe_units
 from offenc_bench.report.resolution import resolution_rows
 from offenc_bench.report.tables import (

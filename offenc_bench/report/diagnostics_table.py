@@ -1,5 +1,5 @@
 """The feature-diagnostics table: each checkpoint's features on the probe's clips, beside an untrained
-backbone's (:mod:`offenc_bench.run.diagnostics`).
+backbone's (:mod:`offenc_bench.run.probe.diagnostics`).
 
 A row is one suite x probe clips (in-domain, transfer) x encoder x feature tap: the share of the
 standardised variance between videos, the participation ratio (effective dimensions), the top principal

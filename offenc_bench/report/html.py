@@ -13,8 +13,8 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from offenc_bench.report.figures import Figure
 from offenc_bench.report.diagnostics_table import diagnostics_html
+from offenc_bench.report.figures import Figure
 from offenc_bench.report.probe_table import probe_html
 from offenc_bench.report.resolution import needed_text, resolution_caption
 from offenc_bench.report.tables import (

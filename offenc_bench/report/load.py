@@ -26,8 +26,8 @@ from typing import Any
 
 from offenc_bench.report.stats import METRICS, last_window_means, run_window
 from offenc_bench.results.document import check_document
-from offenc_bench.results.schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, Scores
 from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE
+from offenc_bench.results.schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, Scores
 
 #: The ``result.json`` schema versions this report reads (those :mod:`offenc_bench.results.schema` reads).
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset(READABLE_VERSIONS)

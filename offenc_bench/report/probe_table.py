@@ -1,6 +1,6 @@
 """The linear-probe table: each encoder's held-out R^2 per feature tap and target with its bootstrap
 interval, between the two reference rows of the same clips (the backbone trained on the targets above,
-raw pixels below; :mod:`offenc_bench.run.probe_references`).
+raw pixels below; :mod:`offenc_bench.run.probe.references`).
 
 A probe belongs to an encoder, not to a head: every run of a frozen encoder carries the same one (the
 harness caches it), so a row is one suite x encoder x tap. Where an encoder's runs carry different probes

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from offenc_bench.report.aggregate import Entry, Interval, Settings, rules
-from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
 from offenc_bench.report.diagnostics_table import diagnostics_markdown
+from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
 from offenc_bench.report.probe_table import probe_markdown
 from offenc_bench.report.resolution import needed_text, resolution_caption
 

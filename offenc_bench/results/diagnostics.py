@@ -1,5 +1,5 @@
 """The collapse rule of the feature diagnostics a result's probe carries (computed by
-:mod:`offenc_bench.run.diagnostics`; read by the report): a rule of the record, so it lives here, below both."""
+:mod:`offenc_bench.run.probe.diagnostics`; read by the report): a rule of the record, so it lives here, below both."""
 
 from __future__ import annotations
 

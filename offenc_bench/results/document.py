@@ -15,10 +15,10 @@
   training episode, in order;
 * ``summary``: the last-``window`` episode means the leaderboard aggregates (the rule is written in);
 * ``records``: CARLA leaderboard 1.0 route records of the evaluation episodes driven by the final
-  policy (:mod:`offenc_bench.run.carla_scores`), and ``evaluation``: their settings, rule, per-episode event
+  policy (:mod:`offenc_bench.run.scoring.carla_scores`), and ``evaluation``: their settings, rule, per-episode event
   logs and the leaderboard 1.0 global record (mean scores and their sample std dev, infractions per km);
 * ``probe``: with a suite ``probe:`` block, the encoder's held-out linear-probe R^2 per feature tap and
-  target (lateral offset, heading error, gap ahead; see :mod:`offenc_bench.run.probe`), else null.
+  target (lateral offset, heading error, gap ahead; see :mod:`offenc_bench.run.probe.linear`), else null.
 
 Results of schema version 1 (no records, no digest) are still read.
 """
@@ -40,7 +40,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from offenc_bench.contracts import EpisodeRecord
-from offenc_bench.results.summary import LAST_WINDOW, last_window_means, run_window
+from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE, write_atomic, write_json_atomic
 from offenc_bench.results.schema import (
     READABLE_VERSIONS,
     SCHEMA_VERSION,
@@ -48,7 +48,7 @@ from offenc_bench.results.schema import (
     ResultDocument,
     canonical_digest,
 )
-from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE, write_atomic, write_json_atomic
+from offenc_bench.results.summary import LAST_WINDOW, last_window_means, run_window
 
 CURVE_FIELDS = tuple(Episode.model_fields)  # curves.csv columns: the schema's episode fields, in order
 _PACKAGES = ("offenc-bench", "torch", "rsl-rl-lib", "gymnasium", "highway-env", "pybullet", "numpy", "onnxruntime")

@@ -55,7 +55,7 @@ class Scores(_Closed):
 
 
 class RouteRecord(_Closed):
-    """A CARLA leaderboard 1.0 route record (see :mod:`offenc_bench.run.carla_scores`)."""
+    """A CARLA leaderboard 1.0 route record (see :mod:`offenc_bench.run.scoring.carla_scores`)."""
 
     index: int = Field(ge=0)
     route_id: str = Field(pattern=r"^RouteScenario_")

@@ -38,7 +38,13 @@ from tensordict import TensorDict
 
 from offenc_bench.contracts import CLIP_FRAMES, OBSERVATIONS, EpisodeRecord, HeadSpec
 from offenc_bench.rl.env_worker import EnvWorker, fork_available
-from offenc_bench.rl.resume import RESUME_VERSION, ResumeMismatch, generator_state, restore_generator, stack_digest
+from offenc_bench.rl.resume import (
+    RESUME_VERSION,
+    ResumeMismatch,
+    generator_state,
+    restore_generator,
+    stack_digest,
+)
 
 #: ``pipeline`` values: everything in this process, or two groups of envs side by side (rl/env_worker.py).
 PIPELINES = ("sequential", "overlapped")

@@ -213,7 +213,7 @@ class ProbeConfig(_Strict):
     data: str = Field(description="make-videos corpus folder (relative to the suite file)")
     clips: int = Field(256, ge=16, le=100_000, description="training clips; a quarter as many held out")
     supervised_steps: int = Field(600, ge=0, le=100_000, description="training steps (32 clips each) of the "
-                                  "supervised reference row (offenc_bench.run.probe_references); 0: no "
+                                  "supervised reference row (offenc_bench.run.probe.references); 0: no "
                                   "supervised row, the raw-pixel reference alone")
     targets: list[str] | None = Field(None, min_length=1, description="the targets the probe's summary counts "
                                       "(mean R^2, ridge, warnings); default all of offenc_bench.data.recording.PROBE_TARGETS")

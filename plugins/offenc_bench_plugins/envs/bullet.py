@@ -86,7 +86,14 @@ from typing import Any
 import numpy as np
 
 from offenc_bench import EnvSpec, RewardCoefficients, hookimpl
-from offenc_bench.plugin_utils import Option, Route, choice_option, int_option, number_option, validate_options
+from offenc_bench.plugin_utils import (
+    Option,
+    Route,
+    choice_option,
+    int_option,
+    number_option,
+    validate_options,
+)
 from offenc_bench_plugins.envs.bullet_look import Appearance, sample_appearance
 from offenc_bench_plugins.envs.bullet_render import BulletRenderer, CarPose, resolve_renderer
 from offenc_bench_plugins.envs.bullet_scene import RouteScene, SceneBuilder

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import functools
 import math
-from pathlib import Path
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np

@@ -31,7 +31,7 @@ The model (every number it uses is printed as its basis):
   (their sum without workers); the probe decodes its clips in the run.
 
 The video codec's cost (ms per frame encoded, per clip decoded) and the GPU's FLOP rate are read from a
-calibration (:mod:`offenc_bench.run.calibration`: ``smoke --out DIR`` measures them on the machine it
+calibration (:mod:`offenc_bench.run.tools.calibration`: ``smoke --out DIR`` measures them on the machine it
 checks) where one is given; without one the codec is timed here on a synthetic video and the GPU's rate
 is assumed. ``plan`` prints which numbers are measured and which assumed.
 
@@ -57,17 +57,12 @@ import torch
 from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS
 from offenc_bench.data.frame_rate import env_frame_interval
 from offenc_bench.plugins import PluginRegistry
-from offenc_bench.run.resources import run_resources
 from offenc_bench.pretrain.loop import LoopConfig
-from offenc_bench.run.calibration import flops_of  # noqa: F401 - part of plan's API
-from offenc_bench.run.single_run import (
-    build_encoder,
-    make_env_factory,
-    pretrain_loader_workers,
-    probe_shapes,
-    reduced_shape,
-    reference_width,
-)
+from offenc_bench.run.components import build_encoder, make_env_factory, probe_shapes, reduced_shape
+from offenc_bench.run.execution.resources import run_resources
+from offenc_bench.run.pretraining import pretrain_loader_workers
+from offenc_bench.run.probe.cached import reference_width
+from offenc_bench.run.tools.calibration import flops_of  # noqa: F401 - part of plan's API
 from offenc_bench.suite.config import ResourcesConfig, RunSpec, Suite
 
 #: Assumed effective GPU throughput (TFLOP/s) where no GPU was measured (``smoke`` measures it:
@@ -279,14 +274,14 @@ class Measurer:
         calibration's numbers scaled by the pixels, else timed here."""
         if image_size not in self.codec_cache:
             if self.calibration is not None:
-                from offenc_bench.run.calibration import PAPER_IMAGE_SIZE
+                from offenc_bench.run.tools.calibration import PAPER_IMAGE_SIZE
 
                 scale = (image_size / PAPER_IMAGE_SIZE) ** 2
                 self.codec_cache[image_size] = (
                     self.calibration.encode_ms_per_frame * scale / 1e3, self.calibration.decode_ms_per_clip * scale / 1e3,
                     f"measured by smoke on {self.calibration.host}" + (f", scaled to {image_size} px" if scale != 1 else ""))
             else:
-                from offenc_bench.run.calibration import codec_cost
+                from offenc_bench.run.tools.calibration import codec_cost
 
                 self._say(f"timing the video codec at {image_size} px ...")
                 encode_ms, decode_ms = codec_cost(image_size)
@@ -311,7 +306,7 @@ def _head_gflop(registry: PluginRegistry, spec: RunSpec, shapes: dict) -> float:
 def _eval_steps(spec: RunSpec, interval: float) -> int:
     """Evaluation env steps: ``max_steps`` per drive, or (unset) the route's length at the env's ``speed``
     option (8 m/s unless set), capped like the evaluation itself."""
-    from offenc_bench.run.evaluation import UNLIMITED_STEPS
+    from offenc_bench.run.scoring.evaluation import UNLIMITED_STEPS
 
     speed = float(spec.env.options.get("speed", 8.0))
     per_route = [spec.evaluation.max_steps or min(UNLIMITED_STEPS, math.ceil(r.length / (speed * interval)))
@@ -329,7 +324,7 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
                cpus: float | None = None, gpus: float | None = None, console: Any = None,
                calibration: Any = None, measurer: Measurer | None = None) -> SuitePlan:
     """Predict ``suite``'s wall time on ``machine`` (see the module docstring for the model); ``calibration``
-    (a :class:`~offenc_bench.run.calibration.Calibration`) gives the measured video codec's cost; a
+    (a :class:`~offenc_bench.run.tools.calibration.Calibration`) gives the measured video codec's cost; a
     ``measurer`` of an earlier plan of this suite is reused (nothing is timed twice)."""
     from offenc_bench.run.identity import run_id
 
@@ -425,7 +420,7 @@ def plan_suite(suite: Suite, registry: PluginRegistry, machine: Machine, runs: I
 def _probe_costs(suite: Suite, registry: PluginRegistry, plans: list[RunPlan], measurer: Measurer,
                  cpu_rate: float, resources: ResourcesConfig, machine: Machine) -> list[tuple[str, float, str]]:
     """Each entry's probe and each reference group's rows, added to the first run that computes them."""
-    from offenc_bench.run.probe_references import SUPERVISED_BATCH, SUPERVISED_STEPS
+    from offenc_bench.run.probe.references import SUPERVISED_BATCH, SUPERVISED_STEPS
 
     rate = (machine.gpu_tflops * 1e12 * resources.gpus if resources.gpus > 0 else cpu_rate)
     probes: dict[str, list] = {}  # entry -> [seconds in all, runs that probe, basis]

@@ -46,7 +46,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from offenc_bench.run.evaluation import EvaluationEpisode
+from offenc_bench.run.scoring.evaluation import EvaluationEpisode
 
 #: Penalty factor per collision, by what was hit (leaderboard 1.0).
 COLLISION_PENALTY = {"collisions_pedestrian": 0.50, "collisions_vehicle": 0.60, "collisions_layout": 0.65}

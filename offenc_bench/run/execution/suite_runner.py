@@ -25,14 +25,16 @@ from offenc_bench.contracts import EpisodeRecord
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results.document import load_result, process_commit
 from offenc_bench.results.shards import shard_slice, write_shard_file
+from offenc_bench.run.execution.resources import torch_threads
 from offenc_bench.run.identity import MANIFEST_FILE, is_finished, run_dir, run_id, write_atomic
-from offenc_bench.run.resources import torch_threads
-from offenc_bench.run.single_run import check_suite, execute_run, plan_suite_pretraining, prepare_checkpoints
+from offenc_bench.run.preflight import check_suite
+from offenc_bench.run.pretraining import plan_suite_pretraining, prepare_checkpoints
+from offenc_bench.run.single_run import execute_run
 from offenc_bench.suite.config import RunSpec, Suite
 from offenc_bench.suite.corpus import ensure_corpus
 
 if TYPE_CHECKING:
-    from offenc_bench.run.ray_executor import RayOptions
+    from offenc_bench.run.execution.ray_executor import RayOptions
 
 LEADERBOARD_FILE = "leaderboard.md"
 #: Where ``run`` writes the full report (what ``offenc-bench report`` makes of the suite's runs).
@@ -99,12 +101,12 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     Finished runs (their ``result.json`` exists) are skipped, so an interrupted suite resumes where it
     stopped. A ``corpus:`` block is rendered first unless it exists. Encoders with a ``pretrain`` block
     are pretrained next into ``out/checkpoints`` unless cached there (see
-    :func:`~offenc_bench.run.single_run.prepare_checkpoints`). At the end the leaderboard is printed and
+    :func:`~offenc_bench.run.pretraining.prepare_checkpoints`). At the end the leaderboard is printed and
     written to ``out/leaderboard.md``, the run ids to ``out/<suite>/runs.txt`` and the report of these
     runs (not of older runs left in the folder) to ``out/report``. With ``shard=(I, N)`` only the I-th of
     N round-robin slices of the runs is run (:mod:`offenc_bench.results.shards`), with the checkpoints it needs,
     and ``out/<suite>/shard-I-of-N.json`` replaces ``runs.txt``. With ``ray`` every pretraining and run
-    is a Ray task (:mod:`offenc_bench.run.ray_executor`); runs that fail there are reported and raise
+    is a Ray task (:mod:`offenc_bench.run.execution.ray_executor`); runs that fail there are reported and raise
     :class:`RunsFailedError` after the others have finished and the table is written. ``threads`` is
     what ``--threads`` set (the caller set it); without it the suite's ``resources.cpus`` sets torch's
     threads for the local executor.
@@ -115,7 +117,7 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
         if ray is None:
             ensure_corpus(suite, console)  # before planning: the pretrain and probe blocks read it
         else:  # one Ray for the corpus's videos (parallel tasks) and then the runs
-            from offenc_bench.run.ray_executor import ray_session
+            from offenc_bench.run.execution.ray_executor import ray_session
 
             session = stack.enter_context(ray_session(ray))
             ensure_corpus(suite, console, render_many=session.render_videos, render_parallel=session.parallel)
@@ -137,7 +139,7 @@ def _run_planned(suite: Suite, registry: PluginRegistry, out: Path, device: str,
     if ray is None:
         runs, results = _run_local(suite, registry, out, device, console, plans, positions, shard, threads)
     else:
-        from offenc_bench.run.ray_executor import run_on_ray
+        from offenc_bench.run.execution.ray_executor import run_on_ray
 
         runs, results, failures = run_on_ray(suite, registry, out, plans, device, console, ray, positions)
     _finish(suite, out, runs, console, shard, total)

@@ -48,7 +48,7 @@ def probe_curve(
     diagnostics ``<tap>.between_video_share``, ``<tap>.participation_ratio``, ``<tap>.top_component_share``."""
     from offenc_bench.pretrain.checkpoints import read_encoder_checkpoint
     from offenc_bench.results.probe_values import probe_values
-    from offenc_bench.run.probe import load_probe_data, run_probe
+    from offenc_bench.run.probe.linear import load_probe_data, run_probe
 
     meta = read_encoder_checkpoint(checkpoint)
     spec = registry.get("encoder", meta["scheme"])

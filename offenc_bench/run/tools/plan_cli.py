@@ -1,4 +1,4 @@
-"""``offenc-bench plan``: print :func:`offenc_bench.run.plan.plan_suite`'s prediction with its basis."""
+"""``offenc-bench plan``: print :func:`offenc_bench.run.tools.plan.plan_suite`'s prediction with its basis."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from offenc_bench.plugins import PluginRegistry
-from offenc_bench.run.plan import GPU_TFLOPS, Machine, bottleneck, hours, plan_suite, speed_up
+from offenc_bench.run.tools.plan import GPU_TFLOPS, Machine, bottleneck, hours, plan_suite, speed_up
 from offenc_bench.suite.config import load_suite
 from offenc_bench.usage import UsageError
 
@@ -92,7 +92,7 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     suite = load_suite(args.suite, args.overrides, registry)
     calibration = None
     if getattr(args, "calibration", None) is not None:
-        from offenc_bench.run.calibration import CalibrationError, read_calibration
+        from offenc_bench.run.tools.calibration import CalibrationError, read_calibration
 
         try:
             calibration = read_calibration(args.calibration)
@@ -104,7 +104,7 @@ def plan_command(registry: PluginRegistry, args: Any, console: Console) -> int:
     if busy is not None:
         out.print(f"[yellow]{busy}[/]", highlight=False)
     if calibration is not None:
-        from offenc_bench.run.calibration import describe
+        from offenc_bench.run.tools.calibration import describe
 
         facts = describe(calibration)
         out.print(f"calibration {args.calibration}: encoder {facts['encoder']}; video {facts['codec']}; "

@@ -35,7 +35,7 @@ Rules (written into the result):
   R^2 ~ 0 says nothing about the features), at the smallest the grid may stop short of the best one.
 
 A probe table means something only between two reference rows computed on the same clips
-(:mod:`offenc_bench.run.probe_references`): raw pixels (below) and a 3D-ResNet18 of the encoder's width
+(:mod:`offenc_bench.run.probe.references`): raw pixels (below) and a 3D-ResNet18 of the encoder's width
 (plain: no preset) trained on the targets themselves (above).
 """
 
@@ -389,9 +389,9 @@ def probe_entry(data: str | Path, probe: ProbeData, scores: Mapping[str, Any]) -
 
 def clip_diagnostics(train_x: Mapping[str, np.ndarray], test_x: Mapping[str, np.ndarray],
                      probe: ProbeData) -> dict[str, Any]:
-    """The feature diagnostics (:mod:`offenc_bench.run.diagnostics`) of every tap of an encoder's probe
+    """The feature diagnostics (:mod:`offenc_bench.run.probe.diagnostics`) of every tap of an encoder's probe
     features on ``probe``'s train and val clips together."""
-    from offenc_bench.run.diagnostics import tap_diagnostics
+    from offenc_bench.run.probe.diagnostics import tap_diagnostics
 
     n, m = len(probe.train_y), len(probe.test_y)
     return tap_diagnostics({k: np.concatenate([train_x[k][:n], test_x[k][:m]]) for k in train_x},
@@ -413,7 +413,7 @@ def run_probe(
     counts, the bootstrap settings and per tap and target the held-out R^2 (``r2``, with the largest
     chosen ``ridge`` per tap), its interval (``ci``), the chosen strengths (``ridges``) and those at an end
     of the grid (``ridge_at_edge``); and ``diagnostics``, per tap the encoder returns, the feature
-    diagnostics of :mod:`offenc_bench.run.diagnostics` on the same clips (train and val together).
+    diagnostics of :mod:`offenc_bench.run.probe.diagnostics` on the same clips (train and val together).
     """
     probe = probe or load_probe_data(data, clips, image_size, frame_interval)
     train_x, test_x = encode(encoder, probe.train_clips), encode(encoder, probe.test_clips)

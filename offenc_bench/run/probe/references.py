@@ -1,7 +1,7 @@
 """The linear probe's two reference rows: what the clips show to a linear read-out, and what the backbone
 can learn of the targets at all.
 
-A probe R^2 means something only between two rows computed with the same probe (:mod:`offenc_bench.run.probe`)
+A probe R^2 means something only between two rows computed with the same probe (:mod:`offenc_bench.run.probe.linear`)
 on the same clips:
 
 * ``pixels`` (the floor any encoder should clear): the 4-frame clip itself, area-averaged to
@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 from offenc_bench.locking import exclusive
-from offenc_bench.run.probe import (
+from offenc_bench.run.probe.linear import (
     PROBE_TARGETS,
     RULE,
     ProbeData,

@@ -4,7 +4,7 @@ CPU's cost of encoding and decoding the corpus's video.
 ``smoke`` measures them on the machine it checks (``--out DIR`` keeps them as ``DIR/calibration.json``),
 so ``plan SUITE --calibration DIR/calibration.json`` predicts a GPU node's times from that node's own
 numbers instead of assumed ones. ``plan`` without a file times the video codec here (a second or two) and
-assumes the GPU's rate (:data:`offenc_bench.run.plan.GPU_TFLOPS`), and says which numbers are which.
+assumes the GPU's rate (:data:`offenc_bench.run.tools.plan.GPU_TFLOPS`), and says which numbers are which.
 """
 
 from __future__ import annotations

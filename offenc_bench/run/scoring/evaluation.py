@@ -7,7 +7,7 @@ suite says ``start: random`` (the training spawn), until a collision ends it, th
 is the same for every entry with the same run seed (evaluation env seeds are fixed by the run seed, apart
 from the training seeds), so entries are compared on the same scenarios.
 
-Each episode becomes one CARLA leaderboard 1.0 route record (:mod:`offenc_bench.run.carla_scores`).
+Each episode becomes one CARLA leaderboard 1.0 route record (:mod:`offenc_bench.run.scoring.carla_scores`).
 """
 
 from __future__ import annotations

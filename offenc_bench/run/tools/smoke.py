@@ -6,7 +6,7 @@ end-to-end run, evaluates them, probes them and builds the report, each stage ti
 device it ran on. Exit 0 only when every stage passed; a stage that fails prints its error in one line and
 the stages that need it are skipped. Sizes are tiny (32 px, width 8, a few steps), so it says whether
 the code runs on the device, not how fast or how well. Its last stage measures what ``plan`` needs to
-predict this machine's times (:mod:`offenc_bench.run.calibration`): the encoder's FLOP rate on the device
+predict this machine's times (:mod:`offenc_bench.run.tools.calibration`): the encoder's FLOP rate on the device
 at the paper's size and the video codec's cost, kept as ``calibration.json`` with ``--out``.
 """
 
@@ -97,12 +97,9 @@ def smoke(registry: PluginRegistry, device: str, out: Path | None = None,
 def _smoke(registry: PluginRegistry, device: str, out: Path, console: Console) -> list[Stage]:
     from offenc_bench.report.build import build_report
     from offenc_bench.run.identity import run_dir, run_id
-    from offenc_bench.run.single_run import (
-        execute_run,
-        plan_suite_pretraining,
-        prepare_probe_references,
-        resolve_checkpoints,
-    )
+    from offenc_bench.run.pretraining import plan_suite_pretraining, resolve_checkpoints
+    from offenc_bench.run.probe.cached import prepare_probe_references
+    from offenc_bench.run.single_run import execute_run
     from offenc_bench.suite.config import load_suite
     from offenc_bench.suite.corpus import ensure_corpus
 
@@ -160,7 +157,7 @@ def _smoke(registry: PluginRegistry, device: str, out: Path, console: Console) -
             console.print(f"smoke: {run_id(spec)} done", highlight=False)
     if finished:
         stage("report", lambda: build_report(finished, out / "report"))
-    from offenc_bench.run.calibration import CALIBRATION_FILE, calibrate
+    from offenc_bench.run.tools.calibration import CALIBRATION_FILE, calibrate
 
     # the rates plan reads (plan SUITE --calibration DIR/calibration.json): measured, not assumed
     stage("calibration (encoder rate, video codec)", lambda: calibrate(device, shown).write(out / CALIBRATION_FILE))

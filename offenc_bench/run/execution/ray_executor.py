@@ -47,9 +47,9 @@ from offenc_bench.plugins import PluginRegistry
 from offenc_bench.pretrain.loop import PretrainPlan
 from offenc_bench.results.atomic import write_bytes_atomic
 from offenc_bench.results.document import load_result, process_commit
+from offenc_bench.run.execution.resources import run_resources, torch_threads
 from offenc_bench.run.identity import RESULT_FILE, is_finished, run_dir, run_id
-from offenc_bench.run.resources import run_resources, torch_threads
-from offenc_bench.run.single_run import PendingPretraining, resolve_checkpoints
+from offenc_bench.run.pretraining import PendingPretraining, resolve_checkpoints
 from offenc_bench.suite.config import ResourcesConfig, RunSpec, Suite
 
 #: How often (seconds) a worker posts its progress and the driver redraws.
@@ -235,7 +235,7 @@ def references_task(spec: RunSpec, device: str, out: str, mode: str, commit: str
     """The probe's reference rows for ``spec``'s group of runs, once, on the runs' device; in ``driver``
     mode their cache files."""
     from offenc_bench.plugins import get_registry
-    from offenc_bench.run.single_run import PROBE_DIR, prepare_probe_references
+    from offenc_bench.run.probe.cached import PROBE_DIR, prepare_probe_references
 
     _worker_setup(commit, resources)
     target = Path(out) if mode == "shared" else _scratch(out, "out")
@@ -251,7 +251,8 @@ def run_task(spec: RunSpec, checkpoint: dict[str, bytes] | str | None, reference
              board: Any) -> dict[str, bytes] | None:
     """Train one run; in ``driver`` mode return its run folder's files (relative path -> bytes)."""
     from offenc_bench.plugins import get_registry
-    from offenc_bench.run.single_run import PROBE_DIR, execute_run
+    from offenc_bench.run.probe.cached import PROBE_DIR
+    from offenc_bench.run.single_run import execute_run
 
     _worker_setup(commit, resources)
     target = Path(out) if mode == "shared" else _scratch(out, "out")
@@ -489,7 +490,7 @@ def _drive(ray: Any, out: Path, device: str, console: Console, options: RayOptio
            resources: ResourcesConfig, runs: list[RunSpec], jobs: list[PendingPretraining],
            chosen: list[int], registry: PluginRegistry) -> tuple[list[dict], list[RunFailure]]:
     """Submit the pretrainings, the probe references and the runs; collect them as they finish."""
-    from offenc_bench.run.single_run import PROBE_DIR, reference_group
+    from offenc_bench.run.probe.cached import PROBE_DIR, reference_group
 
     commit = process_commit()
     mode, out_text = options.results, str(out)
