@@ -447,7 +447,7 @@ def _pretrain_inputs(spec, overrides: list[str], steps: int | None) -> tuple[dic
     Loop and scheme names go to the settings; ``encoder.KEY`` and every other name to the encoder,
     whose ``build`` rejects what it does not know.
     """
-    from offenc_bench.pretrain.loop import LOOP_FIELDS
+    from offenc_bench.pretrain.config import LOOP_FIELDS
 
     values = apply_overrides({}, parse_overrides(overrides))
     encoder = values.pop("encoder", {})
@@ -464,7 +464,8 @@ def _pretrain_inputs(spec, overrides: list[str], steps: int | None) -> tuple[dic
 def _pretrain(registry, args) -> int:
     import torch
 
-    from offenc_bench.pretrain.loop import LOOP_FIELDS, OptionError, plan_pretraining, run_plan
+    from offenc_bench.pretrain.config import LOOP_FIELDS, OptionError
+    from offenc_bench.pretrain.plan import plan_pretraining, run_plan
 
     schemes = [n for n in registry.names("encoder") if registry.get("encoder", n).pretrain is not None]
     if args.scheme not in schemes:
@@ -669,7 +670,8 @@ def _run(registry, args) -> int:
         shard = parse_shard(args.shard) if args.shard is not None else None
     except ValueError as err:
         raise UsageError(str(err)) from None
-    from offenc_bench.pretrain.loop import OptionError, resolve_device
+    from offenc_bench.pretrain.config import OptionError
+    from offenc_bench.pretrain.loop import resolve_device
 
     try:
         device = str(resolve_device(args.device))

@@ -58,7 +58,7 @@ from offenc_bench.options import (
     validate_options,
 )
 from offenc_bench.pretrain.checkpoints import CheckpointError, load_pretrained
-from offenc_bench.pretrain.loop import ema_copy, ema_update
+from offenc_bench.pretrain.ema import ema_copy, ema_update
 from offenc_bench.pretrain.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
 from offenc_bench.rl.pipeline_choice import choose_by_measurement
 from offenc_bench.rl.resume import (

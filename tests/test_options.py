@@ -111,7 +111,7 @@ def test_every_encoder_refuses_options_in_the_one_wording(name, bad):
     ("dpc", {"temperature": -1}), ("yolopv2", {"neck_channels": 1}),
 ])
 def test_every_pretraining_scheme_refuses_options_in_the_one_wording(name, bad):
-    from offenc_bench.pretrain.loop import resolve_scheme_options
+    from offenc_bench.pretrain.config import resolve_scheme_options
 
     spec = get_registry().get("encoder", name)
     module = __import__(spec.build.__module__, fromlist=["resolve_scheme_options"])

@@ -28,15 +28,8 @@ from offenc_bench.pretrain.checkpoints import (
     resume_step,
     save_atomic,
 )
-from offenc_bench.pretrain.loop import (
-    LOOP_FIELDS,
-    LoopConfig,
-    OptionError,
-    loader_seed,
-    lr_at,
-    pretrain,
-    split_settings,
-)
+from offenc_bench.pretrain.config import LOOP_FIELDS, LoopConfig, OptionError, split_settings
+from offenc_bench.pretrain.loop import loader_seed, lr_at, pretrain
 
 TINY = {"width": 8}
 

@@ -18,7 +18,8 @@ from synthetic_video import blob_batch, blob_batches
 
 from offenc_bench.plugins import get_registry
 from offenc_bench.pretrain.checkpoints import CheckpointError, read_encoder_checkpoint
-from offenc_bench.pretrain.loop import OptionError, pretrain, resolve_scheme_options
+from offenc_bench.pretrain.config import OptionError, resolve_scheme_options
+from offenc_bench.pretrain.loop import pretrain
 
 SCHEMES = ("moco", "byol", "vae")
 TINY = {"width": 8}

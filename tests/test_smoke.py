@@ -35,7 +35,7 @@ def test_smoke_on_the_cpu_passes_every_stage_and_names_its_device(tmp_path, caps
 
 
 def test_a_failing_stage_fails_smoke_and_skips_the_stages_that_need_it(tmp_path, monkeypatch, capsys):
-    import offenc_bench.pretrain.loop as loop
+    import offenc_bench.pretrain.plan as loop
 
     monkeypatch.setattr(smoke, "SCHEMES", ("vae",))
 

@@ -17,24 +17,21 @@ written atomically and loaded with ``weights_only=True``.
 Resume: a run that stopped (crash, Ctrl-C, pre-emption) restarts from its last resume state and
 continues the same curve: the same LR schedule position, optimizer moments, EMA target, queue, RNG
 states and loss history. The batch iterator is the caller's: to reproduce an uninterrupted run exactly
-it must yield what the uninterrupted one would have from that step on (:func:`pretrain_from_data`
+it must yield what the uninterrupted one would have from that step on (:func:`~offenc_bench.pretrain.plan.pretrain_from_data`
 reseeds the data loader from the step instead, so no clip is replayed). A state or checkpoint written by
 another configuration is refused, never mixed in.
 
-:data:`LOOP_FIELDS` documents every loop and data option with its default.
+:data:`offenc_bench.pretrain.config.LOOP_FIELDS` documents every loop and data option with its default; the
+loop's settings, its progress (history.py), momentum copies (ema.py) and planning (plan.py) are modules beside it.
 """
 
 from __future__ import annotations
 
-import csv
-import dataclasses
-import io
 import math
 import random
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import nullcontext
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -43,10 +40,7 @@ import torch
 from rich.console import Console
 from torch import nn
 
-from offenc_bench.console import LogTicker, log_console
-from offenc_bench.contracts import IDENTITY_FREE_LOOP_OPTIONS, EncoderSpec, PretrainScheme
-from offenc_bench.locking import exclusive
-from offenc_bench.options import unknown_option
+from offenc_bench.contracts import EncoderSpec
 from offenc_bench.pretrain.checkpoints import (
     LOSSES_CSV_SUFFIX,
     LOSSES_PNG_SUFFIX,
@@ -55,7 +49,6 @@ from offenc_bench.pretrain.checkpoints import (
     VERSION,
     encoder_checkpoint,
     identity,
-    identity_key,
     identity_of,
     metadata,
     read_encoder_checkpoint,
@@ -63,197 +56,17 @@ from offenc_bench.pretrain.checkpoints import (
     require_same,
     save_atomic,
     sidecar,
-    write_bytes_atomic,
 )
-
-OPTIMIZERS = ("adamw", "sgd")
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-
-#: Warmup used when ``warmup_steps`` is null: this fraction of the steps.
-WARMUP_FRACTION = 0.05
-
-
-class OptionError(ValueError):
-    """A bad loop or scheme option; ``key`` names it so a suite error can point at its line."""
-
-    def __init__(self, key: str, message: str) -> None:
-        super().__init__(message)
-        self.key = key
+from offenc_bench.pretrain.config import (
+    LoopConfig,
+    OptionError,
+    resolve_scheme_options,
+    run_config,
+    scheme_of,
+)
+from offenc_bench.pretrain.history import History, ProgressBar, StepCallback
 
 
-@dataclass(frozen=True)
-class LoopConfig:
-    """The loop and data options of one pretraining run (see :data:`LOOP_FIELDS` for each one)."""
-
-    steps: int = 1000
-    batch_size: int = 32
-    lr: float = 1e-3
-    weight_decay: float = 0.05
-    warmup_steps: int | None = None
-    optimizer: str = "adamw"
-    grad_clip: float | None = None
-    checkpoint_every: int = 200
-    snapshot_every: int | None = None
-    seed: int = 0
-    device: str = "auto"
-    precision: str = "auto"
-    image_size: int = 64
-    frames: int = 4
-    frame_interval: float | None = None
-    stride: int | None = None
-    num_workers: int = 2
-    split: str = "train"
-    min_gap: int | None = None
-    max_gap: int | None = None
-    augment: dict[str, Any] | str = field(default_factory=dict)
-
-    @classmethod
-    def from_mapping(cls, options: Mapping[str, Any]) -> LoopConfig:
-        """Validate ``options`` (unknown keys and bad values raise :class:`OptionError`) over the defaults."""
-        for key, value in options.items():
-            if key not in LOOP_FIELDS:
-                raise OptionError(key, f"unknown loop option {key!r} (allowed: {', '.join(LOOP_FIELDS)})")
-            _check_loop_value(key, value)
-        return cls(**{k: (dict(v) if isinstance(v, Mapping) else v) for k, v in options.items()})
-
-    def as_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @property
-    def warmup(self) -> int:
-        """Warmup steps actually used (``warmup_steps``, or 5% of ``steps`` when null)."""
-        if self.warmup_steps is None:
-            return int(round(WARMUP_FRACTION * self.steps))
-        return self.warmup_steps
-
-
-#: name -> (kind, constraint, help). Kinds: int (constraint = minimum), float (">0" or ">=0"), str,
-#: choice (constraint = allowed values), mapping; a "?" suffix allows null.
-LOOP_FIELDS: dict[str, tuple[str, Any, str]] = {
-    "steps": ("int", 1, "optimizer steps (default 1000)"),
-    "batch_size": ("int", 1, "samples per step (default 32; a pair sample holds two clips)"),
-    "lr": ("float", ">0", "peak learning rate after warmup (default 1e-3)"),
-    "weight_decay": ("float", ">=0", "decoupled weight decay on conv/linear weights, not norms or biases (0.05)"),
-    "warmup_steps": ("int?", 0, "linear warmup from 0 to lr (default null: 5% of steps), then cosine to 0"),
-    "optimizer": ("choice", OPTIMIZERS, "adamw (default) or sgd (momentum 0.9, nesterov)"),
-    "grad_clip": ("float?", ">0", "clip the global gradient norm to this (default null: no clipping)"),
-    "checkpoint_every": ("int", 1, "write the resume state every this many steps (default 200)"),
-    "snapshot_every": ("int?", 1, "also keep an encoder checkpoint every this many steps and at step 0, "
-                                  "<out>.step-NNNNNN.pt, for `offenc-bench probe-curve` (default null: none; "
-                                  "not part of the checkpoint's identity)"),
-    "seed": ("int", None, "seeds torch/numpy/random before the objective is built, and the data loader (0)"),
-    "device": ("str", None, "auto (default: cuda when available, else cpu), cpu, cuda, cuda:1, ..."),
-    "precision": ("choice", PRECISIONS, "auto (default: bf16 autocast on cuda if supported, else fp16 with "
-                                        "a grad scaler; fp32 on cpu), fp32, bf16, fp16"),
-    "image_size": ("int", 8, "clip height = width in pixels (default 64; a suite defaults it to the env's)"),
-    "frames": ("int", 1, "frames per clip (default 4, the encoder contract)"),
-    "frame_interval": ("float?", ">0", "seconds between a clip's frames (default null: 0.1 s, the envs' step, "
-                                       "unless stride is given; a suite sets its env's step): with the videos' "
-                                       "frame rate it fixes the stride"),
-    "stride": ("int?", 1, "take every stride-th video frame (default null: frame_interval x the videos' fps; "
-                          "given with frame_interval, the two must agree; frame folders have no fps and need it)"),
-    "num_workers": ("int", None, "data loader worker processes (default 2)"),
-    "split": ("str", None, "data split to train on: train (default), val, or all"),
-    "min_gap": ("int?", 0, "pair sampling: fewest frames between the two clips' starts (default null: one clip)"),
-    "max_gap": ("int?", 0, "pair sampling: most frames between the two clips' starts (default null: any)"),
-    "augment": ("mapping", None, "AugmentConfig fields of offenc_bench.data (default {}: its SSL defaults), "
-                                 "or the string none for plain centred clips"),
-}
-
-
-def _check_loop_value(key: str, value: Any) -> None:
-    kind, constraint, help_text = LOOP_FIELDS[key]
-    nullable = kind.endswith("?")
-    kind = kind.rstrip("?")
-    if value is None:
-        if nullable:
-            return
-        raise OptionError(key, f"loop option {key!r} cannot be null ({help_text})")
-    if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int) or (constraint is not None and value < constraint):
-            bound = f" >= {constraint}" if constraint is not None else ""
-            raise OptionError(key, f"loop option {key!r} must be an integer{bound}, got {value!r} ({help_text})")
-    elif kind == "float":
-        number = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-        if not number or (value < 0 if constraint == ">=0" else value <= 0):
-            bound = " >= 0" if constraint == ">=0" else " > 0"
-            raise OptionError(key, f"loop option {key!r} must be a number{bound}, got {value!r} ({help_text})")
-    elif kind == "choice":
-        if value not in constraint:
-            raise OptionError(key, f"loop option {key!r} must be one of {list(constraint)}, got {value!r}")
-    elif kind == "str":
-        if not isinstance(value, str) or not value:
-            raise OptionError(key, f"loop option {key!r} must be a non-empty string, got {value!r} ({help_text})")
-    elif kind == "mapping" and not isinstance(value, Mapping) and value != "none":
-        raise OptionError(key, f"loop option {key!r} must be a mapping or none, got {value!r} ({help_text})")
-
-
-# ----------------------------------------------------------------------------------- options
-def scheme_of(spec: EncoderSpec) -> PretrainScheme:
-    """The spec's pretraining scheme; a ``ValueError`` for encoders that are not pretrained offline."""
-    if spec.pretrain is None:
-        raise ValueError(f"encoder {spec.name!r} has no pretraining scheme (it is not trained offline)")
-    return spec.pretrain
-
-
-def _same_kind(default: Any, value: Any) -> bool:
-    if default is None:
-        return True
-    if isinstance(default, bool):
-        return isinstance(value, bool)
-    if isinstance(default, int):
-        return isinstance(value, int) and not isinstance(value, bool)
-    if isinstance(default, float):
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if isinstance(default, list | tuple):
-        return isinstance(value, list | tuple)
-    return isinstance(value, type(default))
-
-
-def resolve_scheme_options(spec: EncoderSpec, options: Mapping[str, Any]) -> dict[str, Any]:
-    """``scheme.defaults`` overlaid with ``options``; unknown keys and values of the wrong type raise.
-
-    Value ranges are the objective's to check (its constructor raises ``ValueError``).
-    """
-    defaults = dict(scheme_of(spec).defaults)
-    for key, value in options.items():
-        if key not in defaults:
-            raise OptionError(key, unknown_option(spec.name, key, defaults))
-        if not _same_kind(defaults[key], value):
-            raise OptionError(
-                key, f"{spec.name} option {key!r} must be like its default {defaults[key]!r}, got {value!r}"
-            )
-    return {**defaults, **options}
-
-
-def split_settings(spec: EncoderSpec, settings: Mapping[str, Any]) -> tuple[LoopConfig, dict[str, Any]]:
-    """Split a flat mapping of loop and scheme options (a suite's ``pretrain:`` block without ``data``).
-
-    Loop names (:data:`LOOP_FIELDS`) and the scheme's option names are disjoint by construction of the
-    built-in schemes; a scheme option shadowing a loop name would be unreachable, so it is an error.
-    """
-    scheme = scheme_of(spec)
-    clash = sorted(set(scheme.defaults) & set(LOOP_FIELDS))
-    if clash:
-        raise ValueError(f"{spec.name} scheme options {clash} shadow loop options of the same name; rename them")
-    loop = {k: v for k, v in settings.items() if k in LOOP_FIELDS}
-    rest = {k: v for k, v in settings.items() if k not in LOOP_FIELDS}
-    for key in rest:
-        if key not in scheme.defaults:
-            import difflib
-
-            known = [*LOOP_FIELDS, *scheme.defaults]
-            close = difflib.get_close_matches(key, known, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise OptionError(
-                key,
-                f"unknown pretraining option {key!r}{hint} (loop: {', '.join(LOOP_FIELDS)}; "
-                f"{spec.name}: {', '.join(scheme.defaults) or 'none'})",
-            )
-    return LoopConfig.from_mapping(loop), resolve_scheme_options(spec, rest)
-
-
-# --------------------------------------------------------------------------- schedule, device
 def lr_at(step: int, cfg: LoopConfig) -> float:
     """Learning rate of 0-based ``step``: linear warmup to ``lr``, then cosine to 0 at ``steps``."""
     warmup = cfg.warmup
@@ -335,130 +148,14 @@ def count_clips(batch: Mapping[str, Any]) -> int:
     return total
 
 
-# ------------------------------------------------------------------------------------ curves
-class History:
-    """Per-step loss, learning rate, elapsed time and the objective's named numbers (weights_only safe)."""
-
-    BASE = ("step", "loss", "lr", "time_s")
-
-    def __init__(self, columns: Mapping[str, list[float]] | None = None) -> None:
-        self.columns: dict[str, list[float]] = {k: list(v) for k, v in (columns or {}).items()}
-        for key in self.BASE:
-            self.columns.setdefault(key, [])
-
-    def __len__(self) -> int:
-        return len(self.columns["step"])
-
-    def append(self, step: int, loss: float, lr: float, time_s: float, metrics: Mapping[str, float]) -> None:
-        n = len(self)
-        row = {"step": float(step), "loss": loss, "lr": lr, "time_s": time_s, **metrics}
-        for key, value in row.items():
-            # a metric first seen now is NaN for the earlier steps, so all columns stay aligned
-            self.columns.setdefault(key, [math.nan] * n).append(float(value))
-        for key, values in self.columns.items():
-            if len(values) == n:
-                values.append(math.nan)
-
-    def losses(self) -> list[float]:
-        return list(self.columns["loss"])
-
-    def write_csv(self, path: Path) -> None:
-        from offenc_bench.results.atomic import write_atomic
-
-        names = list(self.columns)
-        buffer = io.StringIO()
-        writer = csv.writer(buffer, lineterminator="\n")
-        writer.writerow(names)
-        for i in range(len(self)):
-            row = []
-            for name in names:
-                value = self.columns[name][i]
-                row.append(int(value) if name == "step" else ("" if math.isnan(value) else repr(value)))
-            writer.writerow(row)
-        write_atomic(path, buffer.getvalue())
-
-    def write_png(self, path: Path, title: str) -> None:
-        """Loss (raw and a moving average), each logged number, and the learning rate, one panel each."""
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-
-        steps = np.asarray(self.columns["step"])
-        panels = ["loss", *[k for k in self.columns if k not in self.BASE], "lr"]
-        fig = Figure(figsize=(7, 2.2 * len(panels)), constrained_layout=True)
-        FigureCanvasAgg(fig)
-        axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
-        window = max(1, len(self) // 50)
-        for ax, name in zip(axes, panels, strict=True):
-            values = np.asarray(self.columns[name], dtype=float)
-            ax.plot(steps, values, lw=0.6, alpha=0.4 if window > 1 and name != "lr" else 1.0, color="C0")
-            if window > 1 and name != "lr" and len(values) >= window:
-                smooth = np.convolve(np.nan_to_num(values), np.ones(window) / window, mode="valid")
-                ax.plot(steps[window - 1:], smooth, lw=1.4, color="C1", label=f"mean of {window}")
-                ax.legend(loc="upper right", fontsize=7)
-            ax.set_ylabel(name)
-            ax.grid(alpha=0.3)
-        axes[0].set_title(title, fontsize=9)
-        axes[-1].set_xlabel("step")
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=100)
-        write_bytes_atomic(path, buffer.getvalue())
-
-
-# -------------------------------------------------------------------------------------- loop
 Batches = Iterator[Mapping[str, Any]] | Callable[[int], Iterator[Mapping[str, Any]]]
-#: ``on_step(steps_done, total_steps, smoothed_loss, clips_per_s)``, after every optimizer step (the Ray
-#: executor's progress display uses it where no progress bar can be drawn).
-StepCallback = Callable[[int, int, float, float], None]
+
+
+
+
 #: Called as ``on_state(path, step)`` after each resume state is written (the Ray executor's driver mode
 #: ships it to the driver, so a retry on another node resumes from it).
 StateCallback = Callable[[Path, int], None]
-
-
-class _Bar:
-    """The rich progress bar: step M/N, smoothed loss, clips/s, elapsed and remaining time."""
-
-    def __init__(self, label: str, total: int, done: int, console: Console | None, enabled: bool,
-                 on_step: StepCallback | None = None) -> None:
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        self.progress = Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]} clips/s"),
-            TimeElapsedColumn(), TimeRemainingColumn(),
-            console=console or log_console(), disable=not enabled,
-        )
-        self.task = self.progress.add_task(label, total=total, completed=done, loss="-", rate="-")
-        self.label = label
-        self.tick = LogTicker(self.progress.console) if enabled else None
-        self.loss: float | None = None
-        self.rate: float | None = None
-        self.total, self.done, self.on_step = total, done, on_step
-
-    def __enter__(self) -> _Bar:
-        self.progress.__enter__()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.progress.__exit__(*exc)
-
-    def step(self, loss: float, clips: int, seconds: float) -> None:
-        # exponential averages: the raw per-step numbers jump too much to read
-        self.loss = loss if self.loss is None else 0.9 * self.loss + 0.1 * loss
-        rate = clips / max(seconds, 1e-9)
-        self.rate = rate if self.rate is None else 0.9 * self.rate + 0.1 * rate
-        self.progress.update(self.task, advance=1, loss=f"{self.loss:.4f}", rate=f"{self.rate:.1f}")
-        self.done += 1
-        if self.tick is not None:
-            self.tick(f"{self.label}: step {self.done:,}/{self.total:,}, loss {self.loss:.4f}, {self.rate:.1f} clips/s")
-        if self.on_step is not None:
-            self.on_step(self.done, self.total, self.loss, self.rate)
 
 
 def pretrain(
@@ -519,7 +216,7 @@ def pretrain(
     encoder = spec.build(**encoder_options)
     resolved = dict(getattr(encoder, "options", None) or encoder_options)
     objective = scheme.build_objective(encoder, options)
-    config = _run_config(cfg, scheme, data_config, device)
+    config = run_config(cfg, scheme, data_config, device)
     ident = identity(spec.name, resolved, options, config, data_fingerprint)
 
     if resume and out.exists():
@@ -569,7 +266,7 @@ def pretrain(
     objective.train()
     clock = time.perf_counter()
     clips_seen = 0
-    with _Bar(f"pretrain {spec.name}", cfg.steps, start, console, progress, on_step) as bar:
+    with ProgressBar(f"pretrain {spec.name}", cfg.steps, start, console, progress, on_step) as bar:
         for step in range(start, cfg.steps):
             tick = time.perf_counter()
             try:
@@ -652,226 +349,7 @@ def snapshots(out: str | Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-# ------------------------------------------------------------------------- helpers for schemes
-def ema_copy(module: nn.Module) -> nn.Module:
-    """A frozen copy of ``module`` to serve as an EMA target / momentum key encoder."""
-    import copy
-
-    target = copy.deepcopy(module)
-    target.requires_grad_(False)
-    return target
-
-
-@torch.no_grad()
-def ema_update(target: nn.Module, online: nn.Module, momentum: float) -> None:
-    """``target = momentum * target + (1 - momentum) * online`` for parameters; buffers (BatchNorm
-    running statistics, counters) are copied, since averaging a counter or a variance estimate means
-    nothing and the online ones are the current estimates."""
-    for t, o in zip(target.parameters(), online.parameters(), strict=True):
-        t.lerp_(o.detach(), 1.0 - momentum)
-    for t, o in zip(target.buffers(), online.buffers(), strict=True):
-        t.copy_(o)
-
-
-# ------------------------------------------------------------------------------- from a data folder
-def augment_config(cfg: LoopConfig, defaults: Mapping[str, Any] | None = None) -> Any:
-    """The data module's ``AugmentConfig`` for ``cfg.augment`` over the scheme's ``defaults`` (its
-    ``PretrainScheme.augment``; YAML lists become the tuples it wants)."""
-    from offenc_bench.data import AugmentConfig
-
-    if cfg.augment == "none":
-        return AugmentConfig.none()
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in {**(defaults or {}), **dict(cfg.augment)}.items()}
-    allowed = [f.name for f in dataclasses.fields(AugmentConfig)]
-    for key in values:
-        if key not in allowed:
-            raise OptionError("augment", f"unknown augment option {key!r} (allowed: {', '.join(allowed)})")
-    try:
-        return AugmentConfig(**values)
-    except (TypeError, ValueError) as err:
-        raise OptionError("augment", f"loop option 'augment': {err}") from None
-
-
 def loader_seed(seed: int, start: int) -> int:
     """The data loader's seed for a run (re)started at step ``start``: the run's seed from step 0, else a
     stream of its own, so a resumed run does not replay the clips it has already trained on."""
     return seed if start == 0 else (seed * 1_000_003 + start) % 2**31
-
-
-@dataclass(frozen=True)
-class PretrainPlan:
-    """A pretraining run on a data folder, resolved but not started: what it would write and why.
-
-    Attributes:
-        spec: the encoder (with its scheme).
-        data: the data folder or file.
-        encoder_options: the build options as given (``spec.build(**encoder_options)``).
-        config: the loop and data options.
-        scheme_options: the resolved scheme options.
-        loader_options: the keyword arguments for ``make_loader`` besides the source and seed.
-        data_config: what the checkpoint records about the data (path, resolved augmentation).
-        fingerprint: the data source's fingerprint.
-        identity: what determines the weights (:func:`~offenc_bench.pretrain.checkpoints.identity`); ``key`` is its
-            hash.
-        source: the opened ``VideoSource`` (probed once; the loader reuses it).
-    """
-
-    spec: EncoderSpec
-    data: Path
-    encoder_options: dict[str, Any]
-    config: LoopConfig
-    scheme_options: dict[str, Any]
-    loader_options: dict[str, Any]
-    data_config: dict[str, Any]
-    fingerprint: str
-    identity: dict[str, Any]
-    source: Any
-
-    @property
-    def key(self) -> str:
-        return identity_key(self.identity)
-
-
-def check_pretrain_options(
-    spec: EncoderSpec,
-    encoder_options: Mapping[str, Any],
-    settings: Mapping[str, Any],
-    device: str | None = None,
-) -> tuple[LoopConfig, dict[str, Any], dict[str, Any]]:
-    """Check a pretraining block's options without its data: loop and scheme options, encoder options.
-
-    The encoder and the objective are built once, so option values the plugin rejects fail here.
-    Returns the loop config, the resolved scheme options and the encoder's resolved build options.
-
-    Raises:
-        OptionError: a bad loop or scheme option (``err.key`` names it).
-        ValueError, TypeError: encoder options the plugin rejects.
-    """
-    cfg, options = split_settings(spec, settings)
-    if device is not None:
-        cfg = dataclasses.replace(cfg, device=device)
-    scheme = scheme_of(spec)
-    if scheme.sampling == "sequence" and "blocks" not in options:
-        # The sequence sampler's N is the scheme's to choose (DPC's `blocks`): predicting k future blocks
-        # needs more than k of them.
-        raise ValueError(f"scheme {spec.name!r} samples sequences but has no 'blocks' option to size them")
-    encoder = spec.build(**encoder_options)
-    resolved = dict(getattr(encoder, "options", None) or encoder_options)
-    try:
-        scheme.build_objective(encoder, options)  # the objective checks its options' values
-    except (ValueError, TypeError) as err:
-        # point at the option the message quotes, if any, so a suite error lands on its line
-        key = next((k for k in options if repr(k) in str(err)), "")
-        raise OptionError(key, f"{spec.name} scheme: {err}") from None
-    return cfg, options, resolved
-
-
-def plan_pretraining(
-    spec: EncoderSpec,
-    data: str | Path,
-    encoder_options: Mapping[str, Any],
-    settings: Mapping[str, Any],
-    device: str | None = None,
-) -> PretrainPlan:
-    """Validate everything a run on ``data`` needs, open the source, and compute the run's identity.
-
-    Options are checked first (:func:`check_pretrain_options`), then the data against the sampling.
-
-    Raises:
-        OptionError: a bad loop or scheme option (``err.key`` names it; ``"data"`` when the folder is
-            missing, holds no readable video, or does not fit the split / sampling).
-        ValueError, TypeError: encoder options the plugin rejects.
-    """
-    from offenc_bench.data import make_loader, open_source
-    from offenc_bench.data.frame_rate import clip_stride
-
-    cfg, options, resolved = check_pretrain_options(spec, encoder_options, settings, device)
-    scheme = scheme_of(spec)
-    augment = augment_config(cfg, scheme.augment)
-    try:
-        source = open_source(data)
-    except (FileNotFoundError, ValueError) as err:
-        raise OptionError("data", f"pretraining data {str(data)!r}: {err}") from None
-    try:
-        stride = clip_stride(source, cfg.frame_interval, cfg.stride)
-    except ValueError as err:
-        raise OptionError("stride" if cfg.stride is not None else "frame_interval", str(err)) from None
-    loader_options: dict[str, Any] = {
-        "image_size": cfg.image_size, "frames": cfg.frames, "stride": stride, "batch_size": cfg.batch_size,
-        "num_workers": cfg.num_workers, "augment": augment, "hflip": scheme.hflip,
-        "split": None if cfg.split == "all" else cfg.split, "min_gap": cfg.min_gap, "max_gap": cfg.max_gap,
-    }
-    if scheme.sampling == "sequence":
-        loader_options["blocks"] = options["blocks"]
-    if scheme.targets:
-        loader_options["targets"] = True
-    try:
-        # make_loader checks the split and the sampling options against the source; it starts no worker
-        make_loader(source, scheme.sampling, seed=cfg.seed, **loader_options)
-    except (FileNotFoundError, ValueError) as err:
-        raise OptionError("data", f"pretraining data {str(data)!r}: {err}") from None
-    # the stride actually used (derived from the frame interval and the videos' fps) names the weights too
-    data_config = {"data": str(Path(data)), "augment": augment.as_dict(), "stride": stride}
-    fingerprint = source.fingerprint()
-    ident = identity(spec.name, resolved, options, _run_config(cfg, scheme, data_config), fingerprint)
-    return PretrainPlan(spec, Path(data), dict(encoder_options), cfg, options, loader_options, data_config,
-                        fingerprint, ident, source)
-
-
-def _run_config(cfg: LoopConfig, scheme: PretrainScheme, data_config: Mapping[str, Any] | None,
-                device: torch.device | None = None) -> dict[str, Any]:
-    """The checkpoint's ``config``: loop options, the scheme's sampling and flip rule, data settings
-    (not ``snapshot_every``: keeping snapshots changes no weight, so it must not change the checkpoint's id)."""
-    loop = {k: v for k, v in cfg.as_dict().items() if k not in IDENTITY_FREE_LOOP_OPTIONS}
-    config = {**loop, "sampling": scheme.sampling, "hflip": scheme.hflip, **(data_config or {})}
-    if device is not None:
-        config["device"] = str(device)
-    return config
-
-
-def run_plan(
-    plan: PretrainPlan, out: str | Path, resume: bool = True, *, console: Console | None = None,
-    progress: bool = True, on_step: StepCallback | None = None, on_state: StateCallback | None = None,
-) -> Path:
-    """Train ``plan`` into ``out`` with the data loader of :mod:`offenc_bench.data` (see :func:`pretrain`).
-
-    The loader is made only if steps remain; a resumed run gets a loader seeded by :func:`loader_seed`.
-    The checkpoint's lock (:func:`offenc_bench.locking.exclusive`) is held meanwhile, so a second process
-    asking for the same checkpoint (a shard, a Ray task) waits, then finds it trained and returns.
-    """
-    from offenc_bench.data import make_loader
-
-    scheme = scheme_of(plan.spec)
-
-    def batches(start: int) -> Iterator[Mapping[str, Any]]:
-        seed = loader_seed(plan.config.seed, start)
-        return iter(make_loader(plan.source, scheme.sampling, seed=seed, **plan.loader_options))
-
-    say = (console or log_console()).print
-    with exclusive(Path(out), f"checkpoint {out}", lambda line: say(line, highlight=False)) as waited:
-        if waited and resume and Path(out).exists():
-            say(f"checkpoint {out}: trained by that process meanwhile; using it", highlight=False)
-        return pretrain(plan.spec, plan.encoder_options, plan.scheme_options, plan.config, batches, out,
-                        resume, data_fingerprint=plan.fingerprint, data_config=plan.data_config,
-                        console=console, progress=progress, on_step=on_step, on_state=on_state)
-
-
-def pretrain_from_data(
-    spec: EncoderSpec,
-    data: str | Path,
-    encoder_options: Mapping[str, Any],
-    settings: Mapping[str, Any],
-    out: str | Path,
-    *,
-    resume: bool = True,
-    device: str | None = None,
-    console: Console | None = None,
-    progress: bool = True,
-) -> Path:
-    """Pretrain ``spec`` on the videos in ``data`` into ``out``: :func:`plan_pretraining` + :func:`run_plan`.
-
-    ``settings`` is a flat mapping of loop options (:data:`LOOP_FIELDS`) and scheme options, as in a
-    suite's ``pretrain:`` block; ``device`` overrides the ``device`` loop option.
-    """
-    plan = plan_pretraining(spec, data, encoder_options, settings, device)
-    return run_plan(plan, out, resume, console=console, progress=progress)

@@ -12,7 +12,7 @@ from offenc_bench.contracts import HeadSpec
 from offenc_bench.data.frame_rate import clip_stride, frame_stride
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.pretrain.checkpoints import CheckpointError
-from offenc_bench.pretrain.loop import PretrainPlan
+from offenc_bench.pretrain.plan import PretrainPlan
 from offenc_bench.run.components import (
     MissingTapError,
     build_encoder,

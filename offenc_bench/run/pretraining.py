@@ -16,14 +16,8 @@ from offenc_bench.console import log_console
 from offenc_bench.contracts import EncoderSpec
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.pretrain.checkpoints import file_digest
-from offenc_bench.pretrain.loop import (
-    OptionError,
-    PretrainPlan,
-    check_pretrain_options,
-    plan_pretraining,
-    run_plan,
-    split_settings,
-)
+from offenc_bench.pretrain.config import OptionError, split_settings
+from offenc_bench.pretrain.plan import PretrainPlan, check_pretrain_options, plan_pretraining, run_plan
 from offenc_bench.run.components import suite_frame_interval
 from offenc_bench.run.identity import file_stem, is_finished, run_dir
 from offenc_bench.suite.config import EncoderRef, PluginRef, RunSpec, Suite
@@ -79,7 +73,7 @@ def _pretrain_settings(suite: Suite, index: int, frame_interval: float) -> tuple
 def plan_encoder_pretraining(
     suite: Suite, registry: PluginRegistry, index: int, device: str | None = None
 ) -> PretrainPlan | None:
-    """The :class:`~offenc_bench.pretrain.loop.PretrainPlan` of encoder entry ``index``'s ``pretrain`` block
+    """The :class:`~offenc_bench.pretrain.plan.PretrainPlan` of encoder entry ``index``'s ``pretrain`` block
     (an index of :meth:`Suite.encoder_entries`: the ``encoders``, then the controls' encoders).
 
     ``data`` is relative to the suite file; ``image_size`` defaults to the env's. When ``data`` is one of

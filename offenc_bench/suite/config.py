@@ -24,7 +24,7 @@ encoders x heads x seeds trained by one algorithm under one budget::
 
 An encoder entry may name a ``checkpoint`` written by ``offenc-bench pretrain`` (a path relative to the
 suite file), or give a ``pretrain`` block: ``data`` (a video folder, relative to the suite file) plus any
-loop option (``offenc_bench.pretrain.loop.LOOP_FIELDS``: steps, batch_size, lr, ...) and scheme option
+loop option (``offenc_bench.pretrain.config.LOOP_FIELDS``: steps, batch_size, lr, ...) and scheme option
 (temperature, queue_size, beta, ...). ``image_size`` defaults to the env's ``image_size``, so the encoder is
 pretrained at the resolution it will see. ``offenc-bench run`` pretrains a missing checkpoint first, into
 ``OUT/checkpoints/<scheme>-<hash>.pt`` where the hash covers the data's fingerprint and the resolved

@@ -44,7 +44,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from offenc_bench.plugins import PluginRegistry
-from offenc_bench.pretrain.loop import PretrainPlan
+from offenc_bench.pretrain.plan import PretrainPlan
 from offenc_bench.results.atomic import write_bytes_atomic
 from offenc_bench.results.document import load_result, process_commit
 from offenc_bench.run.execution.resources import run_resources, torch_threads
@@ -190,7 +190,7 @@ def pretrain_task(plan: PretrainPlan, path: str, out: str, mode: str, commit: st
                   resources: ResourcesConfig, board: Any) -> dict[str, bytes] | str:
     """Train one checkpoint; returns its path (shared) or its files as bytes (driver)."""
     from offenc_bench.pretrain.checkpoints import STATE_SUFFIX, sidecar
-    from offenc_bench.pretrain.loop import run_plan
+    from offenc_bench.pretrain.plan import run_plan
 
     _worker_setup(commit, resources)
     target = Path(path) if mode == "shared" else _scratch(out, "checkpoints") / Path(path).name

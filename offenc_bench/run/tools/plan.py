@@ -57,7 +57,7 @@ import torch
 from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS
 from offenc_bench.data.frame_rate import env_frame_interval
 from offenc_bench.plugins import PluginRegistry
-from offenc_bench.pretrain.loop import LoopConfig
+from offenc_bench.pretrain.config import LoopConfig
 from offenc_bench.run.components import build_encoder, make_env_factory, probe_shapes, reduced_shape
 from offenc_bench.run.execution.resources import run_resources
 from offenc_bench.run.pretraining import pretrain_loader_workers

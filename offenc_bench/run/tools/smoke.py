@@ -135,7 +135,7 @@ def _smoke(registry: PluginRegistry, device: str, out: Path, console: Console) -
         prepared["runs"], prepared["jobs"] = resolve_checkpoints(suite, registry, out, device, prepared["plans"])
 
     stage("pretraining plan", plan, ["corpus render"])
-    from offenc_bench.pretrain.loop import run_plan
+    from offenc_bench.pretrain.plan import run_plan
 
     for job in prepared.get("jobs", []):
         stage(f"pretrain {job.plan.spec.name}",
