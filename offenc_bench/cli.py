@@ -31,7 +31,9 @@ from offenc_bench.console import log_console  # noqa: E402
 from offenc_bench.plugins import PluginError, build_registry, get_registry, unknown_name_message  # noqa: E402
 from offenc_bench.pretrain.checkpoints import CheckpointError  # noqa: E402
 from offenc_bench.results.atomic import OutputError, check_output_file, check_output_folder  # noqa: E402
-from offenc_bench.suite.config import SuiteError, apply_overrides, load_suite, parse_overrides  # noqa: E402
+from offenc_bench.suite.errors import SuiteError
+from offenc_bench.suite.overrides import apply_overrides, parse_overrides
+from offenc_bench.suite.load import load_suite  # noqa: E402
 from offenc_bench.usage import UsageError  # noqa: E402, F401 - raised by the handlers below; its old home
 
 EXIT_USAGE = 2

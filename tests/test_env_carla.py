@@ -360,7 +360,8 @@ def test_a_suite_on_carla_without_the_package_fails_validation_with_exit_2(tmp_p
     assert "carla.yaml:3: env.options: env 'carla' needs the CARLA client package" in err
     from offenc_bench.plugins import get_registry
     from offenc_bench.run.preflight import check_suite
-    from offenc_bench.suite.config import SuiteError, load_suite
+    from offenc_bench.suite.errors import SuiteError
+    from offenc_bench.suite.load import load_suite
 
     registry = get_registry()
     with pytest.raises(SuiteError, match=r"carla\.yaml:3: env\.options: .*pip install 'offenc-bench\[carla\]'"):

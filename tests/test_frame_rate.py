@@ -13,7 +13,8 @@ from offenc_bench.data.sources import Video, VideoSource
 from offenc_bench.plugins import get_registry
 from offenc_bench.run.preflight import check_suite
 from offenc_bench.run.pretraining import plan_suite_pretraining
-from offenc_bench.suite.config import SuiteError, load_suite
+from offenc_bench.suite.errors import SuiteError
+from offenc_bench.suite.load import load_suite
 
 
 def source(*rates: float | None) -> VideoSource:

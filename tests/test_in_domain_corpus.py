@@ -14,7 +14,8 @@ from offenc_bench.data.recording import InDomain
 from offenc_bench.plugin_utils import packaged_route_file
 from offenc_bench.plugins import get_registry
 from offenc_bench.run.preflight import check_suite
-from offenc_bench.suite.config import SuiteError, load_suite
+from offenc_bench.suite.errors import SuiteError
+from offenc_bench.suite.load import load_suite
 from offenc_bench.suite.corpus import block_is_rendered, corpus_is_rendered, ensure_corpus
 
 SUITE = """\

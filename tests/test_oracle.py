@@ -9,7 +9,7 @@ from offenc_bench_plugins.encoders import oracle
 from offenc_bench.plugins import get_registry
 from offenc_bench.pretrain.loop import pretrain
 from offenc_bench.run.pretraining import plan_suite_pretraining, resolve_checkpoints
-from offenc_bench.suite.config import load_suite
+from offenc_bench.suite.load import load_suite
 from offenc_bench.suite.corpus import ensure_corpus
 
 

@@ -10,7 +10,8 @@ import pytest
 from offenc_bench.cli import main
 from offenc_bench.plugins import get_registry
 from offenc_bench.run.tools.plan import Machine, Task, _slots, bottleneck, flops_of, plan_suite, schedule
-from offenc_bench.suite.config import ResourcesConfig, load_suite
+from offenc_bench.suite.schema import ResourcesConfig
+from offenc_bench.suite.load import load_suite
 
 SUITE = textwrap.dedent("""\
     suite: plan-test

@@ -408,7 +408,7 @@ def test_bad_pretrain_blocks_are_suite_errors_with_file_line_and_field(frames, c
 
 
 def test_entries_without_weights_keep_their_run_ids():
-    from offenc_bench.suite.config import EncoderRef, PluginRef
+    from offenc_bench.suite.schema import EncoderRef, PluginRef
 
     ref = EncoderRef(name="random", options={"width": 16})
     assert ref.identity() == PluginRef(name="random", options={"width": 16}).model_dump()

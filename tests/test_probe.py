@@ -183,7 +183,7 @@ def test_a_target_the_suite_does_not_count_stays_in_the_table_but_out_of_the_sum
 
 
 def test_probe_targets_must_be_known_and_distinct():
-    from offenc_bench.suite.config import ProbeConfig
+    from offenc_bench.suite.schema import ProbeConfig
 
     assert ProbeConfig(data="d", targets=["lateral_offset"]).targets == ["lateral_offset"]
     for bad in (["lateral"], ["heading_error", "heading_error"], []):
@@ -399,7 +399,7 @@ def test_paper_entries_named_by_preset_share_one_reference_task():
 
     from offenc_bench.plugins import get_registry
     from offenc_bench.run.probe.cached import reference_group
-    from offenc_bench.suite.config import load_suite
+    from offenc_bench.suite.load import load_suite
 
     registry = get_registry()
     suite = load_suite(Path(__file__).resolve().parents[1] / "suites" / "paper.yaml", registry=registry)

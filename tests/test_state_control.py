@@ -24,7 +24,8 @@ from offenc_bench.rl.vecenv import EncodedVecEnv
 from offenc_bench.run.components import probe_shapes, reduced_shape
 from offenc_bench.run.preflight import check_suite
 from offenc_bench.run.taps import check_taps
-from offenc_bench.suite.config import SuiteError, load_suite
+from offenc_bench.suite.errors import SuiteError
+from offenc_bench.suite.load import load_suite
 from offenc_bench.suite.routes import select_routes
 
 REGISTRY = get_registry()

@@ -12,7 +12,9 @@ import pytest
 from offenc_bench.cli import main
 from offenc_bench.plugins import get_registry
 from offenc_bench.run.identity import run_id
-from offenc_bench.suite.config import SuiteError, apply_overrides, load_suite, parse_overrides
+from offenc_bench.suite.errors import SuiteError
+from offenc_bench.suite.overrides import apply_overrides, parse_overrides
+from offenc_bench.suite.load import load_suite
 
 REPO = Path(__file__).resolve().parents[1]
 

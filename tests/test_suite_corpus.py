@@ -12,7 +12,8 @@ from offenc_bench.plugins import get_registry
 from offenc_bench.run.preflight import check_suite
 from offenc_bench.run.pretraining import plan_suite_pretraining
 from offenc_bench.run.probe.linear import cv_folds
-from offenc_bench.suite.config import SuiteError, load_suite
+from offenc_bench.suite.errors import SuiteError
+from offenc_bench.suite.load import load_suite
 from offenc_bench.suite.corpus import corpus_is_rendered, ensure_corpus
 
 SUITE = """\

@@ -17,7 +17,8 @@ from offenc_bench.report.build import Settings, build_report
 from offenc_bench.run.identity import run_id
 from offenc_bench.run.preflight import check_suite
 from offenc_bench.run.taps import check_taps, pooling_of_fmap
-from offenc_bench.suite.config import SuiteError, load_suite
+from offenc_bench.suite.errors import SuiteError
+from offenc_bench.suite.load import load_suite
 
 #: Every built-in frozen/trainable encoder at CPU-test size, and whether it has a learned projection.
 ENCODERS = {"random": True, "e2e": True, "moco": True, "byol": True, "vae": True, "dpc": False, "yolopv2": False}

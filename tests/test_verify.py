@@ -18,7 +18,7 @@ from offenc_bench.run.tools.verify import (
     run_mean_reward,
     run_numbers,
 )
-from offenc_bench.suite.config import load_suite
+from offenc_bench.suite.load import load_suite
 
 NUMBERS = {
     "episodes": 60,

@@ -31,7 +31,8 @@ from pathlib import Path
 
 from offenc_bench.data.sources import open_source
 from offenc_bench.plugins import get_registry
-from offenc_bench.suite.config import SuiteError, load_suite
+from offenc_bench.suite.errors import SuiteError
+from offenc_bench.suite.load import load_suite
 from offenc_bench.suite.corpus import corpus_dir, ensure_corpus
 
 PINNED = Path(__file__).with_name("corpus-bullet-cpu.json")

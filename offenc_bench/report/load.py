@@ -607,7 +607,7 @@ def _mixed_weights(suite: str, runs: Sequence[RunResult]) -> list[Issue]:
 def _excluded_cells(runs: Sequence[RunResult]) -> set[tuple[str, str]]:
     """The (encoder label, head label) cells the suite's ``exclude`` rules leave out (recorded in each
     result's ``exclude``), so the completeness check does not count them as missing."""
-    from offenc_bench.suite.config import ExcludeRule
+    from offenc_bench.suite.schema import ExcludeRule
 
     rules = {json.dumps(rule, sort_keys=True) for r in runs for rule in r.data.get("exclude") or []}
     if not rules:

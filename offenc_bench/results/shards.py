@@ -1,6 +1,6 @@
 """Shards: ``run SUITE --shard I/N`` runs the I-th of N deterministic slices of a suite (for SLURM arrays).
 
-The slice is round-robin over the suite's run order (:meth:`~offenc_bench.suite.config.Suite.runs`: the controls,
+The slice is round-robin over the suite's run order (:meth:`~offenc_bench.suite.runs.Suite.runs`: the controls,
 then encoders x heads x seeds), so every shard gets a mix of encoders and the shards take about equally
 long. A shard pretrains only the checkpoints its own runs need. It writes ``OUT/<suite>/shard-I-of-N.json``
 (the suite, I, N and the run ids of its slice) instead of ``runs.txt``, so shards may share one output

@@ -17,7 +17,7 @@ from offenc_bench.results.layout import (  # noqa: F401 - the record's names, re
     write_atomic,
     write_json_atomic,
 )
-from offenc_bench.suite.config import RunSpec
+from offenc_bench.suite.runs import RunSpec
 
 
 def run_id(spec: RunSpec) -> str:

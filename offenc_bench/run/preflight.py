@@ -24,7 +24,7 @@ from offenc_bench.run.components import (
     suite_frame_interval,
 )
 from offenc_bench.run.pretraining import checkpoint_file, plan_suite_pretraining, pretrain_summary
-from offenc_bench.suite.config import RunSpec, Suite
+from offenc_bench.suite.runs import RunSpec, Suite
 from offenc_bench.suite.corpus import corpus_loc, is_pending_data
 
 
@@ -70,7 +70,7 @@ def check_suite(
     from :func:`plan_suite_pretraining`, made here when not given): options, data folder, objective.
 
     Returns what it found (frame shape, per-encoder shapes, per-pair feature shapes, each pretrain
-    block's data and cache file) and raises the suite's :class:`~offenc_bench.suite.config.SuiteError` naming
+    block's data and cache file) and raises the suite's :class:`~offenc_bench.suite.errors.SuiteError` naming
     the field of the first problem.
     """
     spec = suite.runs()[0]

@@ -30,7 +30,7 @@ from offenc_bench.run.components import (
 from offenc_bench.run.identity import RESUME_FILE, is_finished, run_dir, run_id
 from offenc_bench.run.probe.cached import PROBE_DIR, probe_encoder
 from offenc_bench.run.scoring.evaluate import evaluate_policy
-from offenc_bench.suite.config import RunSpec
+from offenc_bench.suite.runs import RunSpec
 
 
 def execute_run(

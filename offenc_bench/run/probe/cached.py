@@ -17,7 +17,8 @@ from offenc_bench.locking import exclusive
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.components import build_encoder, make_env_factory
 from offenc_bench.run.identity import file_stem, write_json_atomic
-from offenc_bench.suite.config import PluginRef, RunSpec
+from offenc_bench.suite.schema import PluginRef
+from offenc_bench.suite.runs import RunSpec
 
 #: Where frozen encoders' linear probes are cached (one per encoder entry, not per run).
 PROBE_DIR = "probes"

@@ -14,7 +14,7 @@ from offenc_bench.contracts import HeadSpec
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.scoring.carla_scores import RULES, global_record, route_record
 from offenc_bench.run.scoring.evaluation import UNLIMITED_STEPS, run_evaluation
-from offenc_bench.suite.config import RunSpec
+from offenc_bench.suite.runs import RunSpec
 
 
 def evaluate_policy(

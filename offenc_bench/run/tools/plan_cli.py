@@ -11,7 +11,7 @@ from rich.table import Table
 
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.tools.plan import GPU_TFLOPS, Machine, bottleneck, hours, plan_suite, speed_up
-from offenc_bench.suite.config import load_suite
+from offenc_bench.suite.load import load_suite
 from offenc_bench.usage import UsageError
 
 
