@@ -78,8 +78,8 @@ def test_plan_measures_each_cell_and_predicts_from_its_parts(tmp_path):
 def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp_path, capsys, monkeypatch):
     path = tmp_path / "suite.yaml"
     path.write_text(SUITE)
-    monkeypatch.setattr("offenc_bench.run.tools.plan_cli.usable_cores", lambda: 2)
-    monkeypatch.setattr("offenc_bench.run.tools.plan_cli.os.getloadavg", lambda: (0.1, 0.1, 0.1))
+    monkeypatch.setattr("offenc_bench.cli.plan.usable_cores", lambda: 2)
+    monkeypatch.setattr("offenc_bench.cli.plan.os.getloadavg", lambda: (0.1, 0.1, 0.1))
     assert main(["plan", str(path)]) == 0
     out = capsys.readouterr().out
     assert "busy" not in out
@@ -87,7 +87,7 @@ def test_plan_command_prints_the_prediction_its_basis_and_the_budget_verdict(tmp
     assert "predicted wall time:" in out and "measured here: env steps timed" in out
     assert "compute budget: 1000 h" in out and "fits" in out
     # timings taken beside other work are flagged (a busy 2-core machine made a 7-minute run read 3 hours)
-    monkeypatch.setattr("offenc_bench.run.tools.plan_cli.os.getloadavg", lambda: (1.5, 1.5, 1.5))
+    monkeypatch.setattr("offenc_bench.cli.plan.os.getloadavg", lambda: (1.5, 1.5, 1.5))
     assert main(["plan", str(path), "--set", "compute_budget.hours=0.0001"]) == 0
     out = capsys.readouterr().out
     assert "does not fit" in out
@@ -198,7 +198,7 @@ def test_speed_up_names_factors_that_make_the_plan_fit(tmp_path):
 
 
 def test_plan_reads_a_calibration_and_checks_every_declared_machine(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("offenc_bench.run.tools.plan_cli.os.getloadavg", lambda: (0.1, 0.1, 0.1))
+    monkeypatch.setattr("offenc_bench.cli.plan.os.getloadavg", lambda: (0.1, 0.1, 0.1))
     path = tmp_path / "suite.yaml"
     path.write_text(SUITE.replace("compute_budget: {hours: 1000, gpus: 1, cpus: 4}",
                                   "compute_budget:\n  - {hours: 1000, gpus: 1, cpus: 4}\n"

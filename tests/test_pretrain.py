@@ -264,9 +264,9 @@ def test_cli_pretrain_end_to_end(frames, tmp_path, capsys):
 
 
 def test_cli_set_routes_loop_scheme_and_encoder_options():
-    from offenc_bench.cli import _pretrain_inputs
+    from offenc_bench.cli.pretrain import pretrain_inputs
 
-    encoder, settings = _pretrain_inputs(
+    encoder, settings = pretrain_inputs(
         spec_of("moco"), ["width=8", "encoder.seed=3", "seed=5", "temperature=0.2", "augment.hue=0.2"], 7)
     assert encoder == {"width": 8, "seed": 3}
     assert settings == {"seed": 5, "temperature": 0.2, "augment": {"hue": 0.2}, "steps": 7}

@@ -51,12 +51,10 @@ recorder turns a video's random stream into frames with labels; a new simulator 
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 import shutil
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -501,24 +499,6 @@ def save_contact_sheet(
     return png
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The command-line arguments of ``offenc-bench make-videos``."""
-    parser.add_argument("--out", required=True, type=Path, help="corpus folder to write")
-    parser.add_argument("--hours", required=True, type=float, help="hours of footage (0.05 = 3 minutes)")
-    parser.add_argument("--image-size", type=int, default=128, help="frame size in px (default 128)")
-    parser.add_argument("--fps", type=int, default=10, help="frames per second (default 10)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--env", default="highway",
-                        help="the env plugin that renders (one whose spec offers a corpus recorder: highway, "
-                             "bullet, or a third party's; default highway)")
-    parser.add_argument("--video-seconds", type=float, default=60.0,
-                        help=f"length of each video in s (default 60, at least {MIN_VIDEO_SECONDS:g})")
-    parser.add_argument("--looks", type=int, default=None,
-                        help="a pool of this many looks (appearance and camera mount) shared by the videos "
-                             "(default: every video its own look)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
-
-
 def recorders() -> dict[str, CorpusRecorder]:
     """``{env name: its corpus recorder}`` of every installed env plugin that offers one (through the
     plugin registry: the core imports no env plugin)."""
@@ -528,41 +508,3 @@ def recorders() -> dict[str, CorpusRecorder]:
     specs = {name: registry.get("env", name) for name in registry.names("env")}
     return {name: spec.recorder for name, spec in specs.items() if getattr(spec, "recorder", None) is not None}
 
-
-def run_from_args(args: argparse.Namespace) -> int:
-    """Render the corpus the parsed arguments describe and print what was written."""
-    try:
-        summary = _render_from_args(args)
-    except (ValueError, FileExistsError) as err:  # a bad value or an existing corpus: one line, exit 2
-        print(f"error: make-videos: {err}", file=sys.stderr)
-        return 2
-    print(
-        f"wrote {summary.videos} videos, {summary.frames} frames ({summary.seconds / 60:.1f} min) to "
-        f"{summary.out} at {summary.frames_per_second:.0f} frames/s"
-    )
-    return 0
-
-
-def _render_from_args(args: argparse.Namespace) -> CorpusSummary:
-    return make_videos(
-        args.out,
-        args.hours,
-        image_size=args.image_size,
-        fps=args.fps,
-        seed=args.seed,
-        env=args.env,
-        video_seconds=args.video_seconds,
-        overwrite=args.overwrite,
-        looks=args.looks,
-    )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m offenc_bench.data.corpus --out DIR --hours H`` (what ``offenc-bench make-videos`` runs)."""
-    parser = argparse.ArgumentParser(prog="make-videos", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run_from_args(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -114,26 +114,3 @@ def write_curve(rows: Sequence[dict[str, Any]], checkpoint: Path, title: str) ->
     fig.savefig(out_png, dpi=120)
     plt.close(fig)
     return out_csv, out_png
-
-
-def command(registry: PluginRegistry, args: Any) -> int:
-    """``offenc-bench probe-curve CHECKPOINT --data DIR``: probe every snapshot, write the curve, print it."""
-    rows = probe_curve(registry, args.checkpoint, args.data, args.clips, args.image_size, args.frame_interval,
-                       args.targets)
-    out_csv, out_png = write_curve(rows, args.checkpoint, f"{args.checkpoint.name} on {args.data.name}")
-    taps = [k for k in rows[-1] if k != "step" and "." not in k]
-    for row in rows:
-        print(f"step {row['step']:>7}: " + ", ".join(
-            f"{tap} R^2 {row[tap]:.3f} (between-video {row[f'{tap}.between_video_share']:.0%}, "
-            f"PR {row[f'{tap}.participation_ratio']:.1f})" for tap in taps if row.get(tap) is not None))
-    for tap in taps:
-        flat = flattened(rows, tap)
-        if flat is None:
-            print(f"{tap}: {len(rows)} point(s), too few to say whether the curve has flattened (keep snapshots "
-                  "with snapshot_every)")
-            continue
-        print(f"{tap}: {'flattened' if flat else 'still rising'} (gain over the last {FLAT_WINDOW:.0%} of the "
-              f"steps {'<' if flat else '>='} {FLAT_GAIN:g} R^2)")
-    print(f"wrote {out_csv} and {out_png}")
-    return 0
-

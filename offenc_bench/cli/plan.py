@@ -1,9 +1,10 @@
-"""``offenc-bench plan``: print :func:`offenc_bench.run.tools.plan.plan_suite`'s prediction with its basis."""
+"""``offenc-bench plan SUITE``: print :func:`offenc_bench.run.tools.plan.plan_suite`'s prediction with its basis."""
 
 from __future__ import annotations
 
 import os
 from collections import defaultdict
+from pathlib import Path
 from typing import Any
 
 from rich.console import Console
@@ -171,3 +172,34 @@ def _print_plan(out: Console, args: Any, suite: Any, plan: Any, machine: Machine
         out.print(f"[{colour}]compute budget: {budget.hours:g} h on {budget.nodes} x {budget.cpus} CPUs, "
                   f"{budget.gpus} GPUs: {'fits' if fits else 'does not fit'}[/] (predicted "
                   f"{hours(plan.seconds)}{where}{advice})", highlight=False)
+
+
+def add_parser(commands: Any) -> None:
+    """``offenc-bench plan``'s arguments."""
+    parser = commands.add_parser("plan", help="the runs, pretrainings and resources of a suite, and its predicted "
+                                            "wall time on given resources",
+                               description="Time each distinct env and encoder here, then predict the suite's "
+                                           "wall time on --gpus/--cpus/--nodes (default: the suite's "
+                                           "compute_budget, else this machine).")
+    parser.add_argument("suite", type=Path)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--gpus", type=int, default=None, help="GPUs per node")
+    parser.add_argument("--cpus", type=int, default=None, help="CPU cores per node")
+    parser.add_argument("--nodes", type=int, default=None, help="nodes")
+    parser.add_argument("--cpus-per-run", type=float, default=None, metavar="C",
+                      help="overrides the suite's resources.cpus")
+    parser.add_argument("--gpus-per-run", type=float, default=None, metavar="G",
+                      help="overrides the suite's resources.gpus")
+    parser.add_argument("--gpu-tflops", type=float, default=None,
+                      help="effective TFLOP/s of one GPU (default: --calibration's, else "
+                           "offenc_bench.run.tools.plan.GPU_TFLOPS, an assumption)")
+    parser.add_argument("--calibration", type=Path, default=None, metavar="FILE",
+                      help="calibration.json that `smoke --out DIR` wrote on the machine to plan for: its measured "
+                           "GPU rate and video codec cost replace the assumed ones")
+
+
+def command(registry: PluginRegistry, args: Any) -> int:
+    """Print the suite's plan: its runs, resources and predicted wall time on each machine."""
+    from offenc_bench.cli.common import console
+
+    return plan_command(registry, args, console)
