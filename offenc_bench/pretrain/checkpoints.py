@@ -35,7 +35,6 @@ suite's checkpoint cache hashes (:func:`identity_key`).
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 import warnings
 import zipfile
@@ -46,6 +45,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from offenc_bench.content_key import content_key
 from offenc_bench.results.atomic import atomic_open
 
 FORMAT = "offenc-bench-encoder"
@@ -303,8 +303,7 @@ def identity_of(meta: Mapping[str, Any]) -> dict[str, Any]:
 
 def identity_key(ident: Mapping[str, Any], length: int = 12) -> str:
     """A short content hash of an identity (the suite's checkpoint cache key)."""
-    text = json.dumps(ident, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:length]
+    return content_key(ident, length)
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from offenc_bench.content_key import content_key
 from offenc_bench.report.stats import METRICS, last_window_means, run_window
 from offenc_bench.results.document import check_document
 from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE
@@ -414,7 +415,7 @@ def suite_fingerprint(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def fingerprint_hash(fingerprint: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:8]
+    return content_key(fingerprint, 8)
 
 
 def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import scipy.stats
 
-from offenc_bench.results.summary import (  # noqa: E402 - the record's summary rule, used here too
+from offenc_bench.results.summary import (  # noqa: E402, F401 - the record's summary rule, used and re-exported here
     LAST_WINDOW,
     METRICS,
     first_window_means,

@@ -12,7 +12,6 @@ random generators, so the choice changes the speed of a run, never its results.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -23,6 +22,7 @@ from typing import Any
 import gymnasium as gym
 import torch
 
+from offenc_bench.content_key import content_key
 from offenc_bench.contracts import HeadSpec
 from offenc_bench.machine import cpu_model
 from offenc_bench.results.atomic import atomic_open
@@ -49,8 +49,7 @@ def machine() -> dict[str, Any]:
 
 def setting_key(setting: Mapping[str, Any]) -> str:
     """The cache key of a run's setting (env, image size, encoder, head, number of envs) on this machine."""
-    text = json.dumps({"machine": machine(), **setting}, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return content_key({"machine": machine(), **setting}, 16)
 
 
 def measure(make_envs: Callable[[], Sequence[gym.Env]], encoder: torch.nn.Module, head: HeadSpec, pipeline: str,

@@ -15,8 +15,8 @@ from offenc_bench.contracts import CLIP_FRAMES, STATE_KEYS, EncoderSpec, HeadSpe
 from offenc_bench.data.frame_rate import env_frame_interval
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.taps import check_taps
-from offenc_bench.suite.schema import PluginRef
 from offenc_bench.suite.runs import RunSpec, Suite
+from offenc_bench.suite.schema import PluginRef
 
 
 def make_env_factory(registry: PluginRegistry, spec: RunSpec) -> Callable[[int], Any]:

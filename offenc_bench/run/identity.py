@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
+from offenc_bench.content_key import content_key
 from offenc_bench.results.layout import (  # noqa: F401 - the record's names, re-exported for run/'s callers
     CURVES_FILE,
     MANIFEST_FILE,
@@ -26,7 +25,7 @@ def run_id(spec: RunSpec) -> str:
     The hash covers everything that determines the outcome, so changing any option gives a new run
     while a rerun of the same suite finds and skips the runs it already finished.
     """
-    digest = hashlib.sha256(json.dumps(spec.resolved_config(), sort_keys=True).encode()).hexdigest()[:10]
+    digest = content_key(spec.resolved_config(), 10)
     return f"{file_stem(spec.encoder.name)}-{file_stem(spec.head.name)}-s{spec.seed}-{digest}"
 
 

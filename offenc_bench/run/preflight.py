@@ -24,8 +24,8 @@ from offenc_bench.run.components import (
     suite_frame_interval,
 )
 from offenc_bench.run.pretraining import checkpoint_file, plan_suite_pretraining, pretrain_summary
-from offenc_bench.suite.runs import RunSpec, Suite
 from offenc_bench.suite.corpus import corpus_loc, is_pending_data
+from offenc_bench.suite.runs import RunSpec, Suite
 
 
 def _reads_state(suite: Suite, registry: PluginRegistry) -> bool:

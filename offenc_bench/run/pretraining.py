@@ -20,9 +20,9 @@ from offenc_bench.pretrain.config import OptionError, split_settings
 from offenc_bench.pretrain.plan import PretrainPlan, check_pretrain_options, plan_pretraining, run_plan
 from offenc_bench.run.components import suite_frame_interval
 from offenc_bench.run.identity import file_stem, is_finished, run_dir
-from offenc_bench.suite.schema import EncoderRef, PluginRef
-from offenc_bench.suite.runs import RunSpec, Suite
 from offenc_bench.suite.corpus import is_pending_data
+from offenc_bench.suite.runs import RunSpec, Suite
+from offenc_bench.suite.schema import EncoderRef, PluginRef
 
 #: Where a suite's pretrained checkpoints are cached, under the run output directory.
 CHECKPOINT_DIR = "checkpoints"

@@ -28,8 +28,8 @@ from rich.console import Console
 
 from offenc_bench.console import log_console
 from offenc_bench.locking import exclusive
-from offenc_bench.suite.schema import CorpusConfig
 from offenc_bench.suite.runs import Suite
+from offenc_bench.suite.schema import CorpusConfig
 
 if TYPE_CHECKING:
     from offenc_bench.data.corpus import VideoRenderer

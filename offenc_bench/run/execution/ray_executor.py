@@ -50,8 +50,8 @@ from offenc_bench.results.document import load_result, process_commit
 from offenc_bench.run.execution.resources import run_resources, torch_threads
 from offenc_bench.run.identity import RESULT_FILE, is_finished, run_dir, run_id
 from offenc_bench.run.pretraining import PendingPretraining, resolve_checkpoints
-from offenc_bench.suite.schema import ResourcesConfig
 from offenc_bench.suite.runs import RunSpec, Suite
+from offenc_bench.suite.schema import ResourcesConfig
 
 #: How often (seconds) a worker posts its progress and the driver redraws.
 POST_EVERY_S = 1.0

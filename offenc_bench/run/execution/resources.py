@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from offenc_bench.suite.schema import ResourcesConfig
 from offenc_bench.suite.runs import Suite
+from offenc_bench.suite.schema import ResourcesConfig
 
 
 def run_resources(suite: Suite, cpus: float | None = None, gpus: float | None = None) -> ResourcesConfig:

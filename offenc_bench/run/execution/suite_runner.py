@@ -30,8 +30,8 @@ from offenc_bench.run.identity import MANIFEST_FILE, is_finished, run_dir, run_i
 from offenc_bench.run.preflight import check_suite
 from offenc_bench.run.pretraining import plan_suite_pretraining, prepare_checkpoints
 from offenc_bench.run.single_run import execute_run
-from offenc_bench.suite.runs import RunSpec, Suite
 from offenc_bench.suite.corpus import ensure_corpus
+from offenc_bench.suite.runs import RunSpec, Suite
 
 if TYPE_CHECKING:
     from offenc_bench.run.execution.ray_executor import RayOptions

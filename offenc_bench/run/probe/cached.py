@@ -5,20 +5,20 @@ corpus, probe settings, env and backbone width (:func:`reference_group`)."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from offenc_bench.content_key import content_key
 from offenc_bench.data.frame_rate import env_frame_interval
 from offenc_bench.locking import exclusive
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.run.components import build_encoder, make_env_factory
 from offenc_bench.run.identity import file_stem, write_json_atomic
-from offenc_bench.suite.schema import PluginRef
 from offenc_bench.suite.runs import RunSpec
+from offenc_bench.suite.schema import PluginRef
 
 #: Where frozen encoders' linear probes are cached (one per encoder entry, not per run).
 PROBE_DIR = "probes"
@@ -58,12 +58,12 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
         return {**probe, "references": references}
     # what the encoder's probe depends on: not supervised_steps (that is the reference rows'), but the
     # probe's grid, targets and bootstrap, so a change to them is not served from an old cache file
-    key = json.dumps({"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
+    key = {"encoder": spec.encoder.identity(), "checkpoint": spec.checkpoint_id,
                       "probe": spec.probe.model_dump(exclude={"supervised_steps"}, exclude_none=True), "rule": RULE,
                       "ridges": list(RIDGES), "targets": list(PROBE_TARGETS), "resamples": RESAMPLES,
                       "data": fingerprint, "diagnostics": DIAGNOSTICS_VERSION,
-                      "image_size": image_size, "frame_interval": frame_interval, "tap": tap}, sort_keys=True)
-    file = cache / f"{file_stem(spec.encoder.name)}-{tap}-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
+                      "image_size": image_size, "frame_interval": frame_interval, "tap": tap}
+    file = cache / f"{file_stem(spec.encoder.name)}-{tap}-{content_key(key, 12)}.json"
     if file.is_file():
         return {**json.loads(file.read_text()), "references": references}
     # the runs of one entry (other heads, seeds, shards) read this probe: one computes it, the others wait

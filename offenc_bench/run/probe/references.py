@@ -23,7 +23,6 @@ R^2 -11, far below the training mean, which is no ceiling at all.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from collections.abc import Iterator, Mapping
@@ -34,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from offenc_bench.content_key import content_key
 from offenc_bench.locking import exclusive
 from offenc_bench.run.probe.linear import (
     PROBE_TARGETS,
@@ -196,11 +196,11 @@ def cached_references(
     from offenc_bench.run.identity import write_json_atomic
 
     fingerprint = fingerprint or open_source(data).fingerprint()
-    key = json.dumps({"data": fingerprint, "clips": clips, "image_size": image_size, "width": width,
+    key = {"data": fingerprint, "clips": clips, "image_size": image_size, "width": width,
                       "rule": RULE, "version": VERSION, "pixel_size": PIXEL_SIZE, "steps": steps,
                       "batch": SUPERVISED_BATCH, "lr": SUPERVISED_LR, "seed": SUPERVISED_SEED,
-                      "frame_interval": frame_interval}, sort_keys=True)
-    file = Path(cache) / f"references-{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
+                      "frame_interval": frame_interval}
+    file = Path(cache) / f"references-{content_key(key, 12)}.json"
     if file.is_file():
         return json.loads(file.read_text())
     # one process computes them; another that needs them meanwhile (a shard, a Ray run) waits, then reads

@@ -63,8 +63,8 @@ from offenc_bench.run.execution.resources import run_resources
 from offenc_bench.run.pretraining import pretrain_loader_workers
 from offenc_bench.run.probe.cached import reference_width
 from offenc_bench.run.tools.calibration import flops_of  # noqa: F401 - part of plan's API
-from offenc_bench.suite.schema import ResourcesConfig
 from offenc_bench.suite.runs import RunSpec, Suite
+from offenc_bench.suite.schema import ResourcesConfig
 
 #: Assumed effective GPU throughput (TFLOP/s) where no GPU was measured (``smoke`` measures it:
 #: ``plan --calibration``): 50 TFLOP/s is ~1,800 DPC clips/s at 128 px (28 GFLOP each: no stem max-pool)

@@ -100,8 +100,8 @@ def _smoke(registry: PluginRegistry, device: str, out: Path, console: Console) -
     from offenc_bench.run.pretraining import plan_suite_pretraining, resolve_checkpoints
     from offenc_bench.run.probe.cached import prepare_probe_references
     from offenc_bench.run.single_run import execute_run
-    from offenc_bench.suite.load import load_suite
     from offenc_bench.suite.corpus import ensure_corpus
+    from offenc_bench.suite.load import load_suite
 
     out.mkdir(parents=True, exist_ok=True)
     schemes = tuple(name for name in SCHEMES if name in registry.names("encoder"))
