@@ -69,7 +69,8 @@ from offenc_bench.rl.resume import (
     set_global_rng_state,
 )
 from offenc_bench.rl.seeding import env_seed, seed_everything
-from offenc_bench.rl.vecenv import OBS_GROUP, PIPELINES, EncodedVecEnv, overlap_obstacles
+from offenc_bench.rl.stepping import PIPELINES, overlap_obstacles
+from offenc_bench.rl.vecenv import OBS_GROUP, EncodedVecEnv
 from offenc_bench.suite.routes import (
     Route,
     RouteFileError,

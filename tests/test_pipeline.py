@@ -108,7 +108,7 @@ def test_auto_measures_frozen_cpu_runs_once_and_keeps_e2e_sequential(tmp_path, m
 
 def test_close_ends_the_worker_and_closes_its_envs():
     vec = toy_vec("overlapped", n=4)
-    process = vec._worker.process
+    process = vec.worker_processes()[0]
     assert process.is_alive()
     drive(vec, 3)
     vec.close()
@@ -126,7 +126,7 @@ class FailingEnv(LaneToyEnv):
 def test_an_exception_in_the_worker_is_raised_with_its_traceback_and_close_still_works():
     envs = [LaneToyEnv(), LaneToyEnv(), LaneToyEnv(), FailingEnv()]
     vec = toy_vec("overlapped", envs=envs)
-    process = vec._worker.process
+    process = vec.worker_processes()[0]
     with pytest.raises(EnvWorkerError, match="wheel fell off") as info:
         drive(vec, 5)
     assert "worker traceback" in str(info.value) and "in step" in str(info.value)
@@ -139,7 +139,7 @@ def test_an_exception_in_the_worker_is_raised_with_its_traceback_and_close_still
 def test_an_exception_in_the_main_group_leaves_a_worker_that_close_ends():
     envs = [FailingEnv(), LaneToyEnv(), LaneToyEnv(), LaneToyEnv()]
     vec = toy_vec("overlapped", envs=envs)
-    process = vec._worker.process
+    process = vec.worker_processes()[0]
     with pytest.raises(RuntimeError, match="wheel fell off"):
         drive(vec, 5)
     vec.close()
@@ -148,8 +148,8 @@ def test_an_exception_in_the_main_group_leaves_a_worker_that_close_ends():
 
 def test_a_dead_worker_is_a_clear_error():
     vec = toy_vec("overlapped", n=4)
-    vec._worker.process.kill()
-    vec._worker.process.join()
+    vec.worker_processes()[0].kill()
+    vec.worker_processes()[0].join()
     with pytest.raises(EnvWorkerError, match="the env worker died"):
         drive(vec, 1)
     vec.close()
@@ -179,7 +179,7 @@ def test_env_workers_give_the_same_steps_and_episodes_as_in_process_stepping(wor
         vec = toy_vec("sequential", env_workers=count)
         try:
             if count:
-                assert len(vec._env_workers) == count and all(w.process.is_alive() for w in vec._env_workers)
+                assert len(vec.worker_processes()) == count and all(p.is_alive() for p in vec.worker_processes())
             results[count] = (drive(vec, 40), list(vec.episodes), vec.episode_envs, vec.total_steps,
                               [dict(i) for i in vec.last_infos])
         finally:
@@ -196,7 +196,7 @@ def test_env_workers_are_checked_and_end_with_close():
     with pytest.raises(ValueError, match="use pipeline 'sequential' with env_workers"):
         toy_vec("overlapped", n=4, env_workers=2)
     vec = toy_vec("sequential", env_workers=2)
-    processes = [w.process for w in vec._env_workers]
+    processes = vec.worker_processes()
     drive(vec, 2)
     vec.close()
     assert not any(p.is_alive() for p in processes)

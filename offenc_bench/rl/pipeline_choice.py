@@ -27,7 +27,8 @@ from offenc_bench.contracts import HeadSpec
 from offenc_bench.machine import cpu_model
 from offenc_bench.results.atomic import atomic_open
 from offenc_bench.rl.resume import global_rng_state, set_global_rng_state
-from offenc_bench.rl.vecenv import PIPELINES, EncodedVecEnv
+from offenc_bench.rl.stepping import PIPELINES
+from offenc_bench.rl.vecenv import EncodedVecEnv
 
 #: Steps each strategy takes before the timed ones (forking, first renders) and the timed ones.
 WARMUP_STEPS, TIMED_STEPS = 5, 20

@@ -27,7 +27,6 @@ os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # rsl_rl's logger imports 
 import contextlib
 import dataclasses
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -36,18 +35,10 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from offenc_bench.contracts import CLIP_FRAMES, OBSERVATIONS, EpisodeRecord, HeadSpec
-from offenc_bench.rl.env_worker import EnvWorker, fork_available
-from offenc_bench.rl.resume import (
-    RESUME_VERSION,
-    ResumeMismatch,
-    generator_state,
-    restore_generator,
-    stack_digest,
-)
-
-#: ``pipeline`` values: everything in this process, or two groups of envs side by side (rl/env_worker.py).
-PIPELINES = ("sequential", "overlapped")
+from offenc_bench.contracts import CLIP_FRAMES, EpisodeRecord, HeadSpec
+from offenc_bench.rl.observations import observations_for
+from offenc_bench.rl.resume import RESUME_VERSION, ResumeMismatch, restore_generator, stack_digest
+from offenc_bench.rl.stepping import GroupStep, make_stepping
 
 #: The observation group the adapter returns; rsl-rl maps the "actor" and "critic" sets onto it.
 OBS_GROUP = "policy"
@@ -117,8 +108,6 @@ class EncodedVecEnv(VecEnv):
         env_workers: int = 0,
         resume: Mapping[str, Any] | None = None,
     ) -> None:
-        if observation not in OBSERVATIONS:
-            raise ValueError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {observation!r}")
         if observation == "state" and trainable_encoder:
             raise ValueError("a state encoder is never trained by the RL loss (trainable_encoder must be False)")
         self.observation = observation
@@ -145,14 +134,11 @@ class EncodedVecEnv(VecEnv):
             self.encoder.eval()  # a frozen encoder is the harness's to put in eval mode, not the plugin's
         self.on_episode = on_episode or (lambda record: None)
         self.pipeline = pipeline
-        self._worker: EnvWorker | None = None
-        self._threads_before: int | None = None
-        self._split = self._check_pipeline(pipeline, worker_envs, threads)
-        self._env_workers: list[EnvWorker] = []
-        self._worker_slices = _slices(self.num_envs, _check_env_workers(env_workers, self.num_envs, pipeline))
-        if pipeline == "overlapped":
-            self._threads_before = torch.get_num_threads()
-            torch.set_num_threads(threads)
+        self.obs = observations_for(observation, self.device)
+        group = GroupStep(self.obs, self.reset_options, self._features)
+        self._stepping = make_stepping(self.envs, group, self._policy, pipeline=pipeline, env_workers=env_workers,
+                                       trainable_encoder=trainable_encoder, device=self.device,
+                                       worker_envs=worker_envs, threads=threads)
         self.max_episode_length = int(max_episode_length or _spec_max_steps(self.envs[0]))
 
         #: Every finished episode so far, in order; ``episodes[k].episode == k``.
@@ -178,12 +164,12 @@ class EncodedVecEnv(VecEnv):
 
         try:
             if resume is None:
-                first = self._to_tensor([self._seen(*env.reset(seed=seed, options=options)) for env, seed, options
-                                         in zip(self.envs, seeds, self.reset_options, strict=True)])
-                self._stack = self._first_stack(first)
+                first = self.obs.to_tensor([self.obs.seen(*env.reset(seed=seed, options=options)) for env, seed, options
+                                            in zip(self.envs, seeds, self.reset_options, strict=True)])
+                stack = self.obs.first_stack(first)
             else:
-                first = self._resume(resume)
-            self._obs = self._observe(self._stack)
+                stack, first = self._resume(resume)
+            self._obs = self._observe(stack)
             self.cfg: dict[str, Any] = {
                 "num_envs": self.num_envs,
                 "clip_frames": CLIP_FRAMES,
@@ -192,20 +178,11 @@ class EncodedVecEnv(VecEnv):
                 "obs_shape": self.obs_shape,
                 "trainable_encoder": trainable_encoder,
                 "pipeline": pipeline,
+                "env_workers": self._stepping.env_workers,
             }
-            if pipeline == "overlapped":
-                k = self._split
-                self._worker = EnvWorker(self.envs[k:], self._stack[k:], partial(self._step_group, k), threads)
-                self._stack = self._stack[:k]  # this process's group; the worker holds the rest
-            self.cfg["env_workers"] = len(self._worker_slices)
-            for first, last in self._worker_slices:  # forked after the reset: each inherits its envs as they are
-                self._env_workers.append(EnvWorker(self.envs[first:last], torch.empty(0),
-                                                   partial(self._worker_frames, first), 1))
+            self._stepping.start(stack)
         except BaseException:
-            for worker in self._env_workers:
-                worker.close()
-            if self._threads_before is not None:  # close() will never run: give torch its threads back now
-                torch.set_num_threads(self._threads_before)
+            self._stepping.abort()
             raise
 
     @property
@@ -231,12 +208,8 @@ class EncodedVecEnv(VecEnv):
         """
         clipped = actions.detach().clamp(-1.0, 1.0).to("cpu", torch.float32).numpy()
         self._clipped = clipped  # each env's action joins its episode's replay log in _account
-        if self._worker is not None:
-            return self._step_overlapped(clipped)
-        if self._env_workers:
-            return self._step_env_workers(clipped)
-        self._stack, *outcome = self._step_envs(0, self.envs, self._stack, clipped)
-        self._obs = self._observe(self._stack)
+        policy, outcome = self._stepping.step(clipped)
+        self._obs = TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
         return self._account(*outcome)
 
     def finished_since(self, count: int) -> list[tuple[EpisodeRecord, dict[str, Any], int]]:
@@ -253,22 +226,19 @@ class EncodedVecEnv(VecEnv):
         """For work done while no env steps (PPO's update): the overlapped pipeline's worker is idle then,
         so this process gets back the torch threads it had before the pipeline took them down to
         ``threads``; elsewhere nothing changes."""
-        if self._worker is None or self._threads_before is None:
+        with self._stepping.between_steps():
             yield
-            return
-        during = torch.get_num_threads()
-        torch.set_num_threads(self._threads_before)
-        try:
-            yield
-        finally:
-            torch.set_num_threads(during)
+
+    def worker_processes(self) -> list[Any]:
+        """The processes stepping envs besides this one (the overlapped worker, or the env workers)."""
+        return self._stepping.processes()
 
     def resume_state(self) -> dict[str, Any]:
         """Everything a new adapter needs to continue exactly from here (``resume=``): the episode log, the
         step count, and per env how its episode in progress began, its actions since, its running sums and
         a digest of its current observation. Plain data (lists, dicts, numbers), so ``torch.load`` with
         ``weights_only=True`` reads it back. Call it between steps."""
-        stacks = self._full_stack()
+        stacks = self._stepping.full_stack()
         return {
             "version": RESUME_VERSION,
             "observation": self.observation,
@@ -286,127 +256,7 @@ class EncodedVecEnv(VecEnv):
 
     def close(self) -> None:
         """Close every env (and end the worker processes of the overlapped pipeline or ``env_workers``)."""
-        if self._env_workers:
-            workers, self._env_workers = self._env_workers, []
-            for worker in workers:
-                worker.close()  # closes its envs there
-            return
-        if self._worker is not None:
-            worker, self._worker = self._worker, None
-            try:
-                worker.close()  # closes the worker's envs there
-            finally:
-                for env in self.envs[: self._split]:
-                    env.close()
-                if self._threads_before is not None:
-                    torch.set_num_threads(self._threads_before)
-            return
-        for env in self.envs:
-            env.close()
-
-    # -- the overlapped pipeline -------------------------------------------------------------------------
-
-    def _check_pipeline(self, pipeline: str, worker_envs: int | None, threads: int) -> int:
-        """This process's group size (all envs when sequential); clear errors for what cannot overlap."""
-        if pipeline not in PIPELINES:
-            raise ValueError(f"pipeline must be one of {', '.join(PIPELINES)}, got {pipeline!r}")
-        if pipeline == "sequential":
-            return self.num_envs
-        reasons = overlap_obstacles(self.num_envs, self.trainable_encoder, self.device)
-        if reasons:
-            raise ValueError(f"pipeline 'overlapped' is not possible here: {'; '.join(reasons)}")
-        n = self.num_envs - self.num_envs // 2 if worker_envs is None else worker_envs
-        if not isinstance(n, int) or isinstance(n, bool) or not 2 <= n <= self.num_envs - 2:
-            raise ValueError(f"worker_envs must be an integer in [2, {self.num_envs - 2}] (each group "
-                             f"needs at least 2 envs), got {worker_envs!r}")
-        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
-            raise ValueError(f"threads must be a positive integer, got {threads!r}")
-        return self.num_envs - n
-
-    def _step_envs(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
-        """Step one group of envs (``first`` is its first env's index), auto-resetting finished ones, and
-        shift their frames into ``stack``: ``(stack, rewards, terminated, truncated, infos, raw rewards,
-        starts)``. Episode accounting is left to :meth:`_account`, which runs in this process for every env."""
-        frames, rewards, terminated, truncated, infos, raw, starts = self._env_frames(first, envs, actions)
-        new = self._to_tensor(frames)
-        return self._push(stack, new, terminated, truncated), rewards, terminated, truncated, infos, raw, starts
-
-    def _env_frames(self, first: int, envs: Sequence[gym.Env], actions: np.ndarray):
-        """Step the envs and auto-reset finished ones: ``(frames, rewards, terminated, truncated, infos, raw
-        rewards, starts)``, ``frames`` what each env shows now (a new episode's first frame where one
-        ended), as the env returned them, ``starts`` the generator state each reset began from (None where
-        no episode ended). What an env worker process runs for its envs (``env_workers``)."""
-        n = len(envs)
-        rewards = np.zeros(n, dtype=np.float32)
-        terminated = np.zeros(n, dtype=bool)
-        truncated = np.zeros(n, dtype=bool)
-        infos, raw, frames, starts = [], [], [], []
-        for j, env in enumerate(envs):
-            frame, reward, term, trunc, info = env.step(actions[j])
-            rewards[j], terminated[j], truncated[j] = reward, term, trunc
-            infos.append(dict(info))  # a copy taken before reset, in case the env reuses its info dict
-            raw.append(float(reward))  # episode returns sum the env's own floats
-            seen, start = self._seen(frame, info), None
-            if term or trunc:
-                start = {"rng": generator_state(env)}  # what the next episode is drawn from, for a resume
-                seen = self._seen(*env.reset(options=self.reset_options[first + j]))
-            frames.append(seen)
-            starts.append(start)
-        return frames, rewards, terminated, truncated, infos, raw, starts
-
-    def _first_stack(self, first: torch.Tensor) -> torch.Tensor:
-        """The observations right after a reset: each env's first frame 4 times (a state vector as it is)."""
-        return first if self.observation == "state" else first.unsqueeze(2).repeat(1, 1, CLIP_FRAMES, 1, 1)
-
-    def _push(self, stack: torch.Tensor, new: torch.Tensor, terminated: np.ndarray,
-              truncated: np.ndarray) -> torch.Tensor:
-        """The stack after this step: each clip shifted by the new frame, or a new episode's first frame 4x."""
-        if self.observation == "state":  # one vector per env, no stack
-            return new
-        done = torch.from_numpy(terminated | truncated).to(self.device)
-        # Out-of-place ops only: the previous observation (rsl-rl still holds it) stays intact, and no
-        # in-place write touches a tensor that was created under inference mode.
-        shifted = torch.cat((stack[:, :, 1:], new.unsqueeze(2)), dim=2)
-        restarted = new.unsqueeze(2).expand_as(shifted)  # a new episode starts from its first frame, 4 times
-        return torch.where(done.view(-1, 1, 1, 1, 1), restarted, shifted)
-
-    def _worker_frames(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
-        """An env worker's step (``env_workers``), in :class:`EnvWorker`'s reply layout: the new frames stand
-        where an overlapped group's features would, and no stack is kept there."""
-        frames, rewards, terminated, truncated, infos, raw, starts = self._env_frames(first, envs, actions)
-        return stack, torch.from_numpy(np.stack(frames)), rewards, terminated, truncated, infos, raw, starts
-
-    def _step_env_workers(self, clipped: np.ndarray) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-        """Every env worker steps its envs at once; the frames are stacked and encoded here in one batch,
-        exactly as the sequential path does, so the episodes are the same."""
-        for (first, last), worker in zip(self._worker_slices, self._env_workers, strict=True):
-            worker.send_step(clipped[first:last])
-        parts = [worker.receive() for worker in self._env_workers]
-        new = self._to_tensor(np.concatenate([p[0] for p in parts]))
-        rewards, terminated, truncated = (np.concatenate([p[k] for p in parts]) for k in (1, 2, 3))
-        infos = [info for p in parts for info in p[4]]
-        raw = [r for p in parts for r in p[5]]
-        starts = [start for p in parts for start in p[6]]
-        self._stack = self._push(self._stack, new, terminated, truncated)
-        self._obs = self._observe(self._stack)
-        return self._account(rewards, terminated, truncated, infos, raw, starts)
-
-    def _step_group(self, first: int, envs: Sequence[gym.Env], stack: torch.Tensor, actions: np.ndarray):
-        """What the worker does for its group: :meth:`_step_envs`, then the frozen encoder on the new stack."""
-        stack, rewards, terminated, truncated, infos, raw, starts = self._step_envs(first, envs, stack, actions)
-        return stack, self._features(stack, len(envs)), rewards, terminated, truncated, infos, raw, starts
-
-    def _step_overlapped(self, clipped: np.ndarray) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-        k = self._split
-        self._worker.send_step(clipped[k:])  # the worker's group steps while this process does its own
-        self._stack, mine, r_a, te_a, tr_a, infos_a, raw_a, starts_a = self._step_group(
-            0, self.envs[:k], self._stack, clipped[:k]
-        )
-        theirs, r_b, te_b, tr_b, infos_b, raw_b, starts_b = self._worker.receive()
-        policy = torch.cat((mine, torch.from_numpy(theirs).to(self.device)))
-        self._obs = TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
-        return self._account(np.concatenate((r_a, r_b)), np.concatenate((te_a, te_b)),
-                             np.concatenate((tr_a, tr_b)), infos_a + infos_b, raw_a + raw_b, starts_a + starts_b)
+        self._stepping.close()
 
     def _account(
         self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, infos: list[dict[str, Any]],
@@ -433,15 +283,9 @@ class EncodedVecEnv(VecEnv):
 
     # -- resuming ----------------------------------------------------------------------------------------
 
-    def _full_stack(self) -> torch.Tensor:
-        """Every env's current observation before encoding, in env order (the worker's group fetched)."""
-        if self._worker is None:
-            return self._stack
-        return torch.cat((self._stack.cpu(), torch.from_numpy(self._worker.stack())))
-
     def _resume(self, resume: Mapping[str, Any]) -> torch.Tensor:
         """Put every env where ``resume`` (a :meth:`resume_state`) left it by replaying its episode in
-        progress, check each against the saved digest, restore the episode log; the current frames."""
+        progress, check each against the saved digest, restore the episode log: ``(stack, current frames)``."""
         saved_envs = resume.get("envs") or []
         if resume.get("version") != RESUME_VERSION or resume.get("observation") != self.observation \
                 or len(saved_envs) != self.num_envs:
@@ -455,13 +299,12 @@ class EncodedVecEnv(VecEnv):
             current.append(frame)
             self.last_infos[i] = info
             self._starts[i], self._actions[i] = saved["start"], [list(a) for a in saved["actions"]]
-        self._stack = torch.stack(stacks)
         self.total_steps = int(resume["total_steps"])
         self.episodes = [EpisodeRecord(**record) for record in resume["episodes"]]
         self.episode_envs = [int(i) for i in resume["episode_envs"]]
         self.final_infos = [{} for _ in self.episodes]  # only an evaluation reads them, and it never resumes
         self.episode_length_buf = torch.from_numpy(self._lengths.copy()).to(self.device)
-        return torch.stack(current)
+        return torch.stack(stacks), torch.stack(current)
 
     def _replay(self, i: int, env: gym.Env, saved: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor, dict]:
         """Env ``i`` reset as its saved episode began and stepped with its saved actions: its observation
@@ -475,8 +318,8 @@ class EncodedVecEnv(VecEnv):
             reset = env.reset(options=options)
         else:
             raise ResumeMismatch(f"env {i} has no np_random generator, so its episode cannot be replayed")
-        latest = self._to_tensor([self._seen(*reset)])  # a batch of this one env, as the stack rules take it
-        stack, going = self._first_stack(latest), np.zeros(1, dtype=bool)
+        latest = self.obs.to_tensor([self.obs.seen(*reset)])  # a batch of this one env, as the stack rules take it
+        stack, going = self.obs.first_stack(latest), np.zeros(1, dtype=bool)
         info: dict[str, Any] = {}
         for k, action in enumerate(saved["actions"]):
             frame, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
@@ -485,8 +328,8 @@ class EncodedVecEnv(VecEnv):
             if terminated or truncated:
                 raise ResumeMismatch(f"env {i} ended its episode at replayed step {k + 1} of "
                                      f"{len(saved['actions'])}: it does not replay as it ran")
-            latest = self._to_tensor([self._seen(frame, info)])
-            stack = self._push(stack, latest, going, going)
+            latest = self.obs.to_tensor([self.obs.seen(frame, info)])
+            stack = self.obs.push(stack, latest, going, going)
         stack, latest = stack[0], latest[0]
         counted = (int(self._lengths[i]), float(self._returns[i]), int(self._lane_invasions[i]),
                    int(self._collisions[i]))
@@ -499,32 +342,12 @@ class EncodedVecEnv(VecEnv):
 
     # -- internals ---------------------------------------------------------------------------------------
 
-    def _seen(self, frame: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        """What the encoder reads of one env's step or reset: the frame, or ``info["driving_state"]``."""
-        if self.observation == "frames":
-            return frame
-        state = info.get("driving_state") if isinstance(info, dict) else None
-        if state is None:
-            raise ValueError("the env's info has no 'driving_state', which the state control reads; an env "
-                             "gives it at reset and every step (see offenc_bench.contracts.STATE_KEYS)")
-        return np.asarray(state, dtype=np.float32)
-
-    def _to_tensor(self, frames: Sequence[np.ndarray]) -> torch.Tensor:
-        """``N`` frames ``(H, W, 3)`` uint8 -> ``(N, 3, H, W)`` uint8 on the device (state vectors: ``(N, D)``)."""
-        batch = np.stack(frames)
-        if self.observation == "state":
-            if batch.ndim != 2 or not np.isfinite(batch).all():
-                raise ValueError(f"driving_state must be a finite float vector per env; got shape {batch.shape[1:]}")
-            return torch.from_numpy(batch).to(self.device)
-        if batch.dtype != np.uint8 or batch.ndim != 4 or batch.shape[-1] != 3:
-            raise ValueError(
-                f"env observations must be RGB uint8 frames (H, W, 3); got {batch.dtype} {batch.shape[1:]}"
-            )
-        return torch.from_numpy(batch).to(self.device).permute(0, 3, 1, 2)
+    def _policy(self, stack: torch.Tensor) -> torch.Tensor:
+        """The policy's observation of ``stack``: the features, or the stack itself for a trainable encoder."""
+        return stack if self.trainable_encoder else self._features(stack, self.num_envs)
 
     def _observe(self, stack: torch.Tensor) -> TensorDict:
-        policy = stack if self.trainable_encoder else self._features(stack, self.num_envs)
-        return TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
+        return TensorDict({OBS_GROUP: self._policy(stack)}, batch_size=[self.num_envs], device=self.device)
 
     def _count(self, i: int, reward: float, info: dict[str, Any]) -> None:
         self._lengths[i] += 1
@@ -555,7 +378,7 @@ class EncodedVecEnv(VecEnv):
     def _features(self, stack: torch.Tensor, batch: int) -> torch.Tensor:
         """The frozen encoder and ``head.reduce`` on ``stack``: ``(batch, *feature_shape)`` float32."""
         with torch.inference_mode():
-            taps = self.encoder(stack if self.observation == "state" else stack.float().div_(255.0))
+            taps = self.encoder(self.obs.encoder_input(stack))
             features = self.head.reduce(taps)
         if features.shape[0] != batch:
             raise ValueError(
@@ -563,39 +386,6 @@ class EncodedVecEnv(VecEnv):
                 f"expected a leading batch of {batch}"
             )
         return features.float().clone()  # clone outside inference mode: an ordinary tensor
-
-
-def _check_env_workers(env_workers: int, num_envs: int, pipeline: str) -> int:
-    """``env_workers`` checked: 0 (step in this process) or 1..num_envs subprocesses, sequential only."""
-    if not isinstance(env_workers, int) or isinstance(env_workers, bool) or not 0 <= env_workers <= num_envs:
-        raise ValueError(f"env_workers must be an integer in [0, {num_envs}] (0: step the envs in this "
-                         f"process), got {env_workers!r}")
-    if env_workers and pipeline != "sequential":
-        raise ValueError(f"env_workers steps the envs in subprocesses, which pipeline {pipeline!r} cannot "
-                         "combine with; use pipeline 'sequential' with env_workers")
-    if env_workers and not fork_available():
-        raise ValueError("env_workers needs the 'fork' start method, which this platform lacks")
-    return env_workers
-
-
-def _slices(num_envs: int, workers: int) -> list[tuple[int, int]]:
-    """Contiguous ``(first, last)`` env ranges of ``workers`` near-equal groups (none when 0)."""
-    bounds = [round(k * num_envs / workers) for k in range(workers + 1)] if workers else []
-    return list(zip(bounds[:-1], bounds[1:], strict=True))
-
-
-def overlap_obstacles(num_envs: int, trainable_encoder: bool, device: str | torch.device) -> list[str]:
-    """Why ``pipeline="overlapped"`` cannot run with these settings (empty: it can)."""
-    reasons = []
-    if trainable_encoder:
-        reasons.append("the encoder is trainable (e2e runs it inside the actor-critic)")
-    if torch.device(device).type != "cpu":
-        reasons.append(f"the device is {torch.device(device)} (the worker runs on the CPU)")
-    if num_envs < 4:
-        reasons.append(f"{num_envs} envs (each group needs at least 2)")
-    if not fork_available():
-        reasons.append("this platform cannot fork")
-    return reasons
 
 
 def _info(info: dict[str, Any], key: str) -> Any:

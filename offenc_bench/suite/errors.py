@@ -72,7 +72,7 @@ def line_index(text: str) -> dict[tuple[str | int, ...], int | str]:
     return lines
 
 
-def where(path: Path, lines: dict[tuple[str | int, ...], int | str], loc: Sequence[str | int]) -> str:
+def file_line(path: Path, lines: dict[tuple[str | int, ...], int | str], loc: Sequence[str | int]) -> str:
     """``suite.yaml:12`` for the deepest part of ``loc`` that the file has, or ``suite.yaml (--set a.b)``
     where that part was set on the command line."""
     loc = tuple(loc)

@@ -48,6 +48,7 @@ from offenc_bench.suite.errors import (
     SuiteError,
     describe_error,
     field_path,
+    file_line,
     line_index,
     load_yaml,
 )
@@ -88,11 +89,11 @@ def load_suite(
         problems = []
         for e in err.errors():
             loc = tuple(part for part in e["loc"] if part not in UNION_TAGS)
-            problems.append(f"{where(path, lines, loc)}: {field_path(loc)}: {describe_error(e)}")
+            problems.append(f"{file_line(path, lines, loc)}: {field_path(loc)}: {describe_error(e)}")
         raise SuiteError("invalid suite:\n  " + "\n  ".join(problems)) from None
 
     def fail(loc: Sequence[str | int], message: str) -> SuiteError:
-        return SuiteError(f"{where(path, lines, loc)}: {field_path(loc)}: {message}")
+        return SuiteError(f"{file_line(path, lines, loc)}: {field_path(loc)}: {message}")
 
     try:
         route_file = resolve_route_file(config.routes.file, relative_to=path.parent)

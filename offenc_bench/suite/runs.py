@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from offenc_bench.contracts import Budget, RewardCoefficients
-from offenc_bench.suite.errors import SuiteError, field_path, where
+from offenc_bench.suite.errors import SuiteError, field_path, file_line
 from offenc_bench.suite.routes import Route
 from offenc_bench.suite.schema import (
     EncoderRef,
@@ -112,7 +112,7 @@ class Suite:
 
     def error(self, loc: Sequence[str | int], message: str) -> SuiteError:
         """A :class:`SuiteError` pointing at ``loc`` (a key path such as ``("encoders", 0, "options")``)."""
-        return SuiteError(f"{where(self.path, self.lines, loc)}: {field_path(loc)}: {message}")
+        return SuiteError(f"{file_line(self.path, self.lines, loc)}: {field_path(loc)}: {message}")
 
     def resolve_path(self, value: str) -> Path:
         """A path written in the suite, relative to the suite file's folder unless absolute."""
