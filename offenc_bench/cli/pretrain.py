@@ -37,7 +37,7 @@ def add_parser(commands: Any) -> None:
                           help="ignore an earlier resume state and train from step 0, replacing OUT")
 
 
-def _pretrain_inputs(spec, overrides: list[str], steps: int | None) -> tuple[dict, dict]:
+def pretrain_inputs(spec: Any, overrides: list[str], steps: int | None) -> tuple[dict, dict]:
     """Split ``--set`` values into encoder options and the loop + scheme settings of a pretrain block.
 
     Loop and scheme names go to the settings; ``encoder.KEY`` and every other name to the encoder,
@@ -72,7 +72,7 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     spec = registry.get("encoder", args.scheme)
-    encoder_options, settings = _pretrain_inputs(spec, args.overrides, args.steps)
+    encoder_options, settings = pretrain_inputs(spec, args.overrides, args.steps)
     try:
         plan = plan_pretraining(spec, args.data, encoder_options, settings, args.device)
     except OptionError as err:

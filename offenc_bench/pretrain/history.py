@@ -49,7 +49,7 @@ class History:
         return list(self.columns["loss"])
 
     def write_csv(self, path: Path) -> None:
-        from offenc_bench.results.atomic import write_atomic
+        from offenc_bench.results.layout import write_atomic
 
         names = list(self.columns)
         buffer = io.StringIO()
