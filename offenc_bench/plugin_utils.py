@@ -17,7 +17,13 @@ RL:
     episode records), ``OBS_GROUP``, ``PIPELINES``, ``overlap_obstacles``, ``env_seed``, ``seed_everything``;
     ``choose_by_measurement`` (``pipeline: auto``: the faster strategy on this machine, measured once);
     resuming a run (:mod:`offenc_bench.rl.resume`): ``save_state`` / ``load_state``, ``global_rng_state`` /
-    ``set_global_rng_state``, ``ResumeMismatch`` (``EncodedVecEnv.resume_state`` and ``resume=``).
+    ``set_global_rng_state``, ``ResumeMismatch`` (``EncodedVecEnv.resume_state`` and ``resume=``);
+    the actor-critic networks an rsl-rl algorithm builds on a head: ``HeadModel`` (a head's network as
+    rsl-rl's model, an ``e2e`` encoder inside it) and ``StateDependentGaussian`` (RLlib's
+    DiagGaussian: the log-std as a second network output). rsl-rl names classes by ``module:Class``
+    strings; those two are ``offenc_bench.rl.networks:HeadModel`` and
+    ``offenc_bench.rl.networks:StateDependentGaussian`` (kept as they are: the ppo plugin's option
+    defaults hold them, and options are part of every run id).
 Routes:
     ``Route``, ``RouteFileError``, ``load_routes``, ``packaged_route_file``, ``select_routes``,
     ``from_carla_frame`` (CARLA leaderboard route files).
@@ -60,6 +66,7 @@ from offenc_bench.options import (
 from offenc_bench.pretrain.checkpoints import CheckpointError, load_pretrained
 from offenc_bench.pretrain.ema import ema_copy, ema_update
 from offenc_bench.pretrain.onnx_io import OnnxRuntimeEncoder, export_encoder, load_onnx_encoder
+from offenc_bench.rl.networks import HeadModel, StateDependentGaussian
 from offenc_bench.rl.pipeline_choice import choose_by_measurement
 from offenc_bench.rl.resume import (
     ResumeMismatch,
@@ -95,6 +102,7 @@ __all__ = [
     "EncodedVecEnv",
     "FeatureTaps",
     "FrameRecord",
+    "HeadModel",
     "InDomain",
     "OnnxRuntimeEncoder",
     "Option",
@@ -103,6 +111,7 @@ __all__ = [
     "ResumeMismatch",
     "Route",
     "RouteFileError",
+    "StateDependentGaussian",
     "VideoPlan",
     "check_value",
     "choice_option",

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from offenc_bench_plugins.envs import bullet_render
+from offenc_bench_plugins.envs.bullet import render as bullet_render
 from offenc_bench_plugins.envs.bullet import BulletDrivingEnv
-from offenc_bench_plugins.envs.bullet_render import EGL_TOLERANCE, egl_plugin, resolve_renderer
-from offenc_bench_plugins.envs.bullet_sheet import pure_pursuit
+from offenc_bench_plugins.envs.bullet.render import EGL_TOLERANCE, egl_plugin, resolve_renderer
+from offenc_bench_plugins.envs.bullet.sheet import pure_pursuit
 
 from offenc_bench.plugin_utils import load_routes, packaged_route_file
 

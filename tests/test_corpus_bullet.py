@@ -10,8 +10,8 @@ import json
 import av
 import numpy as np
 import pytest
-from offenc_bench_plugins.envs.bullet_look import Appearance
-from offenc_bench_plugins.envs.bullet_recorder import RECORDER, record_bullet
+from offenc_bench_plugins.envs.bullet.look import Appearance
+from offenc_bench_plugins.envs.bullet.recorder import RECORDER, record_bullet
 
 from offenc_bench.data.corpus import make_videos, recorders
 from offenc_bench.data.sources import open_source

@@ -18,7 +18,7 @@ import av
 import numpy as np
 import pytest
 import torch
-from offenc_bench_plugins.envs.highway_recorder import GAP_CAP_FRACTION
+from offenc_bench_plugins.envs.highway.recorder import GAP_CAP_FRACTION
 
 from offenc_bench.data import AugmentConfig, UnreadableVideoWarning, make_loader, open_source
 from offenc_bench.data.augment import ClipAugment, apply_colour, centre_box, crop_boxes, crop_mask, draw

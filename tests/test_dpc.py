@@ -9,8 +9,8 @@ import math
 import pytest
 import torch
 from offenc_bench_plugins.encoders import dpc
-from offenc_bench_plugins.encoders.convgru import ConvGRU
-from offenc_bench_plugins.encoders.resnet3d import feature_shapes
+from offenc_bench_plugins.encoders.backbones.convgru import ConvGRU
+from offenc_bench_plugins.encoders.backbones.resnet3d import feature_shapes
 
 from offenc_bench.plugins import build_registry
 from offenc_bench.pretrain.checkpoints import CheckpointError

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 from offenc_bench_plugins.encoders import e2e, random
-from offenc_bench_plugins.encoders.resnet3d import (
+from offenc_bench_plugins.encoders.backbones.resnet3d import (
     KINETICS_MEAN,
     KINETICS_STD,
     build_resnet3d,

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from driving_helpers import run, straight_route
 from offenc_bench_plugins.envs.bullet import BulletDrivingEnv, make_env
-from offenc_bench_plugins.envs.bullet_look import Appearance, paint_atlas, sample_appearance
-from offenc_bench_plugins.envs.bullet_scene import SceneBuilder
-from offenc_bench_plugins.envs.bullet_sheet import pure_pursuit
-from offenc_bench_plugins.envs.bullet_traffic import Car
+from offenc_bench_plugins.envs.bullet.look import Appearance, paint_atlas, sample_appearance
+from offenc_bench_plugins.envs.bullet.scene import SceneBuilder
+from offenc_bench_plugins.envs.bullet.sheet import pure_pursuit
+from offenc_bench_plugins.envs.bullet.traffic import Car
 
 from offenc_bench import RewardCoefficients
 
@@ -303,7 +303,7 @@ def test_bad_options_name_the_option_and_range(options, message):
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
-    [({"appearance": "sunny"}, "appearance must be a bullet_look.Appearance")],  # the shared ones: test_route_envs
+    [({"appearance": "sunny"}, "appearance must be a bullet.look.Appearance")],  # the shared ones: test_route_envs
 )
 def test_bad_arguments(kwargs, message):
     with pytest.raises(ValueError, match=re.escape(message)):

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from driving_helpers import run, straight_route
 from offenc_bench_plugins.envs.highway import HighwayDrivingEnv, StoppedVehicle, make_env
-from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry, RouteNetwork
-from offenc_bench_plugins.envs.topdown_render import EGO_COLOUR, GROUND, TRAFFIC_COLOURS
+from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry, RouteNetwork
+from offenc_bench_plugins.envs.route.topdown import EGO_COLOUR, GROUND, TRAFFIC_COLOURS
 
 from offenc_bench import RewardCoefficients
 from offenc_bench.suite.routes import Route, load_routes, packaged_route_file

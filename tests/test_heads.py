@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
+from offenc_bench_plugins.encoders.backbones.resnet3d import build_resnet3d
 from offenc_bench_plugins.heads import avg1d, avg2d, pro1d
 from offenc_bench_plugins.heads.common import HEAD_SIZES, OUTPUT_GAIN, build_conv_head, build_fc_head
 from torch import nn

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from driving_helpers import run, straight_route
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
-from offenc_bench_plugins.envs.common import RouteEnvMaker
-from offenc_bench_plugins.envs.route_env import RouteDrivingEnv
+from offenc_bench_plugins.envs.route.common import RouteEnvMaker
+from offenc_bench_plugins.envs.route.base import RouteDrivingEnv
 
 from offenc_bench import RewardCoefficients
 from offenc_bench.plugin_utils import STATE_KEYS

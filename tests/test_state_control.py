@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 from offenc_bench_plugins.encoders.state import SCALES, build
-from offenc_bench_plugins.envs.road import RouteGeometry
+from offenc_bench_plugins.envs.route.road import RouteGeometry
 from report_synthetic import write_run
 from test_vecenv import LaneToyEnv
 

@@ -7,10 +7,11 @@ import warnings
 
 import pytest
 import torch
-from offenc_bench_plugins.encoders import centernet, yolopv2
-from offenc_bench_plugins.encoders.multitask_heads import pyramid_features, segmentation_loss
-from offenc_bench_plugins.encoders.own_encoder import ContractError
-from offenc_bench_plugins.encoders.resnet3d import feature_shapes
+from offenc_bench_plugins.encoders import yolopv2
+from offenc_bench_plugins.encoders.backbones import centernet
+from offenc_bench_plugins.encoders.backbones.multitask_heads import pyramid_features, segmentation_loss
+from offenc_bench_plugins.encoders.backbones.own_encoder import ContractError
+from offenc_bench_plugins.encoders.backbones.resnet3d import feature_shapes
 from torch import nn
 
 from offenc_bench.plugins import build_registry

@@ -49,7 +49,7 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
 
     suite = load_suite(packaged(SUITE_RESOURCE), (), registry)
     try:
-        run_suite(suite, registry, args.out)  # finished runs are reread, digest checked
+        run_suite(suite, registry, args.out, report=False)  # finished runs are reread, digest checked
         measured = load_measured(args.out / suite.config.suite)
     except (ReportError, ValueError) as err:
         console.print(f"[red]verify: FAIL[/]: {escape(str(err))}", highlight=False)

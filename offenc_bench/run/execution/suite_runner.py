@@ -95,7 +95,7 @@ class RunsFailedError(RuntimeError):
 
 def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "cpu",
               console: Console | None = None, shard: tuple[int, int] | None = None,
-              ray: RayOptions | None = None, threads: int | None = None) -> list[dict]:
+              ray: RayOptions | None = None, threads: int | None = None, report: bool = True) -> list[dict]:
     """Run every entry of ``suite`` into ``out``; returns the result documents (finished ones reread).
 
     Finished runs (their ``result.json`` exists) are skipped, so an interrupted suite resumes where it
@@ -109,7 +109,8 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     is a Ray task (:mod:`offenc_bench.run.execution.ray_executor`); runs that fail there are reported and raise
     :class:`RunsFailedError` after the others have finished and the table is written. ``threads`` is
     what ``--threads`` set (the caller set it); without it the suite's ``resources.cpus`` sets torch's
-    threads for the local executor.
+    threads for the local executor. ``report=False`` leaves the report and its table out (``verify`` reads
+    the results themselves).
     """
     console = console or log_console()
     process_commit()  # pin the commit now: a long suite's results name the code it started with
@@ -121,11 +122,12 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
 
             session = stack.enter_context(ray_session(ray))
             ensure_corpus(suite, console, render_many=session.render_videos, render_parallel=session.parallel)
-        return _run_planned(suite, registry, out, device, console, shard, ray, threads)
+        return _run_planned(suite, registry, out, device, console, shard, ray, threads, report)
 
 
 def _run_planned(suite: Suite, registry: PluginRegistry, out: Path, device: str, console: Console,
-                 shard: tuple[int, int] | None, ray: RayOptions | None, threads: int | None) -> list[dict]:
+                 shard: tuple[int, int] | None, ray: RayOptions | None, threads: int | None,
+                 report: bool = True) -> list[dict]:
     """:func:`run_suite` once the corpus is there: plan the pretrainings, run, write the table."""
     plans = plan_suite_pretraining(suite, registry, device)
     check_suite(suite, registry, plans)
@@ -142,7 +144,7 @@ def _run_planned(suite: Suite, registry: PluginRegistry, out: Path, device: str,
         from offenc_bench.run.execution.ray_executor import run_on_ray
 
         runs, results, failures = run_on_ray(suite, registry, out, plans, device, console, ray, positions)
-    _finish(suite, out, runs, console, shard, total)
+    _finish(suite, out, runs, console, shard, total, report)
     if failures:
         raise RunsFailedError(failures)
     return results
@@ -183,7 +185,7 @@ TERMINAL_PREFIXES = ("AUC", "P(> vs)", "driving score", "probe R^2", "flag")
 
 
 def _finish(suite: Suite, out: Path, runs: list[RunSpec], console: Console,
-            shard: tuple[int, int] | None, total: int) -> None:
+            shard: tuple[int, int] | None, total: int, report: bool = True) -> None:
     """The run list or shard file, then the report of these runs (``out/report``), its table printed and
     copied to ``out/leaderboard.md``: one table, one set of rules."""
     if shard is None:
@@ -192,7 +194,7 @@ def _finish(suite: Suite, out: Path, runs: list[RunSpec], console: Console,
         write_shard_file(out / suite.config.suite, suite.config.suite, *shard, [run_id(s) for s in runs], total)
     console.print(f"results in {out / suite.config.suite}", highlight=False)
     finished = [run_dir(out, spec) for spec in runs if is_finished(run_dir(out, spec))]
-    if finished:
+    if finished and report:
         _write_report(suite, out, finished, console)
 
 

@@ -27,7 +27,7 @@ Horizontal flips are off (``hflip=False``): the two clips are augmented independ
 taught that a flipped clip is the same clip cannot tell a left curve from a right one.
 
 Build options: ``checkpoint`` (a byol checkpoint; options not given default to its) and the backbone
-options of :mod:`offenc_bench_plugins.encoders.resnet3d`. Scheme options: :data:`SCHEME_DEFAULTS`.
+options of :mod:`offenc_bench_plugins.encoders.backbones.resnet3d`. Scheme options: :data:`SCHEME_DEFAULTS`.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ from offenc_bench.plugin_utils import (
     number_option,
     validate_options,
 )
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d, feature_shapes
+from offenc_bench_plugins.encoders.backbones.resnet3d import build_resnet3d, feature_shapes
 
 NAME = "byol"
 

@@ -32,7 +32,7 @@ the same shape with a narrower network).
 Build options: ``checkpoint`` (a dpc file written by the shared pretraining loop; options not given
 default to the checkpoint's, and ``taps`` may differ from the one it was trained with), ``taps``
 (``backbone`` | ``context``), ``gru_kernel`` (1 as in the reference, or 3), ``preset`` (``paper``) and
-the backbone options of :mod:`offenc_bench_plugins.encoders.resnet3d` except ``proj_dim`` (``norm``
+the backbone options of :mod:`offenc_bench_plugins.encoders.backbones.resnet3d` except ``proj_dim`` (``norm``
 defaults to ``batch``, as in the reference).
 Scheme options (:data:`SCHEME_DEFAULTS`): ``blocks`` (N the sampler draws), ``pred_steps`` (k),
 ``temperature``, ``normalize``.
@@ -60,8 +60,8 @@ from offenc_bench.plugin_utils import (
     number_option,
     validate_options,
 )
-from offenc_bench_plugins.encoders.convgru import ConvGRU
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d
+from offenc_bench_plugins.encoders.backbones.convgru import ConvGRU
+from offenc_bench_plugins.encoders.backbones.resnet3d import ResNet3d, build_resnet3d
 
 NAME = "dpc"
 

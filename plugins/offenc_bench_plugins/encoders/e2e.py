@@ -18,7 +18,7 @@ from typing import Any
 from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
+from offenc_bench_plugins.encoders.backbones.resnet3d import build_resnet3d
 
 #: This plugin's defaults (below presets and the suite's options).
 DEFAULTS = {"norm": "group"}

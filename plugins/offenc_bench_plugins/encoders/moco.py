@@ -39,7 +39,7 @@ Horizontal flips are off (``hflip=False``): the two clips of a pair are augmente
 flip of one would teach the encoder that a left curve equals a right one, which steering cannot afford.
 
 Build options: ``checkpoint`` (a moco checkpoint of the shared loop; options not given default to its)
-and the backbone options of :mod:`offenc_bench_plugins.encoders.resnet3d`. The exported encoder is the
+and the backbone options of :mod:`offenc_bench_plugins.encoders.backbones.resnet3d`. The exported encoder is the
 query encoder: ``fmap`` is its last stage, ``proj`` the (un-normalised) query projection.
 Scheme options: :data:`SCHEME_DEFAULTS`.
 """
@@ -66,7 +66,7 @@ from offenc_bench.plugin_utils import (
     number_option,
     validate_options,
 )
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d, feature_shapes
+from offenc_bench_plugins.encoders.backbones.resnet3d import build_resnet3d, feature_shapes
 
 NAME = "moco"
 

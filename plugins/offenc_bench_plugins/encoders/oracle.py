@@ -29,7 +29,7 @@ features do not depend on the batch. Only the backbone is kept for RL (``fmap``;
 read-out is not a projection, so ``pro1d`` is refused on ``oracle``).
 
 Build options: ``checkpoint`` (an oracle checkpoint of the shared loop) and the backbone options of
-:mod:`offenc_bench_plugins.encoders.resnet3d`.
+:mod:`offenc_bench_plugins.encoders.backbones.resnet3d`.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
 from offenc_bench.plugin_utils import STATE_GAP_CAP, PretrainScheme, load_pretrained, validate_options
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_without_projection
+from offenc_bench_plugins.encoders.backbones.resnet3d import ResNet3d, build_without_projection
 
 NAME = "oracle"
 #: This plugin's backbone defaults (below presets and the suite's options).

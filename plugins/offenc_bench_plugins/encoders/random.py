@@ -1,7 +1,7 @@
 """The ``random`` baseline encoder: the 3D-ResNet18 backbone with seeded He init and no training.
 
 The harness freezes it (eval mode, ``torch.inference_mode()``). Options are those of
-:mod:`offenc_bench_plugins.encoders.resnet3d`; ``norm`` defaults to ``"batch"``, which in eval mode with
+:mod:`offenc_bench_plugins.encoders.backbones.resnet3d`; ``norm`` defaults to ``"batch"``, which in eval mode with
 fresh running statistics is an identity, so the features are those of the He-initialised convs.
 """
 
@@ -12,7 +12,7 @@ from typing import Any
 from torch import nn
 
 from offenc_bench import EncoderSpec, hookimpl
-from offenc_bench_plugins.encoders.resnet3d import build_resnet3d
+from offenc_bench_plugins.encoders.backbones.resnet3d import build_resnet3d
 
 #: This plugin's defaults (below presets and the suite's options).
 DEFAULTS = {"norm": "batch"}

@@ -48,7 +48,7 @@ Normalisation: ``norm`` defaults to ``"batch"``; reconstruction has no negatives
 leak to. Horizontal flips are allowed (``hflip=True``): the decoder must reproduce the flip, so the
 encoder learns no invariance to it.
 
-Build options: ``checkpoint`` and the backbone options of :mod:`offenc_bench_plugins.encoders.resnet3d`.
+Build options: ``checkpoint`` and the backbone options of :mod:`offenc_bench_plugins.encoders.backbones.resnet3d`.
 Scheme options: :data:`SCHEME_DEFAULTS`.
 """
 
@@ -74,7 +74,7 @@ from offenc_bench.plugin_utils import (
     number_option,
     validate_options,
 )
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_resnet3d, make_norm
+from offenc_bench_plugins.encoders.backbones.resnet3d import ResNet3d, build_resnet3d, make_norm
 
 NAME = "vae"
 

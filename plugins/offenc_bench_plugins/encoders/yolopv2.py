@@ -26,7 +26,7 @@ what ``avg1d`` reads, so the ``pro1d`` heads are refused on ``yolopv2``. With
 Scheme options (:data:`SCHEME_DEFAULTS`): ``num_classes`` (box classes; a batch with a larger class
 index is an error that says to raise it), ``neck_channels``, the three task weights and
 ``lanes_focal_gamma``. Build options: ``checkpoint`` (a yolopv2 checkpoint of the shared loop) and the
-backbone options of :mod:`offenc_bench_plugins.encoders.resnet3d` (``norm`` defaults to ``batch``).
+backbone options of :mod:`offenc_bench_plugins.encoders.backbones.resnet3d` (``norm`` defaults to ``batch``).
 
 Your own YOLOPv2-style encoder (see ``docs/yolopv2-own-encoder.md``): ``build(torchscript=PATH,
 layout="clip"|"frame", probe_size=64)`` loads a TorchScript file instead of building the backbone.
@@ -56,8 +56,8 @@ from offenc_bench.plugin_utils import (
     number_option,
     validate_options,
 )
-from offenc_bench_plugins.encoders import centernet
-from offenc_bench_plugins.encoders.multitask_heads import (
+from offenc_bench_plugins.encoders.backbones import centernet
+from offenc_bench_plugins.encoders.backbones.multitask_heads import (
     DetectionHead,
     FPNNeck,
     SegmentationHead,
@@ -65,8 +65,8 @@ from offenc_bench_plugins.encoders.multitask_heads import (
     pyramid_features,
     segmentation_loss,
 )
-from offenc_bench_plugins.encoders.own_encoder import load_torchscript
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d, build_without_projection
+from offenc_bench_plugins.encoders.backbones.own_encoder import load_torchscript
+from offenc_bench_plugins.encoders.backbones.resnet3d import ResNet3d, build_without_projection
 
 NAME = "yolopv2"
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from offenc_bench import RewardCoefficients
 from offenc_bench.plugin_utils import CURVATURE_LOOKAHEAD, Route
-from offenc_bench_plugins.envs.common import (
+from offenc_bench_plugins.envs.route.common import (
     check_episode_args,
     last_frame,
     pick_route,
@@ -32,8 +32,8 @@ from offenc_bench_plugins.envs.common import (
     steering,
     step_outcome,
 )
-from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry
-from offenc_bench_plugins.envs.topdown_render import SceneLabels
+from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry
+from offenc_bench_plugins.envs.route.topdown import SceneLabels
 
 #: Traffic cars keep at least this centre-to-centre gap (m) when spawned.
 SPAWN_GAP = 12.0

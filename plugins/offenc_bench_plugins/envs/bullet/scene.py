@@ -1,11 +1,11 @@
 """Static 3D scene of the ``bullet`` env: a route's barriers and roadside objects as meshes.
 
-The road follows :class:`~offenc_bench_plugins.envs.road.RouteGeometry` (the route's Hermite centre line)
-with the cross-section of a :class:`~offenc_bench_plugins.envs.road.RoadLayout`, so what the camera sees
+The road follows :class:`~offenc_bench_plugins.envs.route.road.RouteGeometry` (the route's Hermite centre line)
+with the cross-section of a :class:`~offenc_bench_plugins.envs.route.road.RoadLayout`, so what the camera sees
 is exactly where the env's Frenet logic puts lanes, markings and barriers. The flat ground (asphalt,
 markings: dashed between lanes, :data:`DASH_LENGTH` m of paint every :data:`DASH_PERIOD` m like the
 ``highway`` env, solid edge lines, shoulders, verge) is painted per pixel by
-:mod:`offenc_bench_plugins.envs.bullet_ground`; this module builds what stands on it. The route is cut
+:mod:`offenc_bench_plugins.envs.bullet.ground`; this module builds what stands on it. The route is cut
 into :data:`CHUNK_LENGTH` m chunks so a renderer can stream them in and out around the car; a chunk is
 
 * one ``props`` mesh: concrete barriers (inner faces ``barrier_offset`` from the centre,
@@ -13,7 +13,7 @@ into :data:`CHUNK_LENGTH` m chunks so a renderer can stream them in and out arou
 * :attr:`Chunk.parked`: the poses of cars parked on the verge behind the barriers (the renderer gives
   each its own body, so every parked car has its own segmentation id).
 
-Meshes have UVs into the texture atlas of :mod:`offenc_bench_plugins.envs.bullet_look` and per-face
+Meshes have UVs into the texture atlas of :mod:`offenc_bench_plugins.envs.bullet.look` and per-face
 normals; triangles wind counter-clockwise seen from outside (TinyRenderer's front faces). Routes cross
 and revisit themselves (CARLA towns): where another pass of the route's road lies the barriers are left
 out, and roadside objects and parked cars are only placed clear of every pass. Placement is drawn from a
@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from offenc_bench_plugins.envs.bullet_look import CROWNS, FACADES, PARKED, region_uv
-from offenc_bench_plugins.envs.road import RoadLayout, RouteGeometry
+from offenc_bench_plugins.envs.bullet.look import CROWNS, FACADES, PARKED, region_uv
+from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry
 
 CHUNK_LENGTH = 20.0  # m of route per chunk
 MAX_SEGMENT = 4.0  # m between cross-sections on straights

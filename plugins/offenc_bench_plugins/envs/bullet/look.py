@@ -4,8 +4,8 @@ TinyRenderer colours a mesh by one texture (sampled at the mesh's UVs) times one
 it ignores :func:`pybullet.changeTexture`. So everything TinyRenderer draws shares **one texture atlas**:
 a 256 x 256 image divided into named :data:`REGIONS` (barrier concrete, facades, tree crowns, car paint,
 ...). The ground's colours (asphalt, markings, shoulder, verge) are used by
-:mod:`offenc_bench_plugins.envs.bullet_ground`. Meshes are built once per route with UVs inside those regions
-(:mod:`offenc_bench_plugins.envs.bullet_scene`), independent of colours; an :class:`Appearance` only
+:mod:`offenc_bench_plugins.envs.bullet.ground`. Meshes are built once per route with UVs inside those regions
+(:mod:`offenc_bench_plugins.envs.bullet.scene`), independent of colours; an :class:`Appearance` only
 paints a new atlas (:func:`paint_atlas`), so changing the look never rebuilds geometry. Moving cars are
 tinted per body (their paint region is near-white).
 
@@ -273,7 +273,7 @@ def paint_background(look: Appearance, size: int, fov_deg: float, pitch_deg: flo
 
     Above the horizon: the sky (horizon to zenith gradient, clouds); on the horizon a low hill
     silhouette; below: the ground fading into the haze. Rows follow the camera's pitch and field of view;
-    :func:`offenc_bench_plugins.envs.bullet_render` takes the columns its heading sees.
+    :func:`offenc_bench_plugins.envs.bullet.render` takes the columns its heading sees.
     """
     rng = np.random.default_rng(look.texture_seed + 1)
     half = math.tan(math.radians(fov_deg) / 2)

@@ -2,10 +2,10 @@
 
 ``docs/bullet-frames.png`` is made by::
 
-    .venv/bin/python -m offenc_bench_plugins.envs.bullet_sheet docs/bullet-frames.png
+    .venv/bin/python -m offenc_bench_plugins.envs.bullet.sheet docs/bullet-frames.png
 
 Row 1 is the default look (what RL sees with ``randomize_appearance=0``), the other rows are looks drawn
-by :func:`~offenc_bench_plugins.envs.bullet_look.sample_appearance`; every column is one place on a
+by :func:`~offenc_bench_plugins.envs.bullet.look.sample_appearance`; every column is one place on a
 packaged CARLA route, reached by a pure-pursuit lane keeper (:func:`pure_pursuit`) with traffic on.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from offenc_bench.plugin_utils import Route, load_routes, packaged_route_file
 from offenc_bench_plugins.envs.bullet import BulletDrivingEnv
-from offenc_bench_plugins.envs.bullet_look import Appearance, sample_appearance
+from offenc_bench_plugins.envs.bullet.look import Appearance, sample_appearance
 
 #: (route file, route id, reset seed) of each column.
 SPOTS = (

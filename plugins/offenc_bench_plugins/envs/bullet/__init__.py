@@ -2,18 +2,18 @@
 
 The road is the ``highway`` env's road, in 3D: each route's centre line
 (:attr:`offenc_bench.suite.routes.Route.centerline`, Hermite curves through the waypoints that follow their
-yaws) is the reference line of a multi-lane, one-way road (:mod:`offenc_bench_plugins.envs.road`) with
+yaws) is the reference line of a multi-lane, one-way road (:mod:`offenc_bench_plugins.envs.route.road`) with
 lane markings (dashed between lanes, solid edge lines), shoulders, concrete barriers, a verge, and lamp
 posts, trees, buildings and parked cars beyond the barriers. A first-person RGB camera sits on the ego
 car's windscreen; its height, field of view and downward pitch are options. pybullet's TinyRenderer, in
 a headless DIRECT client, draws everything that stands on the ground
-(:mod:`~offenc_bench_plugins.envs.bullet_scene`, :mod:`~offenc_bench_plugins.envs.bullet_render`); the
+(:mod:`~offenc_bench_plugins.envs.bullet.scene`, :mod:`~offenc_bench_plugins.envs.bullet.render`); the
 flat ground itself (asphalt, markings, shoulders, verge) is painted per pixel in numpy, which is several
-times cheaper than rasterising it (:mod:`~offenc_bench_plugins.envs.bullet_ground`). The sky is a
+times cheaper than rasterising it (:mod:`~offenc_bench_plugins.envs.bullet.ground`). The sky is a
 panorama that turns with the car; distant things fade into haze. The harness stacks four frames.
 
 Driving is simulated in plain Python from the geometry, never from pixels
-(:mod:`~offenc_bench_plugins.envs.bullet_traffic`): the ego is highway-env's kinematic bicycle, steered
+(:mod:`~offenc_bench_plugins.envs.bullet.traffic`): the ego is highway-env's kinematic bicycle, steered
 by the policy, with an IDM autopilot holding the target speed and braking for any vehicle ahead that
 overlaps its path (so the autopilot alone never rear-ends a stopped car in its lane); traffic cars
 follow their lanes at IDM speeds and never change lanes. pybullet only draws.
@@ -38,14 +38,14 @@ Per-step ``info`` (the ``highway`` env's, computed the same way from the same ge
 Reward: ``reward.lane_invasion * info["lane_invasion"] + reward.collision * info["collision"]`` (the
 paper: -2 per invasion, -30 per collision). ``max_steps`` steps or the end of the route truncate.
 
-Looks: the default :class:`~offenc_bench_plugins.envs.bullet_look.Appearance` (a clear day), or with
+Looks: the default :class:`~offenc_bench_plugins.envs.bullet.look.Appearance` (a clear day), or with
 the option ``randomize_appearance=1`` a new random one per episode (sky, light, road, marking, barrier
 and verge colours, surface textures, facades, trees, cars, haze), drawn from the episode's seed; the
 driving is the same either way. Roadside objects and parked cars are placed per route, not per episode.
 ``driving_state()`` gives the ego's ground truth (lateral offset from its lane centre, heading error,
 gap to the vehicle ahead) with the ``highway`` env's keys. Two constructor arguments that are not suite
 options serve the offline video corpus: the argument ``appearance`` (a fixed look) and ``labels=True``
-(each frame's :class:`~offenc_bench_plugins.envs.topdown_render.SceneLabels` in ``env.labels``: drivable
+(each frame's :class:`~offenc_bench_plugins.envs.route.topdown.SceneLabels` in ``env.labels``: drivable
 area and lane paint from the painted ground, vehicle boxes from the segmentation mask).
 
 Options (suite ``env.options``; unknown names and out-of-range values raise ``ValueError``):
@@ -94,13 +94,13 @@ from offenc_bench.plugin_utils import (
     number_option,
     validate_options,
 )
-from offenc_bench_plugins.envs.bullet_look import Appearance, sample_appearance
-from offenc_bench_plugins.envs.bullet_render import BulletRenderer, CarPose, resolve_renderer
-from offenc_bench_plugins.envs.bullet_scene import RouteScene, SceneBuilder
-from offenc_bench_plugins.envs.bullet_traffic import Car, EgoCar, collides, path_gaps, step_all
-from offenc_bench_plugins.envs.common import RouteEnvMaker, register_gymnasium_env
-from offenc_bench_plugins.envs.road import RouteGeometry
-from offenc_bench_plugins.envs.route_env import RouteDrivingEnv
+from offenc_bench_plugins.envs.bullet.look import Appearance, sample_appearance
+from offenc_bench_plugins.envs.bullet.render import BulletRenderer, CarPose, resolve_renderer
+from offenc_bench_plugins.envs.bullet.scene import RouteScene, SceneBuilder
+from offenc_bench_plugins.envs.bullet.traffic import Car, EgoCar, collides, path_gaps, step_all
+from offenc_bench_plugins.envs.route.common import RouteEnvMaker, register_gymnasium_env
+from offenc_bench_plugins.envs.route.road import RouteGeometry
+from offenc_bench_plugins.envs.route.base import RouteDrivingEnv
 
 ENV_ID = "offenc_bench/Bullet-v0"
 
@@ -167,7 +167,7 @@ class BulletDrivingEnv(RouteDrivingEnv):
     ) -> None:
         options = resolve_options(options)
         if appearance is not None and not isinstance(appearance, Appearance):
-            raise ValueError(f"appearance must be a bullet_look.Appearance, got {appearance!r}")
+            raise ValueError(f"appearance must be a bullet.look.Appearance, got {appearance!r}")
         super().__init__(routes, route_file, route_ids, max_steps, reward, render_mode, labels, options)
         self.base_appearance = appearance or Appearance()
         self.appearance = self.base_appearance
@@ -265,7 +265,7 @@ make_env = RouteEnvMaker(BulletDrivingEnv)
 
 @hookimpl
 def register_envs(register) -> None:
-    from offenc_bench_plugins.envs import bullet_recorder
+    from offenc_bench_plugins.envs.bullet import recorder as bullet_recorder
 
     register(
         EnvSpec(

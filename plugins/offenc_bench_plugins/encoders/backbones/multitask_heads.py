@@ -17,8 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from offenc_bench_plugins.encoders.centernet import HEATMAP_PRIOR_BIAS
-from offenc_bench_plugins.encoders.resnet3d import ResNet3d
+from offenc_bench_plugins.encoders.backbones.centernet import HEATMAP_PRIOR_BIAS
+from offenc_bench_plugins.encoders.backbones.resnet3d import ResNet3d
 
 #: Which backbone stages feed the neck (0-based; 1 = stride 4 without max-pool).
 PYRAMID_STAGES = (1, 2, 3)

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.plugin_utils import GAP_CAP, CorpusRecorder, FrameRecord, VideoPlan
-from offenc_bench_plugins.envs.corpus_recording import (
+from offenc_bench_plugins.envs.route.recording import (
     corpus_routes,
     drive,
     in_domain_options,
@@ -55,7 +55,7 @@ def sample_bullet_options(rng: np.random.Generator, image_size: int, fps: int,
 
 def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
     """The first-person ``bullet`` env driven by :class:`LaneKeepingAutopilot` with a random look
-    (:func:`offenc_bench_plugins.envs.bullet_look.sample_appearance`: never the RL env's default), or, for
+    (:func:`offenc_bench_plugins.envs.bullet.look.sample_appearance`: never the RL env's default), or, for
     an in-domain plan, in the suite's options and routes and the env's own look (``appearance`` None in
     the video's entry: the default one, or the env's per-episode draw with ``randomize_appearance``).
 
@@ -63,7 +63,7 @@ def record_bullet(plan: VideoPlan) -> Iterator[FrameRecord]:
     visible vehicles' image boxes (class 0; the first-person camera never shows the ego).
     """
     from offenc_bench_plugins.envs.bullet import BulletDrivingEnv
-    from offenc_bench_plugins.envs.bullet_look import sample_appearance as sample_bullet_appearance
+    from offenc_bench_plugins.envs.bullet.look import sample_appearance as sample_bullet_appearance
 
     rng = plan.rng
     if plan.in_domain is not None:  # the RL env itself: the suite's options and routes, its own look
@@ -100,7 +100,7 @@ def bullet_probe_targets(env: Any, state: dict[str, float]) -> dict[str, float]:
     perspective camera shows distance only through ``1 / distance`` (a car 30 m ahead sits a pixel or two
     below the horizon at 48 px), so no image row measures it evenly.
     """
-    from offenc_bench_plugins.envs.bullet_render import CAMERA_FORWARD
+    from offenc_bench_plugins.envs.bullet.render import CAMERA_FORWARD
 
     o, ego, geometry = env.options, env.ego, env.geometry
     size, half = o["image_size"], math.tan(math.radians(o["fov"]) / 2)
@@ -139,13 +139,13 @@ PROBE_UNITS: dict[str, tuple[str, str]] = {
 
 
 def _rl_appearance() -> dict[str, Any]:
-    from offenc_bench_plugins.envs.bullet_look import Appearance
+    from offenc_bench_plugins.envs.bullet.look import Appearance
 
     return Appearance().as_dict()
 
 
 def _recorder() -> CorpusRecorder:
-    from offenc_bench_plugins.envs.topdown_render import BOX_CLASSES
+    from offenc_bench_plugins.envs.route.topdown import BOX_CLASSES
 
     return CorpusRecorder(record=record_bullet, probe_units=PROBE_UNITS, box_classes=tuple(BOX_CLASSES),
                           rl_appearance=_rl_appearance, in_domain=True,

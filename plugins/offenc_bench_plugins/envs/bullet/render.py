@@ -2,25 +2,25 @@
 
 One :class:`BulletRenderer` owns one pybullet client. Per frame it
 
-1. streams the route's scene chunks (:mod:`offenc_bench_plugins.envs.bullet_scene`) in and out: a chunk
+1. streams the route's scene chunks (:mod:`offenc_bench_plugins.envs.bullet.scene`) in and out: a chunk
    whose bounding circle comes within ``view_distance`` of the camera, and is not wholly behind it, is a
    set of bodies in the world; others are removed. TinyRenderer transforms every triangle of every body
    on every frame, so a whole 2-3 km route in the world would cost several times the frame budget;
 2. poses a pool of car bodies on the nearest visible vehicles (unused ones wait far beyond the far plane);
 3. renders the first-person RGB and depth images;
-4. paints the ground (:mod:`offenc_bench_plugins.envs.bullet_ground`) where nothing was drawn (depth
+4. paints the ground (:mod:`offenc_bench_plugins.envs.bullet.ground`) where nothing was drawn (depth
    1), and the background where the ground is not either: TinyRenderer has no sky. The background is a
    360 degree panorama (sky, clouds, hills on the horizon, ground below it) sliced at the ego's heading,
    one panorama column per image column; distant pixels fade into it (haze, then a fade over the last
    quarter of ``view_distance``), so chunks never pop in.
 
-Colours come from one texture atlas per :class:`~offenc_bench_plugins.envs.bullet_look.Appearance`.
+Colours come from one texture atlas per :class:`~offenc_bench_plugins.envs.bullet.look.Appearance`.
 TinyRenderer cannot update a loaded texture and never frees one until ``resetSimulation``, so a new
 look resets the world and loads its atlas afresh (with the ground's tables about 50-90 ms; the env
 changes looks only at a reset); mesh visual shapes are cached until then.
 
 With ``labels`` a frame also has the ``highway`` env's
-:class:`~offenc_bench_plugins.envs.topdown_render.SceneLabels`: drivable area and lane paint from the
+:class:`~offenc_bench_plugins.envs.route.topdown.SceneLabels`: drivable area and lane paint from the
 painted ground where it is visible, vehicle boxes from the segmentation mask (per-pixel body ids; every
 car is a body of its own).
 """
@@ -72,11 +72,11 @@ with _silence_c_output():
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
-from offenc_bench_plugins.envs.bullet_ground import GroundPainter
-from offenc_bench_plugins.envs.bullet_look import PARKED, Appearance, paint_atlas, paint_background
-from offenc_bench_plugins.envs.bullet_scene import PARTS, MeshBuilder, RouteScene, car_mesh
-from offenc_bench_plugins.envs.road import RoadLayout
-from offenc_bench_plugins.envs.topdown_render import SceneLabels
+from offenc_bench_plugins.envs.bullet.ground import GroundPainter
+from offenc_bench_plugins.envs.bullet.look import PARKED, Appearance, paint_atlas, paint_background
+from offenc_bench_plugins.envs.bullet.scene import PARTS, MeshBuilder, RouteScene, car_mesh
+from offenc_bench_plugins.envs.route.road import RoadLayout
+from offenc_bench_plugins.envs.route.topdown import SceneLabels
 
 NEAR = 0.1  # m, the near clipping plane
 CAMERA_FORWARD = 1.0  # m ahead of the car's centre: the windscreen
