@@ -21,6 +21,15 @@ if _WORKERS > 1:
     torch.set_num_threads(max(1, _CORES // _WORKERS))
 
 
+@pytest.hookimpl(optionalhook=True)  # a hook of pytest-xdist: unknown when it is not loaded
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: one worker per core, and one more on a small machine. Several tests mostly wait (on
+    a Ray cluster starting and stopping, on child processes they kill and restart: on 2 cores the Ray
+    file took 630 s of wall time for 214 s of CPU), and the extra worker keeps both cores busy meanwhile."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return cores + 1 if cores <= 4 else cores
+
+
 def pytest_configure(config: pytest.Config) -> None:
     # pytest-xdist hands out the files with the most tests first; the order below matters more (the
     # one-test quick-suite file takes 10 minutes and would otherwise start last, as the run's tail).

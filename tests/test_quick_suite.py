@@ -13,7 +13,7 @@ from offenc_bench.results.document import find_results, load_result
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow(minutes=10)  # on one of CI's two cores
+@pytest.mark.slow(minutes=7)  # on one of CI's two cores, beside the other workers
 def test_quick_suite_learns_within_its_budget(tmp_path):
     assert main(["run", str(REPO / "suites" / "quick.yaml"), "--out", str(tmp_path)]) == 0
     results = [load_result(p) for p in find_results(tmp_path)]
@@ -31,11 +31,12 @@ def test_quick_suite_learns_within_its_budget(tmp_path):
         assert set(result["probe"]["references"]) == {"pixels", "untrained"}
         assert set(result["probe"]["diagnostics"]) == {"fmap", "proj"}
     # The state control learns within the budget: its last window of episodes (a third of them, at most
-    # 100) is far better than its first (-32.0 -> -15.3 reward, 117 -> 301 steps per episode on 2026-12-22;
-    # -32.7 -> -14.8 on the machine of 2026-12-15). The pixel rows are one seed each at a budget where they
-    # are early in learning, and whether one improves depends on the path a CPU type's float rounding sends
-    # it down (random: -34.8 -> -29.7 on one CPU type, -35.3 -> -33.6 on another), so the test asks it of
-    # the control only, and that the control ends above the floor that `random` marks.
+    # 100) is far better than its first (-32.0 -> -15.3 reward, 117 -> 301 steps per episode, on every
+    # machine since 2026-12-22: it reads no pixels, so the frame size and encoder width do not move it).
+    # The pixel rows are one seed each at a budget where they are early in learning, and whether one
+    # improves depends on the path a CPU type's float rounding sends it down (random at 48 px and width 8:
+    # -35.2 -> -31.3 on the AMD EPYC machine of 2026-12-24), so the test asks it of the control only, and
+    # that the control ends above the floor that `random` marks.
     windows = {}
     for result in results:
         episodes = result["episodes"]
