@@ -37,6 +37,22 @@ def pytest_configure(config: pytest.Config) -> None:
         config.option.loadscopereorder = False
 
 
+_YIELDED = False
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Under pytest-xdist, every worker but the one running the ``long_pole`` test (the README's first
+    command, the test the whole run waits for) lowers its own priority (``nice`` +5, inherited by the
+    processes its tests start) before its first other test: the long pole then keeps a core while the
+    other workers share the rest, and the run ends when the long pole does instead of after it."""
+    global _YIELDED
+    if _YIELDED or _WORKERS <= 1 or item.get_closest_marker("long_pole") is not None:
+        return
+    _YIELDED = True
+    if hasattr(os, "nice"):
+        os.nice(5)
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The files holding ``slow`` tests first, longest first (``@pytest.mark.slow(minutes=N)``: the
     measured minutes of the file's longest test on one CI core, 1 when not given), the rest in their

@@ -13,6 +13,7 @@ from offenc_bench.results.document import find_results, load_result
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.long_pole  # the other workers yield the CPU to it (tests/conftest.py)
 @pytest.mark.slow(minutes=7)  # on one of CI's two cores, beside the other workers
 def test_quick_suite_learns_within_its_budget(tmp_path):
     assert main(["run", str(REPO / "suites" / "quick.yaml"), "--out", str(tmp_path)]) == 0

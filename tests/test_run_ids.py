@@ -17,8 +17,8 @@ from offenc_bench.suite.load import load_suite
 REPO = Path(__file__).resolve().parents[1]
 #: suite file -> (runs, the first 16 hex digits of the SHA-256 of its sorted run ids joined by spaces)
 EXPECTED = {
-    # width 8 since 2026-12-24 (the test suite's time budget): its pixel rows moved, the state control kept its id
-    "suites/quick.yaml": (3, "fdbc11b2a1263144"),
+    # 48 px and width 8 since 2026-12-24 (the test suite's time budget): every run id of it moved
+    "suites/quick.yaml": (3, "6c1f40a6c51f9fc5"),
     "suites/encoder-board.yaml": (27, "1cff3a754a78a4cd"),
     "suites/head-board.yaml": (60, "8a2d811f9418302b"),
     "suites/paper.yaml": (120, "3f7c28726ea57551"),

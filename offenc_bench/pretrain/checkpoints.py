@@ -14,6 +14,8 @@ code runs)::
       "data_fingerprint": "...",             # the data source's fingerprint ("" when trained on an iterator)
       "step": 1000,                          # optimizer steps taken
       "state_dict": {...},                   # the RL-facing encoder's state dict (CPU tensors)
+      "weights_sha256": "...",               # weights_digest(state_dict): what the weights are (checked
+                                             # on every read; files written before it have none)
       "summary": {...},                      # optional: loss at start and end, wall time, clips/s
       "offenc_bench_version": "0.1.0",
     }
@@ -72,6 +74,10 @@ REQUIRED_KEYS = ("format", "version", "scheme", "encoder_options", "scheme_optio
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used: unreadable, not ours, or from another scheme or configuration."""
+
+
+class DamagedCheckpointError(CheckpointError):
+    """A checkpoint whose weights no longer match the digest it was written with."""
 
 
 def sidecar(checkpoint: Path, suffix: str) -> Path:
@@ -137,6 +143,7 @@ def encoder_checkpoint(
     """The version-1 checkpoint dict (see the module docstring); tensors are copied to the CPU."""
     from offenc_bench import __version__
 
+    weights = {k: v.detach().to("cpu", copy=True) for k, v in state_dict.items()}
     return {
         "format": FORMAT,
         "version": VERSION,
@@ -146,7 +153,8 @@ def encoder_checkpoint(
         "config": dict(config),
         "data_fingerprint": data_fingerprint,
         "step": int(step),
-        "state_dict": {k: v.detach().to("cpu", copy=True) for k, v in state_dict.items()},
+        "state_dict": weights,
+        "weights_sha256": weights_digest(weights),
         "summary": dict(summary or {}),
         "offenc_bench_version": __version__,
     }
@@ -171,7 +179,27 @@ def read_encoder_checkpoint(path: str | Path) -> dict[str, Any]:
     missing = [key for key in REQUIRED_KEYS if key not in data]
     if missing:
         raise CheckpointError(f"{path}: encoder checkpoint lacks {', '.join(missing)}; the file is damaged")
+    recorded = data.get("weights_sha256")
+    if recorded is not None and (not isinstance(data["state_dict"], Mapping)
+                                 or weights_digest(data["state_dict"]) != recorded):
+        raise DamagedCheckpointError(
+            f"{path}: the weights do not match the SHA-256 the checkpoint records ({str(recorded)[:16]}...): "
+            "the file is damaged; delete it (a suite's run pretrains it again)")
     return data
+
+
+def weights_digest(state_dict: Mapping[str, Any]) -> str:
+    """The SHA-256 of a state dict's weights: each tensor's name, dtype, shape and bytes, in name order.
+    It names the weights themselves, where a checkpoint's id names the recipe that made them."""
+    digest = hashlib.sha256()
+    for name in sorted(state_dict):
+        tensor = state_dict[name]
+        if not isinstance(tensor, torch.Tensor):
+            raise CheckpointError(f"state_dict entry {name!r} is a {type(tensor).__name__}, not a tensor")
+        tensor = tensor.detach().to("cpu").contiguous()
+        digest.update(f"{name}\n{tensor.dtype}\n{tuple(tensor.shape)}\n".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+    return digest.hexdigest()
 
 
 def metadata(checkpoint: Mapping[str, Any]) -> dict[str, Any]:

@@ -15,11 +15,11 @@ from rich.console import Console
 from offenc_bench.console import log_console
 from offenc_bench.contracts import EncoderSpec
 from offenc_bench.plugins import PluginRegistry
-from offenc_bench.pretrain.checkpoints import file_digest
+from offenc_bench.pretrain.checkpoints import CheckpointError, file_digest
 from offenc_bench.pretrain.config import OptionError, split_settings
 from offenc_bench.pretrain.plan import PretrainPlan, check_pretrain_options, plan_pretraining, run_plan
 from offenc_bench.run.components import suite_frame_interval
-from offenc_bench.run.identity import file_stem, is_finished, run_dir
+from offenc_bench.run.identity import file_stem, is_finished, run_dir, run_id
 from offenc_bench.suite.corpus import is_pending_data
 from offenc_bench.suite.runs import RunSpec, Suite
 from offenc_bench.suite.schema import EncoderRef, PluginRef
@@ -155,8 +155,10 @@ class PendingPretraining:
     runs: tuple[int, ...]
 
     def skip_reason(self, runs: list[RunSpec], out: Path, positions: set[int] | None = None) -> str | None:
-        """Why it need not be trained (cached, or every run of ``positions`` using it is finished)."""
-        if self.path.exists():
+        """Why it need not be trained (cached, or every run of ``positions`` using it is finished). A cached
+        file whose weights no longer match the digest it records is set aside (``<name>.damaged``) with a
+        warning, and pretrained again."""
+        if self.path.exists() and not _set_aside_if_damaged(self.path):
             return f"pretrained checkpoint cached, skipped ({self.path})"
         mine = [i for i in self.runs if positions is None or i in positions]
         if all(is_finished(run_dir(out, runs[i])) for i in mine):
@@ -200,7 +202,76 @@ def resolve_checkpoints(
         PendingPretraining(plan, path, tuple(i for i, r in enumerate(runs) if _entry_key(r.encoder) == key))
         for key, (plan, path) in pending.items()
     ]
+    check_recorded_weights(runs, out)
     return runs, jobs
+
+
+class WeightsMismatchError(CheckpointError):
+    """Finished runs were trained on other weights than the checkpoint file their unfinished siblings
+    would load now (a checkpoint id names a recipe; two pretrainings of one recipe can differ)."""
+
+
+def check_recorded_weights(runs: list[RunSpec], out: Path) -> list[str]:
+    """Compare each checkpoint file with the SHA-256 its finished runs recorded
+    (``provenance.encoder_checkpoint_sha256``). Where they differ and a run still to train would load
+    the file, :class:`WeightsMismatchError` (finished and new runs of one entry would sit on other weights
+    in one table); where every run of it is finished, a warning. Returns the warnings given."""
+    import warnings
+
+    from offenc_bench.results.document import load_result
+
+    by_file: dict[str, list[RunSpec]] = {}
+    for run in runs:
+        if run.checkpoint is not None:
+            by_file.setdefault(run.checkpoint, []).append(run)
+    given = []
+    for file, users in by_file.items():
+        path = Path(file)
+        if not path.is_file():
+            continue
+        finished = [run for run in users if is_finished(run_dir(out, run))]
+        recorded: dict[str, list[str]] = {}
+        for run in finished:
+            try:
+                digest = load_result(run_dir(out, run))["provenance"].get("encoder_checkpoint_sha256")
+            except (ValueError, KeyError, TypeError):
+                continue  # a result the report will refuse itself, naming the file
+            if digest:
+                recorded.setdefault(digest, []).append(run_id(run))
+        current = file_digest(path, 64)
+        other = {digest: ids for digest, ids in recorded.items() if digest != current}
+        if not other:
+            continue
+        shown = "; ".join(f"{', '.join(ids[:3])}{' ...' if len(ids) > 3 else ''} recorded {digest[:16]}..."
+                          for digest, ids in other.items())
+        message = (f"{path} holds weights with SHA-256 {current[:16]}..., but finished runs were trained on "
+                   f"other weights ({shown})")
+        if len(finished) < len(users):
+            raise WeightsMismatchError(
+                f"{message}; the runs still to train would use other weights than their finished siblings. "
+                "Put back the checkpoint those runs were trained on (a board keeps its weights in "
+                "leaderboard/checkpoints/), or delete the finished runs' folders to train every run on this one")
+        warnings.warn(f"{message}; every run of it is finished, so nothing trains on it now", UserWarning,
+                      stacklevel=2)
+        given.append(message)
+    return given
+
+
+def _set_aside_if_damaged(path: Path) -> bool:
+    """True (and the file renamed to ``<name>.damaged``, with a warning) when a cached checkpoint's
+    weights no longer match the digest it records."""
+    import warnings
+
+    from offenc_bench.pretrain.checkpoints import DamagedCheckpointError, read_encoder_checkpoint
+
+    try:
+        read_encoder_checkpoint(path)
+    except DamagedCheckpointError as err:
+        aside = path.with_name(path.name + ".damaged")
+        path.replace(aside)
+        warnings.warn(f"{err}; set aside as {aside.name} and pretrained again", UserWarning, stacklevel=3)
+        return True
+    return False
 
 
 def prepare_checkpoints(
