@@ -32,8 +32,8 @@ def test_quick_suite_learns_within_its_budget(tmp_path):
         assert set(result["probe"]["references"]) == {"pixels", "untrained"}
         assert set(result["probe"]["diagnostics"]) == {"fmap", "proj"}
     # The state control learns within the budget: its last window of episodes (a third of them, at most
-    # 100) is far better than its first (-32.0 -> -15.3 reward, 117 -> 301 steps per episode, on every
-    # machine since 2026-12-22: it reads no pixels, so the frame size and encoder width do not move it).
+    # 100) is far better than its first (at 48 px on the AMD EPYC machine of 2026-12-24: -32.0 -> -15.3
+    # reward and 301 steps per episode at the end on one torch thread, as here; -32.1 -> -18.1 on two).
     # The pixel rows are one seed each at a budget where they are early in learning, and whether one
     # improves depends on the path a CPU type's float rounding sends it down (random at 48 px and width 8:
     # -35.2 -> -31.3 on the AMD EPYC machine of 2026-12-24), so the test asks it of the control only, and
