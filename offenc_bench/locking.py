@@ -61,3 +61,34 @@ def exclusive(output: Path, what: str, say: Callable[[str], None] | None = None)
             yield waited
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+class OutputBusyError(RuntimeError):
+    """Another live process holds the output this one was about to write (its pid and host in the message)."""
+
+
+@contextlib.contextmanager
+def held_alone(output: Path, what: str, fix: str) -> Iterator[None]:
+    """Hold the lock of ``output`` for the ``with`` block, or raise :class:`OutputBusyError` at once when a
+    live process holds it: two processes doing the same whole job on one output would overwrite each
+    other's files. ``fix`` ends the message (what to do instead)."""
+    path = lock_file(Path(output))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if fcntl is None:
+        yield
+        return
+    with open(path, "a+", encoding="utf-8") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise OutputBusyError(f"{what}: {holder} is running it now; {fix}") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+        handle.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)

@@ -41,6 +41,7 @@ from offenc_bench.cli import (  # noqa: E402
     verify,
 )
 from offenc_bench.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, console  # noqa: E402
+from offenc_bench.locking import OutputBusyError  # noqa: E402
 from offenc_bench.plugins import PluginError, build_registry, get_registry  # noqa: E402
 from offenc_bench.pretrain.checkpoints import CheckpointError  # noqa: E402
 from offenc_bench.results.atomic import OutputError, check_output_file, check_output_folder  # noqa: E402
@@ -104,7 +105,7 @@ def _main(argv: Sequence[str] | None) -> int:
     try:
         _check_outputs(args)  # before any work: a run must not train for an hour, then fail to save
         return COMMANDS[args.command].command(registry, args)
-    except (SuiteError, UsageError, CheckpointError, OutputError) as err:
+    except (SuiteError, UsageError, CheckpointError, OutputError, OutputBusyError) as err:
         console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return EXIT_USAGE
 

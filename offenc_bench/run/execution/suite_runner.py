@@ -22,6 +22,7 @@ from rich.table import Table
 
 from offenc_bench.console import LogTicker, log_console
 from offenc_bench.contracts import EpisodeRecord
+from offenc_bench.locking import held_alone
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results.document import load_result, process_commit
 from offenc_bench.results.shards import shard_slice, write_shard_file
@@ -114,7 +115,14 @@ def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "
     """
     console = console or log_console()
     process_commit()  # pin the commit now: a long suite's results name the code it started with
+    name = suite.config.suite
+    job = f"{name}.run" if shard is None else f"{name}.run-shard-{shard[0]}-of-{shard[1]}"
     with contextlib.ExitStack() as stack:
+        # one process per suite (or shard) and --out: a second would redo and overwrite the first's runs.
+        # The lock (OUT/.<suite>.run.lock) sits beside the suite's folder, not among its run folders.
+        stack.enter_context(held_alone(
+            Path(out) / job, f"{Path(out) / name} ({'the whole suite' if shard is None else f'shard {shard[0]}/{shard[1]}'})",
+            "wait for it to finish (a rerun then resumes), or give this one another --out"))
         if ray is None:
             ensure_corpus(suite, console)  # before planning: the pretrain and probe blocks read it
         else:  # one Ray for the corpus's videos (parallel tasks) and then the runs
