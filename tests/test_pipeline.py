@@ -8,6 +8,7 @@ episode records.
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from test_vecenv import FLAT_HEAD, ColumnEncoder, LaneToyEnv, TinyConvEncoder
 
 from offenc_bench import Budget, RewardCoefficients
 from offenc_bench.plugins import build_registry
-from offenc_bench.rl.env_worker import EnvWorkerError
+from offenc_bench.rl.env_worker import EnvWorkerError, fork_available
 from offenc_bench.rl.vecenv import EncodedVecEnv
 from offenc_bench.suite.routes import load_routes, packaged_route_file
 
@@ -219,3 +220,25 @@ def test_ppo_on_highway_gives_the_same_episodes_with_env_workers(tmp_path):
         assert result.extra["env_workers"] == workers
         episodes[workers] = [(r.reward, r.steps, r.lane_invasions, r.collisions, r.route_id) for r in records]
     assert len(episodes[0]) >= 8 and episodes[2] == episodes[0]
+
+
+@pytest.mark.skipif(not fork_available(), reason="the env workers need fork")
+@pytest.mark.parametrize("kwargs", [{"pipeline": "overlapped"}, {"pipeline": "sequential", "env_workers": 2}])
+def test_a_worker_outlives_a_sigterm_to_the_process_group_so_the_run_can_save(kwargs):
+    """A preemption's SIGTERM reaches every process of the group; the main process finishes its iteration
+    and saves, so the workers it steps through must still answer (they end when it closes them)."""
+    import os
+    import signal
+
+    vec = toy_vec(**kwargs)
+    try:
+        drive(vec, 2)
+        for process in vec.worker_processes():
+            os.kill(process.pid, signal.SIGTERM)
+        time.sleep(0.5)
+        assert all(p.is_alive() for p in vec.worker_processes())
+        drive(vec, 3)  # still stepping
+        processes = vec.worker_processes()
+    finally:
+        vec.close()
+    assert not any(p.is_alive() for p in processes)

@@ -26,6 +26,7 @@ process as :class:`EnvWorkerError`.
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import traceback
 import weakref
 from collections.abc import Callable, Sequence
@@ -148,6 +149,10 @@ def _kill(process: mp.process.BaseProcess) -> None:
 
 
 def _serve(conn: Any, envs: list[Any], stack: torch.Tensor, step_group: Callable[..., tuple], threads: int) -> None:
+    # A scheduler's preemption sends SIGTERM to the whole process group (SLURM's scancel, `kill -TERM -PGID`).
+    # The main process then finishes its iteration and saves, which needs this worker: the worker ignores
+    # the signal and ends when the main process closes it, or when its pipe reaches EOF.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     torch.set_num_threads(threads)
     try:
         while True:
