@@ -34,10 +34,10 @@ def lock_file(output: Path) -> Path:
 
 
 @contextlib.contextmanager
-def exclusive(output: Path, what: str, say: Callable[[str], None] | None = None) -> Iterator[bool]:
-    """Hold the lock of ``output`` (see :func:`lock_file`) for the ``with`` block; yields whether another
-    process held it first (then the caller should look again whether the work is still to do). ``say``
-    gets one line when this process has to wait, naming ``what`` and the holder (default: stderr)."""
+def _holding(output: Path, when_held: Callable[[str], None]) -> Iterator[bool]:
+    """Hold the lock of ``output`` for the ``with`` block; when another process holds it first,
+    ``when_held(holder)`` is called (it may raise) and then this process waits for the lock. Yields
+    whether it waited. The holder's pid and host are written into the lock file for the next comer."""
     path = lock_file(Path(output))
     path.parent.mkdir(parents=True, exist_ok=True)
     if fcntl is None:
@@ -49,8 +49,7 @@ def exclusive(output: Path, what: str, say: Callable[[str], None] | None = None)
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             handle.seek(0)
-            holder = handle.read().strip() or "another process"
-            (say or _to_stderr)(f"{what}: waiting for {holder}, which is making it")
+            when_held(handle.read().strip() or "another process")
             fcntl.flock(handle, fcntl.LOCK_EX)
             waited = True
         handle.seek(0)
@@ -63,6 +62,18 @@ def exclusive(output: Path, what: str, say: Callable[[str], None] | None = None)
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+@contextlib.contextmanager
+def exclusive(output: Path, what: str, say: Callable[[str], None] | None = None) -> Iterator[bool]:
+    """Hold the lock of ``output`` (see :func:`lock_file`) for the ``with`` block; yields whether another
+    process held it first (then the caller should look again whether the work is still to do). ``say``
+    gets one line when this process has to wait, naming ``what`` and the holder (default: stderr)."""
+    def report(holder: str) -> None:
+        (say or _to_stderr)(f"{what}: waiting for {holder}, which is making it")
+
+    with _holding(output, report) as waited:
+        yield waited
+
+
 class OutputBusyError(RuntimeError):
     """Another live process holds the output this one was about to write (its pid and host in the message)."""
 
@@ -72,23 +83,8 @@ def held_alone(output: Path, what: str, fix: str) -> Iterator[None]:
     """Hold the lock of ``output`` for the ``with`` block, or raise :class:`OutputBusyError` at once when a
     live process holds it: two processes doing the same whole job on one output would overwrite each
     other's files. ``fix`` ends the message (what to do instead)."""
-    path = lock_file(Path(output))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if fcntl is None:
+    def refuse(holder: str) -> None:
+        raise OutputBusyError(f"{what}: {holder} is running it now; {fix}") from None
+
+    with _holding(output, refuse):
         yield
-        return
-    with open(path, "a+", encoding="utf-8") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "another process"
-            raise OutputBusyError(f"{what}: {holder} is running it now; {fix}") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"process {os.getpid()} on {socket.gethostname()}\n")
-        handle.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
