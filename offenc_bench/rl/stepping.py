@@ -167,7 +167,6 @@ class Overlapped(Stepping):
     def limit_threads(self) -> None:
         """Run torch on ``threads`` threads from now on: before the first reset and encoding, so both
         groups compute on the same thread count."""
-        self.threads_before = torch.get_num_threads()
         torch.set_num_threads(self.threads)
 
     def start(self, stack: torch.Tensor) -> None:

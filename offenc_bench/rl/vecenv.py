@@ -169,7 +169,7 @@ class EncodedVecEnv(VecEnv):
                 stack = self.obs.first_stack(first)
             else:
                 stack, first = self._resume(resume)
-            self._obs = self._observe(stack)
+            self._obs = self._observation(self._policy(stack))
             self.cfg: dict[str, Any] = {
                 "num_envs": self.num_envs,
                 "clip_frames": CLIP_FRAMES,
@@ -209,7 +209,7 @@ class EncodedVecEnv(VecEnv):
         clipped = actions.detach().clamp(-1.0, 1.0).to("cpu", torch.float32).numpy()
         self._clipped = clipped  # each env's action joins its episode's replay log in _account
         policy, outcome = self._stepping.step(clipped)
-        self._obs = TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
+        self._obs = self._observation(policy)
         return self._account(*outcome)
 
     def finished_since(self, count: int) -> list[tuple[EpisodeRecord, dict[str, Any], int]]:
@@ -346,8 +346,9 @@ class EncodedVecEnv(VecEnv):
         """The policy's observation of ``stack``: the features, or the stack itself for a trainable encoder."""
         return stack if self.trainable_encoder else self._features(stack, self.num_envs)
 
-    def _observe(self, stack: torch.Tensor) -> TensorDict:
-        return TensorDict({OBS_GROUP: self._policy(stack)}, batch_size=[self.num_envs], device=self.device)
+    def _observation(self, policy: torch.Tensor) -> TensorDict:
+        """What rsl-rl reads: ``{"policy": policy}`` over the envs."""
+        return TensorDict({OBS_GROUP: policy}, batch_size=[self.num_envs], device=self.device)
 
     def _count(self, i: int, reward: float, info: dict[str, Any]) -> None:
         self._lengths[i] += 1
