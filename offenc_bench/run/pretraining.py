@@ -238,6 +238,8 @@ def check_recorded_weights(runs: list[RunSpec], out: Path) -> list[str]:
                 continue  # a result the report will refuse itself, naming the file
             if digest:
                 recorded.setdefault(digest, []).append(run_id(run))
+        if not recorded:  # no finished run to compare with: the file need not be read
+            continue
         current = file_digest(path, 64)
         other = {digest: ids for digest, ids in recorded.items() if digest != current}
         if not other:
