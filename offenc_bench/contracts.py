@@ -65,6 +65,28 @@ CURVATURE_LOOKAHEAD = 20.0
 #: Number of RGB frames stacked into one clip, oldest first (the paper's 4-frame input).
 CLIP_FRAMES = 4
 
+#: What a row does on a board. ``entry``: ranked. ``floor``: ranked too, and the 0 of the normalised AUC
+#: (the untrained encoder). ``baseline``: ranked, and what P(improvement) compares each row against first
+#: (the paper's end-to-end RL), the floor second. ``reference``: the control whose learning says whether the
+#: budget suffices (the validity verdict) and sets the normalised AUC's 1. ``control``: any other control row
+#: (shown, never ranked). A suite's ``roles:`` names the encoders; results record each run's role.
+ROLES: tuple[str, ...] = ("entry", "floor", "baseline", "reference", "control")
+#: The encoders a suite's ``roles:`` gives those roles when it says nothing (and the roles of results
+#: written before runs recorded theirs).
+DEFAULT_ROLES: dict[str, str] = {"floor": "random", "baseline": "e2e", "reference": "state"}
+
+
+def role_of(encoder: str, control: bool, roles: dict[str, str] | None = None) -> str:
+    """The role of a row of ``encoder`` (a control row or not) under ``roles`` (role -> encoder name;
+    :data:`DEFAULT_ROLES` where None). The reference is a control, the floor and the baseline are not."""
+    named = DEFAULT_ROLES if roles is None else roles
+    if control:
+        return "reference" if named.get("reference") == encoder else "control"
+    for role in ("floor", "baseline"):
+        if named.get(role) == encoder:
+            return role
+    return "entry"
+
 
 #: How a pretraining scheme wants its samples drawn (see :class:`PretrainScheme`).
 SAMPLINGS: tuple[str, ...] = ("clip", "pair", "sequence", "labelled")

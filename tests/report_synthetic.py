@@ -139,6 +139,7 @@ def write_run(
     curves_of: tuple[str, str] | None = None,
     exclude: list[dict[str, str]] | None = None,
     control: bool = False,
+    role: str | None = None,
     config_extra: dict[str, Any] | None = None,
     weights: str | None = None,
 ) -> Path:
@@ -168,6 +169,7 @@ def write_run(
         records=records(skill, seed) if schema == 2 else (),
         exclude=exclude or (),
         control=control,
+        role=role,
         encoder_checkpoint_sha256=weights,
     )
     if schema == 2:

@@ -268,7 +268,7 @@ def test_a_version_2_file_set_back_to_version_1_is_refused(tmp_path):
     data["summary"]["reward"] = 0.0
     (directory / "result.json").write_text(json.dumps(data))
     with pytest.raises(ReportError, match=r"schema_version is 1, but the file holds version-2 fields "
-                                          r"\(records, evaluation, head_tap, control, exclude\): a version-2 result"):
+                                          r"\(records, evaluation, head_tap, control, role, exclude\): a version-2 result"):
         build_report([tmp_path / "runs"], tmp_path / "out", allow_mixed=True, settings=FAST)
 
 

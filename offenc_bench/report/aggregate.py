@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from offenc_bench.contracts import DEFAULT_ROLES
 from offenc_bench.report.load import SCORE_FIELDS, RunResult
 from offenc_bench.report.stats import (
     BOOTSTRAP_RESAMPLES,
@@ -33,12 +34,9 @@ from offenc_bench.report.stats import (
 )
 from offenc_bench.results.probe_values import probe_values
 
-#: The encoder the paper compares the offline-trained ones against (trained by the RL loss).
-END_TO_END = "e2e"
-#: The control row whose learning says what the budget allows (``controls: [{encoder: state, ...}]``).
-STATE_CONTROL = "state"
-#: The floor of the normalised AUC: the untrained encoder.
-RANDOM = "random"
+#: The roles P(improvement) compares a row against, first found first (contracts.ROLES): the paper's
+#: end-to-end RL, then the untrained floor.
+BASELINE_ROLES = ("baseline", "floor")
 #: The validity rule: the state control's paper-view reward (median over seeds of its last-window mean) must
 #: reach this (at most 2 lane invasions and no collision per 400 steps)...
 VALID_REWARD = -5.0
@@ -59,7 +57,6 @@ class Settings:
     resamples: int = BOOTSTRAP_RESAMPLES
     seed: int = 0
     window: int = LAST_WINDOW
-    baselines: tuple[str, ...] = (END_TO_END, "random")
 
 
 @dataclass
@@ -94,6 +91,7 @@ class Entry:
     improvement: Interval | None = None  # P(this > baseline with the same head)
     identical_to: list[str] = field(default_factory=list)  # entries whose curves equal this one's, seed by seed
     control: bool = False  # a control row (suite `controls:`): shown, never ranked
+    role: str = "entry"  # contracts.ROLES: what the row does on its board (the suite's `roles:`)
     unverified: int = 0  # runs of schema version 1: no content digest, so edits cannot be detected
     auc_by_route: dict[str, list[float]] = field(default_factory=dict)  # per route, each run's reward AUC
     auc: Interval | None = None  # normalised AUC (random 0, state 1), IQM over runs x routes
@@ -206,6 +204,7 @@ def build_entry(suite: str, encoder: str, head: str, runs: Sequence[RunResult], 
         reward_iqm=_interval(dict(reward_by_route), settings),
         reward_by_route=dict(reward_by_route),
         control=any(r.control for r in runs),
+        role=runs[0].role,
         unverified=sum(r.schema_version == 1 for r in runs),
     )
     auc_by_route: dict[str, list[float]] = defaultdict(list)
@@ -235,9 +234,12 @@ def build_entries(runs: Sequence[RunResult], settings: Settings | None = None) -
     for run in runs:
         groups[(run.suite_key, run.encoder_label, run.head_label)].append(run)
     entries = [build_entry(*key, group, settings) for key, group in groups.items()]
-    by_head = {(e.suite, e.head, e.encoder): e for e in entries if not e.control}
+    by_head: dict[tuple[str, str, str], Entry] = {}
+    for e in entries:  # the first row of a role (the plain name before variants labelled with a hash)
+        if e.role in BASELINE_ROLES:
+            by_head.setdefault((e.suite, e.head, e.role), e)
     for entry in entries:
-        base = baseline_for(entry, by_head, settings)
+        base = baseline_for(entry, by_head)
         if base is not None and base is not entry:
             entry.baseline = base.encoder
             entry.improvement = improvement(entry, base, settings)
@@ -262,9 +264,8 @@ def _size(head: str) -> str:
 
 
 def _reference_rows(rows: Sequence[Entry]) -> tuple[list[Entry], list[Entry]]:
-    """The ``random`` rows and the ``state`` control rows among ``rows``."""
-    return ([e for e in rows if e.encoder == RANDOM and not e.control],
-            [e for e in rows if e.encoder == STATE_CONTROL and e.control])
+    """The floor rows (``random`` by default) and the reference control rows (``state``) among ``rows``."""
+    return ([e for e in rows if e.role == "floor"], [e for e in rows if e.role == "reference"])
 
 
 def references_for(entry: Entry, entries: Sequence[Entry]) -> tuple[Entry | None, Entry | None]:
@@ -388,17 +389,24 @@ def identical_curve_warnings(entries: Sequence[Entry]) -> list[str]:
     return out
 
 
-def baseline_for(
-    entry: Entry, by_head: dict[tuple[str, str, str], Entry], settings: Settings
-) -> Entry | None:
-    """The first of ``settings.baselines`` other than the entry itself with the same suite and head."""
-    for name in settings.baselines:
-        if name == entry.encoder:
-            continue
-        found = by_head.get((entry.suite, entry.head, name))
-        if found is not None:
+def baseline_for(entry: Entry, by_head: dict[tuple[str, str, str], Entry]) -> Entry | None:
+    """The row of the first of :data:`BASELINE_ROLES` other than the entry itself with the same suite and
+    head (``by_head``: the suite's non-control rows by suite, head and role)."""
+    for role in BASELINE_ROLES:
+        found = by_head.get((entry.suite, entry.head, role))
+        if found is not None and found is not entry:
             return found
     return None
+
+
+def baseline_names(runs: Sequence[RunResult]) -> list[str]:
+    """The encoders holding :data:`BASELINE_ROLES` among ``runs``, role by role (the default role's encoder
+    where no run holds it), as the tables' metadata and rules name them."""
+    names: list[str] = []
+    for role in BASELINE_ROLES:
+        held = sorted({str(r.data["encoder"]) for r in runs if r.role == role}) or [DEFAULT_ROLES[role]]
+        names += [n for n in held if n not in names]
+    return names
 
 
 def improvement(a: Entry, b: Entry, settings: Settings) -> Interval:
@@ -448,8 +456,10 @@ def _sortable(value: float) -> float:
     return -math.inf if math.isnan(value) else value
 
 
-def rules(settings: Settings) -> dict[str, str]:
-    """Every aggregation rule a report uses, in words (the tables' metadata)."""
+def rules(settings: Settings, baselines: Sequence[str] = ()) -> dict[str, str]:
+    """Every aggregation rule a report uses, in words (the tables' metadata); ``baselines``: the encoders
+    P(improvement) compares against (:func:`baseline_names`; the default roles' when empty)."""
+    baselines = list(baselines) or [DEFAULT_ROLES[role] for role in BASELINE_ROLES]
     w = settings.window
     pct = f"{settings.confidence:.0%}"
     return {
@@ -476,7 +486,7 @@ def rules(settings: Settings) -> dict[str, str]:
             "P(X > Y): per route, the Mann-Whitney U statistic over n*m of X's and "
             "Y's per-route rewards (ties count 1/2), averaged over the routes both "
             f"have, with the same stratified bootstrap {pct} interval. 'vs' is the "
-            f"first of {', '.join(settings.baselines)} (other than the row's own encoder) with the same head. "
+            f"first of {', '.join(baselines)} (other than the row's own encoder) with the same head. "
             "Computed between the encoders of each head and, where an encoder has several heads, between the "
             "heads of each encoder (the head ablation)."
         ),

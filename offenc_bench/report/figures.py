@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.stats  # noqa: E402
 
-from offenc_bench.report.aggregate import END_TO_END, Entry, Settings  # noqa: E402
+from offenc_bench.report.aggregate import Entry, Settings  # noqa: E402
 from offenc_bench.report.stats import best_smoothed, median_curve, median_curve_over_steps, run_window  # noqa: E402
 
 #: Per-episode metrics the learning curves show, with their axis titles.
@@ -296,7 +296,7 @@ def e2e_vs_frozen(entries: Sequence[Entry], out: Path, settings: Settings) -> li
     panels = [
         (key, group)
         for key, group in _groups(entries).items()
-        if any(e.encoder == END_TO_END for e in group) and any(e.encoder != END_TO_END for e in group)
+        if any(e.role == "baseline" for e in group) and any(e.role != "baseline" for e in group)
     ]
     if not panels:
         return []
@@ -308,9 +308,9 @@ def e2e_vs_frozen(entries: Sequence[Entry], out: Path, settings: Settings) -> li
     )
     legend: dict[str, object] = {}  # one legend for the figure: an encoder has one colour everywhere
     for ax, ((suite, head), group) in zip(axes.flat, panels, strict=False):
-        for entry in sorted(group, key=lambda e: (e.encoder != END_TO_END, e.encoder)):
+        for entry in sorted(group, key=lambda e: (e.role != "baseline", e.encoder)):
             curve = _curve(entry, "reward", settings)
-            e2e = entry.encoder == END_TO_END
+            e2e = entry.role == "baseline"
             colour = "black" if e2e else colours[entry.encoder]
             label = f"{entry.encoder}" + (" (end-to-end)" if e2e else " (frozen)")
             [line] = ax.plot(

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from offenc_bench.content_key import content_key
+from offenc_bench.contracts import role_of
 from offenc_bench.report.stats import METRICS, last_window_means, run_window
 from offenc_bench.results.document import check_document
 from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE
@@ -51,7 +52,7 @@ REQUIRED_FIELDS: dict[int, dict[str, type | tuple[type, ...]]] = {
 REQUIRED_FIELDS[2] = {**REQUIRED_FIELDS[1], "records": list}
 #: Fields that only version 2 writes: a version-1 file holding one is a version-2 file whose version was set
 #: back, which would skip its digest check (an edited file passing as an old, unverifiable one).
-V2_ONLY_FIELDS = ("digest", "records", "evaluation", "head_tap", "control", "exclude")
+V2_ONLY_FIELDS = ("digest", "records", "evaluation", "head_tap", "control", "role", "exclude")
 
 #: The JSON types a schema field of each Python type may hold (a float field may be written as 3).
 _JSON_TYPES: dict[Any, type | tuple[type, ...]] = {int: int, str: str, float: (int, float)}
@@ -103,6 +104,12 @@ class RunResult:
     def control(self) -> bool:
         """True for a control row of its suite (``controls:``, e.g. the ``state`` control): never ranked."""
         return self.data.get("control") is True
+
+    @property
+    def role(self) -> str:
+        """What the row does on its board (:data:`~offenc_bench.contracts.ROLES`): as recorded, or for
+        results written before runs recorded it, the default roles' (:func:`~offenc_bench.contracts.role_of`)."""
+        return self.data.get("role") or role_of(str(self.data["encoder"]), self.control)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-from offenc_bench.report.aggregate import Entry, Interval, Settings, rules
+from offenc_bench.report.aggregate import Entry, Interval, Settings, baseline_names, rules
 from offenc_bench.report.diagnostics_table import diagnostics_markdown
 from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
 from offenc_bench.report.probe_table import probe_markdown
@@ -238,9 +238,9 @@ def metadata(runs: Sequence[RunResult], settings: Settings, issues: Sequence[Iss
             "bootstrap_resamples": settings.resamples,
             "bootstrap_seed": settings.seed,
             "window": settings.window,
-            "baselines": list(settings.baselines),
+            "baselines": baseline_names(runs),
         },
-        "rules": rules(settings),
+        "rules": rules(settings, baseline_names(runs)),
         "accepted_issues": [{"kind": i.kind, "message": i.message} for i in issues],
         "inputs": inputs,
     }

@@ -188,6 +188,7 @@ def build_result(
     head_tap: str | None = None,
     exclude: Sequence[dict[str, str]] = (),
     control: bool = False,
+    role: str | None = None,
     resumed_from: dict[str, int] | None = None,
 ) -> dict[str, Any]:
     """Assemble the ``result.json`` document (see the module docstring for the fields), digest included;
@@ -201,6 +202,7 @@ def build_result(
         "head_tap": head_tap,
         "exclude": [dict(rule) for rule in exclude] or None,
         "control": True if control else None,
+        "role": role,
         "algorithm": config["algorithm"]["name"],
         "seed": config["seed"],
         "env": config["env"]["name"],

@@ -112,6 +112,10 @@ class ResultDocument(_Closed):
     # True for a control row (a suite's `controls:`, such as the `state` control): tables mark it and never
     # rank it. Absent (null) for entries; kept out of `config`, so it does not change run ids.
     control: bool | None = None
+    # What the row does on the board (contracts.ROLES: entry, floor, baseline, reference, control), from the
+    # suite's `roles:`; absent in files written before it was recorded, where readers take the default roles
+    # (random the floor, e2e the baseline, the state control the reference). Kept out of `config`.
+    role: Literal["entry", "floor", "baseline", "reference", "control"] | None = None
     # The suite's `exclude` rules ({encoder, head} name patterns) when it had any: the report leaves those
     # cells out of its completeness check. Kept out of `config`, so a rule does not change run ids.
     exclude: list[dict[str, str]] | None = None

@@ -123,6 +123,7 @@ def execute_run(
         head_tap=head.tap,
         exclude=[rule.model_dump() for rule in spec.exclude],
         control=spec.control,
+        role=spec.role,
         resumed_from=outcome.resumed_from,
     )
     write_result(directory, result, episodes)

@@ -59,6 +59,9 @@ class RunSpec:
     suite_file: str | None = None
     exclude: tuple[ExcludeRule, ...] = ()
     control: bool = False
+    #: what the row does on the board (:data:`~offenc_bench.contracts.ROLES`, from the suite's ``roles:``);
+    #: recorded in the result, not part of the run id
+    role: str = "entry"
     #: subprocesses stepping the envs (the suite's ``resources.env_workers``): speed only, not in the run id
     env_workers: int = 0
     #: what the suite's ``algorithm.head_options`` rules set for this run's head (over ``algorithm_options``)
@@ -165,6 +168,7 @@ class Suite:
                 suite_file=str(self.path),
                 exclude=tuple(c.exclude),
                 control=control,
+                role=c.role(encoder.name, control),
                 env_workers=c.resources.env_workers if c.resources else 0,
                 head_algorithm_options=self.head_algorithm_options(head.name),
             )

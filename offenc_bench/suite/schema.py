@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
-from offenc_bench.contracts import IDENTITY_FREE_LOOP_OPTIONS
+from offenc_bench.contracts import DEFAULT_ROLES, IDENTITY_FREE_LOOP_OPTIONS, role_of
 
 
 # --------------------------------------------------------------------------------------------- schema
@@ -247,6 +247,22 @@ class ControlRef(_Strict):
         return self
 
 
+class RolesConfig(_Strict):
+    """Which encoders play the board's reference roles (:data:`~offenc_bench.contracts.ROLES`): ``floor``
+    (an entry, the normalised AUC's 0), ``baseline`` (an entry, what P(improvement) compares against
+    first) and ``reference`` (a control, whose learning decides the validity verdict and sets the AUC's
+    1). A suite without such a row simply has no such reference; the tables then say so."""
+
+    floor: str = Field(DEFAULT_ROLES["floor"], description="the entry encoder that is the normalised AUC's 0")
+    baseline: str = Field(DEFAULT_ROLES["baseline"], description="the entry encoder P(improvement) compares "
+                          "against first (the floor second)")
+    reference: str = Field(DEFAULT_ROLES["reference"], description="the control encoder whose learning decides "
+                           "the validity verdict and is the normalised AUC's 1")
+
+    def as_dict(self) -> dict[str, str]:
+        return {"floor": self.floor, "baseline": self.baseline, "reference": self.reference}
+
+
 #: Tags of the ``corpus`` union (one block or a list): pydantic puts them in error locations, which the
 #: suite's error messages leave out (``corpus.image_size``, ``corpus[1].fps``).
 _ONE_CORPUS, _CORPUS_LIST = "<one corpus block>", "<corpus list>"
@@ -268,6 +284,8 @@ class SuiteConfig(_Strict):
     heads: list[PluginRef] = Field(min_length=1)
     exclude: list[ExcludeRule] = Field(default_factory=list, description="encoder x head pairs not to run")
     controls: list[ControlRef] = Field(default_factory=list, description="control rows (never ranked)")
+    roles: RolesConfig = Field(default_factory=RolesConfig, description="which encoders are the floor, the "
+                               "baseline and the reference control; not part of run ids")
     algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
     seeds: list[int] = Field(min_length=1)
     num_envs: int = Field(10, gt=0, le=256)
@@ -341,6 +359,24 @@ class SuiteConfig(_Strict):
         if self.corpus is None:
             return []
         return list(self.corpus) if isinstance(self.corpus, list) else [self.corpus]
+
+    @model_validator(mode="after")
+    def _roles_name_rows(self) -> SuiteConfig:
+        """Roles written in the suite must name its rows: the floor and the baseline an entry, the reference
+        a control (the defaults may name rows a suite does not have)."""
+        entries = {ref.name for ref in self.encoders}
+        controls = {c.encoder.name for c in self.controls}
+        for role in self.roles.model_fields_set:
+            name = getattr(self.roles, role)
+            rows, where = (controls, "controls") if role == "reference" else (entries, "encoders")
+            if name not in rows:
+                raise ValueError(f"roles.{role}: {name!r} is not among the suite's {where} "
+                                 f"({', '.join(sorted(rows)) or 'none'}); name one of them or drop the field")
+        return self
+
+    def role(self, encoder: str, control: bool) -> str:
+        """The role (:data:`~offenc_bench.contracts.ROLES`) of this suite's row of ``encoder``."""
+        return role_of(encoder, control, self.roles.as_dict())
 
     def runs_pair(self, encoder: str, head: str) -> bool:
         """False when an ``exclude`` rule removes this encoder x head cell."""

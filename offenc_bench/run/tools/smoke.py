@@ -147,7 +147,8 @@ def _smoke(registry: PluginRegistry, device: str, out: Path, console: Console) -
               ["pretraining plan"])
     finished = []
     for spec in runs:
-        kind = "control" if spec.control else "end-to-end" if spec.encoder.name == "e2e" else "frozen"
+        trained_by_rl = registry.get("encoder", spec.encoder.name).trainable
+        kind = "control" if spec.control else "end-to-end" if trained_by_rl else "frozen"
         needs = ["probe references"] + ([f"pretrain {spec.encoder.name}"] if spec.checkpoint_id else [])
         if spec.control:
             needs = ["pretraining plan"]
