@@ -511,3 +511,16 @@ def test_learning_signal_on_the_highway_env(tmp_path):
     assert mean(last, "reward") > mean(first, "reward") + 4
     assert mean(last, "collisions") < mean(first, "collisions") - 0.25
     assert mean(last, "steps") > 2 * mean(first, "steps")
+
+
+def test_the_recorded_class_names_resolve_to_the_published_classes_and_others_stay_names():
+    from offenc_bench.plugin_utils import HeadModel, StateDependentGaussian
+    from offenc_bench_plugins.algorithms.ppo import resolve_options, rsl_rl_config, with_published_classes
+
+    cfg = rsl_rl_config(resolve_options({}), num_envs=2)
+    assert cfg["actor"]["class_name"] == "offenc_bench.rl.networks:HeadModel"  # recorded as it always was
+    resolved = with_published_classes(cfg)
+    assert resolved["actor"]["class_name"] is HeadModel and resolved["critic"]["class_name"] is HeadModel
+    assert resolved["actor"]["distribution_cfg"]["class_name"] is StateDependentGaussian
+    assert resolved["algorithm"]["class_name"] == "offenc_bench_plugins.algorithms.ppo:KLPenaltyPPO"
+    assert cfg["actor"]["class_name"] == "offenc_bench.rl.networks:HeadModel"  # the input is not changed

@@ -137,8 +137,10 @@ from offenc_bench.plugin_utils import (
     OBS_GROUP,
     PIPELINES,
     EncodedVecEnv,
+    HeadModel,
     Option,
     ResumeMismatch,
+    StateDependentGaussian,
     check_value,
     choice_option,
     choose_by_measurement,
@@ -155,6 +157,14 @@ from offenc_bench.plugin_utils import (
     text_option,
     validate_options,
 )
+
+#: The published actor-critic classes under the ``module:Class`` names the options and results record (the
+#: names stay as they were, since options are part of every run id); :func:`build_algorithm` hands rsl-rl
+#: the classes imported from plugin_utils, so no name reaches into a core module at run time.
+PUBLISHED_CLASSES: dict[str, type] = {
+    "offenc_bench.rl.networks:HeadModel": HeadModel,
+    "offenc_bench.rl.networks:StateDependentGaussian": StateDependentGaussian,
+}
 
 #: ``value_clip_mode`` values: RLlib's clamp of the squared error, or PPO2's clip of the value change.
 VALUE_CLIP_MODES = ("rllib", "ppo2")
@@ -530,6 +540,15 @@ def distribution_cfg(opts: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
+def with_published_classes(cfg: Any) -> Any:
+    """``cfg`` with every ``class_name`` that :data:`PUBLISHED_CLASSES` names replaced by that class (a copy;
+    rsl-rl takes a class as well as a name). Other names (a user's ``"module:Class"``) stay for rsl-rl."""
+    if isinstance(cfg, Mapping):
+        return {key: (PUBLISHED_CLASSES.get(value, value) if key == "class_name" and isinstance(value, str)
+                      else with_published_classes(value)) for key, value in cfg.items()}
+    return cfg
+
+
 def build_algorithm(
     cfg: Mapping[str, Any],
     env: EncodedVecEnv,
@@ -544,6 +563,7 @@ def build_algorithm(
     than through the config, which rsl-rl deep-copies: a copy would train a different encoder than the
     job's. The critic gets the same encoder (``share_encoder``) or its own copy.
     """
+    cfg = with_published_classes(cfg)
     alg_class, alg_cfg = resolve_class(cfg["algorithm"])
     actor_class, actor_cfg = resolve_class(cfg["actor"])
     critic_class, critic_cfg = resolve_class(cfg["critic"])
