@@ -20,10 +20,14 @@ RL:
     ``set_global_rng_state``, ``ResumeMismatch`` (``EncodedVecEnv.resume_state`` and ``resume=``);
     the actor-critic networks an rsl-rl algorithm builds on a head: ``HeadModel`` (a head's network as
     rsl-rl's model, an ``e2e`` encoder inside it) and ``StateDependentGaussian`` (RLlib's
-    DiagGaussian: the log-std as a second network output). rsl-rl names classes by ``module:Class``
-    strings; those two are ``offenc_bench.rl.networks:HeadModel`` and
-    ``offenc_bench.rl.networks:StateDependentGaussian`` (kept as they are: the ppo plugin's option
-    defaults hold them, and options are part of every run id).
+    DiagGaussian: the log-std as a second network output). rsl-rl takes classes or ``module:Class``
+    names; the ppo plugin hands it these classes (its options record them under the names
+    ``offenc_bench.rl.networks:HeadModel`` and ``...:StateDependentGaussian``, kept as they were
+    because options are part of every run id).
+Route envs:
+    ``RouteDrivingEnv`` (:mod:`offenc_bench.route_env.base`: the base the built-in ``highway`` and ``bullet``
+    envs share; the rest of the kit is in :mod:`offenc_bench.route_env`, imported on first use because it
+    loads highway-env).
 Routes:
     ``Route``, ``RouteFileError``, ``load_routes``, ``packaged_route_file``, ``select_routes``,
     ``from_carla_frame`` (CARLA leaderboard route files).
@@ -33,6 +37,8 @@ Options (:mod:`offenc_bench.options`, one validator and one error wording for ev
 Corpus recorders (an env's ``EnvSpec.recorder``, what ``make-videos`` renders):
     ``CorpusRecorder``, ``VideoPlan``, ``InDomain``, ``FrameRecord``, ``Recorder``, ``PROBE_LABELS``, ``GAP_CAP``.
 """
+
+from typing import TYPE_CHECKING
 
 from offenc_bench.contracts import (
     CLIP_FRAMES,
@@ -87,7 +93,11 @@ from offenc_bench.suite.routes import (
     select_routes,
 )
 
+if TYPE_CHECKING:  # at run time through __getattr__ below
+    from offenc_bench.route_env.base import RouteDrivingEnv
+
 __all__ = [
+    "RouteDrivingEnv",
     "CLIP_FRAMES",
     "CURVATURE_LOOKAHEAD",
     "GAP_CAP",
@@ -139,3 +149,12 @@ __all__ = [
     "select_routes",
     "set_global_rng_state",
 ]
+
+
+def __getattr__(name: str) -> object:
+    """``RouteDrivingEnv`` on first use: the route-env kit imports highway-env, which most plugins never need."""
+    if name == "RouteDrivingEnv":
+        from offenc_bench.route_env.base import RouteDrivingEnv
+
+        return RouteDrivingEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from driving_helpers import run, straight_route
 from offenc_bench_plugins.envs.highway import HighwayDrivingEnv, StoppedVehicle, make_env
-from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry, RouteNetwork
-from offenc_bench_plugins.envs.route.topdown import EGO_COLOUR, GROUND, TRAFFIC_COLOURS
 
 from offenc_bench import RewardCoefficients
+from offenc_bench.route_env.road import RoadLayout, RouteGeometry, RouteNetwork
+from offenc_bench.route_env.topdown import EGO_COLOUR, GROUND, TRAFFIC_COLOURS
 from offenc_bench.suite.routes import Route, load_routes, packaged_route_file
 
 QUIET = {"traffic": 0.0, "spawn_jitter": 0.0}

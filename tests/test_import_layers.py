@@ -89,6 +89,7 @@ STAGES = (
      "offenc_bench.plugins"),
     ("offenc_bench.data",),
     ("offenc_bench.suite",),
+    ("offenc_bench.route_env",),
     ("offenc_bench.results",),
     ("offenc_bench.pretrain",),
     ("offenc_bench.rl",),

@@ -1,5 +1,6 @@
 """The public plugin surface: ``offenc_bench`` (specs, ``hookimpl``) and ``offenc_bench.plugin_utils``
-(helpers). Built-in plugins import nothing else from the core, so a third party has everything they have."""
+(helpers), and the route-env kit ``offenc_bench.route_env``. Built-in plugins import nothing else from the
+core, so a third party has everything they have."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ import offenc_bench.plugin_utils as plugin_utils
 
 PLUGINS = Path(__file__).resolve().parents[1] / "plugins" / "offenc_bench_plugins"
 PUBLIC = {"offenc_bench", "offenc_bench.plugin_utils"}
+#: Public packages whose every module is API (documented for env plugins): the route-env kit.
+PUBLIC_PACKAGES = ("offenc_bench.route_env",)
 
 
 def core_imports(path: Path) -> list[tuple[int, str]]:
@@ -31,7 +34,7 @@ def core_imports(path: Path) -> list[tuple[int, str]]:
 def test_built_in_plugins_import_only_the_public_surface():
     offenders = [f"{path.relative_to(PLUGINS.parent)}:{line}: {module}"
                  for path in sorted(PLUGINS.rglob("*.py")) for line, module in core_imports(path)
-                 if module not in PUBLIC]
+                 if module not in PUBLIC and not module.startswith(PUBLIC_PACKAGES)]
     assert offenders == [], "import these through offenc_bench.plugin_utils (and list them there):\n" + "\n".join(
         offenders)
 

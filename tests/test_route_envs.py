@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 from driving_helpers import run, straight_route
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
-from offenc_bench_plugins.envs.route.common import RouteEnvMaker
-from offenc_bench_plugins.envs.route.base import RouteDrivingEnv
 
 from offenc_bench import RewardCoefficients
 from offenc_bench.plugin_utils import STATE_KEYS
 from offenc_bench.plugins import build_registry, get_registry
+from offenc_bench.route_env.base import RouteDrivingEnv
+from offenc_bench.route_env.common import RouteEnvMaker
 from offenc_bench.testing import check_env
 
 QUIET = {"traffic": 0.0, "spawn_jitter": 0.0}

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 from offenc_bench_plugins.encoders.state import SCALES, build
-from offenc_bench_plugins.envs.route.road import RouteGeometry
 from report_synthetic import write_run
 from test_vecenv import LaneToyEnv
 
@@ -21,6 +20,7 @@ from offenc_bench.plugins import get_registry
 from offenc_bench.report.aggregate import improvement
 from offenc_bench.report.build import Settings, build_report
 from offenc_bench.rl.vecenv import EncodedVecEnv
+from offenc_bench.route_env.road import RouteGeometry
 from offenc_bench.run.components import probe_shapes, reduced_shape
 from offenc_bench.run.preflight import check_suite
 from offenc_bench.run.taps import check_taps

@@ -1,7 +1,7 @@
 """``make-videos``: a labelled driving-video corpus rendered from our simulators, for offline pretraining.
 
 An autopilot drives the simulator (the built-in recorders' ``LaneKeepingAutopilot``, in
-``offenc_bench_plugins.envs.route.recording``: lane keeping with curvature
+``offenc_bench.route_env.recording``: lane keeping with curvature
 feed-forward and pure-pursuit feedback, weaving across the lane, lapses it recovers from, lane changes
 towards traffic when there is room, steering noise; some videos start off-centre and turned, the others
 after an unrecorded warm-up; a collision ends a video early) while a camera whose **appearance
@@ -18,7 +18,7 @@ Written under ``out``:
   per second, square ``image_size`` frames, a keyframe every second so clips seek fast;
 * ``labels/<name>.npz``, per frame ``i`` of the video:
 
-  - ``drivable``, ``lanes``: the masks of :class:`~offenc_bench_plugins.envs.route.topdown.SceneLabels`
+  - ``drivable``, ``lanes``: the masks of :class:`~offenc_bench.route_env.topdown.SceneLabels`
     (road between the edge lines / lane paint, not under a vehicle), bit-packed along the last axis with
     ``np.packbits``: uint8 ``(N, H, ceil(W / 8))``; ``mask_size`` = ``(H, W)``;
   - ``boxes``: float32 ``(N, K, 5)``: class (0 vehicle, 1 ego), cx, cy, w, h in [0, 1]; class -1 pads;

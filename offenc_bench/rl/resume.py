@@ -10,7 +10,7 @@ read back with ``weights_only=True``: nothing in it is executed when it is loade
   reset from the generator state its episode began with (:func:`generator_state`, gymnasium's
   ``np_random``) and given the episode's actions again, at most one episode's steps per env. That is
   exact for an env whose episodes depend on its ``np_random`` and the actions only, as the env contract
-  asks (``envs/route/base.py``: "a seed gives the same episodes"); an env that keeps other state across
+  asks (``offenc_bench/route_env/base.py``: "a seed gives the same episodes"); an env that keeps other state across
   episodes (a counter, a second generator) replays to another frame, which the saved digest of each env's
   observation catches (:class:`ResumeMismatch`), and the run starts again from the beginning instead;
 - the algorithm's own (networks, optimiser, its coefficients, the iteration), which it adds itself.

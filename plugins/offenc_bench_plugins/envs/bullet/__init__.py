@@ -2,7 +2,7 @@
 
 The road is the ``highway`` env's road, in 3D: each route's centre line
 (:attr:`offenc_bench.suite.routes.Route.centerline`, Hermite curves through the waypoints that follow their
-yaws) is the reference line of a multi-lane, one-way road (:mod:`offenc_bench_plugins.envs.route.road`) with
+yaws) is the reference line of a multi-lane, one-way road (:mod:`offenc_bench.route_env.road`) with
 lane markings (dashed between lanes, solid edge lines), shoulders, concrete barriers, a verge, and lamp
 posts, trees, buildings and parked cars beyond the barriers. A first-person RGB camera sits on the ego
 car's windscreen; its height, field of view and downward pitch are options. pybullet's TinyRenderer, in
@@ -45,7 +45,7 @@ driving is the same either way. Roadside objects and parked cars are placed per 
 ``driving_state()`` gives the ego's ground truth (lateral offset from its lane centre, heading error,
 gap to the vehicle ahead) with the ``highway`` env's keys. Two constructor arguments that are not suite
 options serve the offline video corpus: the argument ``appearance`` (a fixed look) and ``labels=True``
-(each frame's :class:`~offenc_bench_plugins.envs.route.topdown.SceneLabels` in ``env.labels``: drivable
+(each frame's :class:`~offenc_bench.route_env.topdown.SceneLabels` in ``env.labels``: drivable
 area and lane paint from the painted ground, vehicle boxes from the segmentation mask).
 
 Options (suite ``env.options``; unknown names and out-of-range values raise ``ValueError``):
@@ -94,13 +94,13 @@ from offenc_bench.plugin_utils import (
     number_option,
     validate_options,
 )
+from offenc_bench.route_env.base import RouteDrivingEnv
+from offenc_bench.route_env.common import RouteEnvMaker, register_gymnasium_env
+from offenc_bench.route_env.road import RouteGeometry
 from offenc_bench_plugins.envs.bullet.look import Appearance, sample_appearance
 from offenc_bench_plugins.envs.bullet.render import BulletRenderer, CarPose, resolve_renderer
 from offenc_bench_plugins.envs.bullet.scene import RouteScene, SceneBuilder
 from offenc_bench_plugins.envs.bullet.traffic import Car, EgoCar, collides, path_gaps, step_all
-from offenc_bench_plugins.envs.route.common import RouteEnvMaker, register_gymnasium_env
-from offenc_bench_plugins.envs.route.road import RouteGeometry
-from offenc_bench_plugins.envs.route.base import RouteDrivingEnv
 
 ENV_ID = "offenc_bench/Bullet-v0"
 

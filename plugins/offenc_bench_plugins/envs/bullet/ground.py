@@ -25,9 +25,9 @@ import math
 import numpy as np
 from scipy import ndimage
 
+from offenc_bench.route_env.road import RoadLayout, RouteGeometry
 from offenc_bench_plugins.envs.bullet.look import Appearance
 from offenc_bench_plugins.envs.bullet.scene import DASH_LENGTH, DASH_PERIOD, MARKING_WIDTH, VERGE_WIDTH
-from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry
 
 CELL = 0.05  # m per table cell
 LEVELS = 7  # mip levels: footprints 0.05 m to 3.2 m across

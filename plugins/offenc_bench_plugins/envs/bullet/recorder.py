@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.plugin_utils import GAP_CAP, CorpusRecorder, FrameRecord, VideoPlan
-from offenc_bench_plugins.envs.route.recording import (
+from offenc_bench.route_env.recording import (
     corpus_routes,
     drive,
     in_domain_options,
@@ -145,7 +145,7 @@ def _rl_appearance() -> dict[str, Any]:
 
 
 def _recorder() -> CorpusRecorder:
-    from offenc_bench_plugins.envs.route.topdown import BOX_CLASSES
+    from offenc_bench.route_env.topdown import BOX_CLASSES
 
     return CorpusRecorder(record=record_bullet, probe_units=PROBE_UNITS, box_classes=tuple(BOX_CLASSES),
                           rl_appearance=_rl_appearance, in_domain=True,

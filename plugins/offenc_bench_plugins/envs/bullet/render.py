@@ -20,7 +20,7 @@ look resets the world and loads its atlas afresh (with the ground's tables about
 changes looks only at a reset); mesh visual shapes are cached until then.
 
 With ``labels`` a frame also has the ``highway`` env's
-:class:`~offenc_bench_plugins.envs.route.topdown.SceneLabels`: drivable area and lane paint from the
+:class:`~offenc_bench.route_env.topdown.SceneLabels`: drivable area and lane paint from the
 painted ground where it is visible, vehicle boxes from the segmentation mask (per-pixel body ids; every
 car is a body of its own).
 """
@@ -72,11 +72,11 @@ with _silence_c_output():
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
+from offenc_bench.route_env.road import RoadLayout
+from offenc_bench.route_env.topdown import SceneLabels
 from offenc_bench_plugins.envs.bullet.ground import GroundPainter
 from offenc_bench_plugins.envs.bullet.look import PARKED, Appearance, paint_atlas, paint_background
 from offenc_bench_plugins.envs.bullet.scene import PARTS, MeshBuilder, RouteScene, car_mesh
-from offenc_bench_plugins.envs.route.road import RoadLayout
-from offenc_bench_plugins.envs.route.topdown import SceneLabels
 
 NEAR = 0.1  # m, the near clipping plane
 CAMERA_FORWARD = 1.0  # m ahead of the car's centre: the windscreen

@@ -1,7 +1,7 @@
 """Static 3D scene of the ``bullet`` env: a route's barriers and roadside objects as meshes.
 
-The road follows :class:`~offenc_bench_plugins.envs.route.road.RouteGeometry` (the route's Hermite centre line)
-with the cross-section of a :class:`~offenc_bench_plugins.envs.route.road.RoadLayout`, so what the camera sees
+The road follows :class:`~offenc_bench.route_env.road.RouteGeometry` (the route's Hermite centre line)
+with the cross-section of a :class:`~offenc_bench.route_env.road.RoadLayout`, so what the camera sees
 is exactly where the env's Frenet logic puts lanes, markings and barriers. The flat ground (asphalt,
 markings: dashed between lanes, :data:`DASH_LENGTH` m of paint every :data:`DASH_PERIOD` m like the
 ``highway`` env, solid edge lines, shoulders, verge) is painted per pixel by
@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from offenc_bench.route_env.road import RoadLayout, RouteGeometry
 from offenc_bench_plugins.envs.bullet.look import CROWNS, FACADES, PARKED, region_uv
-from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry
 
 CHUNK_LENGTH = 20.0  # m of route per chunk
 MAX_SEGMENT = 4.0  # m between cross-sections on straights

@@ -16,9 +16,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from offenc_bench.route_env.road import RoadLayout, RouteGeometry
 from offenc_bench_plugins.envs.bullet.scene import CAR_LENGTH, CAR_WIDTH
 from offenc_bench_plugins.envs.highway import path_gaps
-from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry
 
 # highway-env's IDMVehicle constants.
 ACC_MAX = 6.0

@@ -101,7 +101,7 @@ from offenc_bench.plugin_utils import (
     text_option,
     validate_options,
 )
-from offenc_bench_plugins.envs.route.common import (
+from offenc_bench.route_env.common import (
     RouteEnvMaker,
     check_episode_args,
     last_frame,
@@ -358,7 +358,7 @@ class CarlaDrivingEnv(gymnasium.Env):
     """Steering-only driving along CARLA routes on a CARLA server; see the module docstring.
 
     The episode arguments (``routes`` or ``route_file`` + ``route_ids``, ``max_steps``, ``reward``,
-    ``render_mode``) mean what they mean for every env (:mod:`offenc_bench_plugins.envs.route.common` checks
+    ``render_mode``) mean what they mean for every env (:mod:`offenc_bench.route_env.common` checks
     them); ``**options`` are the module docstring's.
 
     Raises:

@@ -1,12 +1,12 @@
 """The ``highway`` env: steering-only driving along CARLA leaderboard routes, on highway-env's road model.
 
 Each route's centre line (:attr:`offenc_bench.suite.routes.Route.centerline`) is the reference line of a
-multi-lane, one-way road with paved shoulders and barriers (:mod:`offenc_bench_plugins.envs.route.road`). The
+multi-lane, one-way road with paved shoulders and barriers (:mod:`offenc_bench.route_env.road`). The
 ego car is highway-env's kinematic bicycle model; the policy steers it and an IDM autopilot holds the
 target speed, braking for any vehicle ahead that overlaps the ego's path (so the autopilot alone never
 rear-ends a stopped car in its lane). Traffic cars drive along their lanes with highway-env's IDM speed
 control and do not change lanes. The observation is one RGB frame from an ego-rotated top-down camera,
-rendered in numpy (:mod:`offenc_bench_plugins.envs.route.topdown`); the harness stacks four.
+rendered in numpy (:mod:`offenc_bench.route_env.topdown`); the harness stacks four.
 
 Episodes start at a random place along a random route (seeded through ``reset(seed=...)``), chosen so
 the rest of the route is long enough for ``max_steps`` at the target speed when the route allows it.
@@ -28,8 +28,8 @@ Per-step ``info`` (all geometric, not pixel-based):
 ``driving_state()`` gives the ego's ground truth (lateral offset from its lane centre, heading error,
 gap to the vehicle ahead), for linear probes and the offline video corpus. Two constructor arguments that
 are not suite options serve that corpus (:mod:`offenc_bench.data.corpus`): ``appearance`` (a
-:class:`~offenc_bench_plugins.envs.route.topdown.Appearance`; default the look below) and ``labels=True``
-(each frame's :class:`~offenc_bench_plugins.envs.route.topdown.SceneLabels` in ``env.labels``).
+:class:`~offenc_bench.route_env.topdown.Appearance`; default the look below) and ``labels=True``
+(each frame's :class:`~offenc_bench.route_env.topdown.SceneLabels` in ``env.labels``).
 
 Reward: ``reward.lane_invasion * info["lane_invasion"] + reward.collision * info["collision"]`` (the
 paper: -2 per invasion, -30 per collision). ``max_steps`` steps or the end of the route truncate.
@@ -75,10 +75,10 @@ from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
 from offenc_bench import EnvSpec, RewardCoefficients, hookimpl  # noqa: E402
 from offenc_bench.plugin_utils import Option, Route, int_option, number_option, validate_options  # noqa: E402
-from offenc_bench_plugins.envs.route.common import RouteEnvMaker, register_gymnasium_env  # noqa: E402
-from offenc_bench_plugins.envs.route.road import RouteGeometry, RouteNetwork  # noqa: E402
-from offenc_bench_plugins.envs.route.base import RouteDrivingEnv  # noqa: E402
-from offenc_bench_plugins.envs.route.topdown import (  # noqa: E402
+from offenc_bench.route_env.base import RouteDrivingEnv  # noqa: E402
+from offenc_bench.route_env.common import RouteEnvMaker, register_gymnasium_env  # noqa: E402
+from offenc_bench.route_env.road import RouteGeometry, RouteNetwork  # noqa: E402
+from offenc_bench.route_env.topdown import (  # noqa: E402
     Appearance,
     Car,
     EgoViewRenderer,

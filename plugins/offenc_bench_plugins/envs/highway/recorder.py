@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.plugin_utils import CorpusRecorder, FrameRecord, VideoPlan
-from offenc_bench_plugins.envs.route.recording import (
+from offenc_bench.route_env.recording import (
     corpus_routes,
     drive,
     hsv_colour,
@@ -65,7 +65,7 @@ BIOMES: dict[str, dict[str, tuple[int, int, int]]] = {
 
 def sample_appearance(rng: np.random.Generator):
     """A random look for one video (never the RL env's): biome colours, textures, light, shadows."""
-    from offenc_bench_plugins.envs.route.topdown import Appearance
+    from offenc_bench.route_env.topdown import Appearance
 
     biome = str(rng.choice(sorted(BIOMES)))
     palette = {key: jitter(value, rng, 14) for key, value in BIOMES[biome].items()}
@@ -186,13 +186,13 @@ PROBE_UNITS: dict[str, tuple[str, str]] = {
 
 
 def _rl_appearance() -> dict[str, Any]:
-    from offenc_bench_plugins.envs.route.topdown import Appearance
+    from offenc_bench.route_env.topdown import Appearance
 
     return Appearance().as_dict()
 
 
 def _recorder() -> CorpusRecorder:
-    from offenc_bench_plugins.envs.route.topdown import BOX_CLASSES
+    from offenc_bench.route_env.topdown import BOX_CLASSES
 
     return CorpusRecorder(record=record_highway, probe_units=PROBE_UNITS, box_classes=tuple(BOX_CLASSES),
                           rl_appearance=_rl_appearance, in_domain=True,

@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import ndimage
 
-from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry
+from offenc_bench.route_env.road import RoadLayout, RouteGeometry
 
 GROUND = (86, 116, 70)
 BARRIER = (178, 178, 172)

@@ -17,8 +17,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from offenc_bench import RewardCoefficients
-from offenc_bench.plugin_utils import STATE_GAP_CAP, STATE_KEYS, Route, RouteFileError, select_routes
+from offenc_bench.contracts import STATE_GAP_CAP, STATE_KEYS, RewardCoefficients
+from offenc_bench.suite.routes import Route, RouteFileError, select_routes
 
 #: The routes an env drives when given neither ``routes`` nor ``route_ids``: the paper's training routes.
 DEFAULT_ROUTE_FILE = "routes_training.xml"

@@ -15,14 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from offenc_bench.plugin_utils import (
-    GAP_CAP,
-    FrameRecord,
-    InDomain,
-    VideoPlan,
-    load_routes,
-    packaged_route_file,
-)
+from offenc_bench.data.recording import GAP_CAP, FrameRecord, InDomain, VideoPlan
+from offenc_bench.suite.routes import load_routes, packaged_route_file
 
 #: Route files whose routes the corpus drives (all of them: the look, not the road, is what differs).
 ROUTE_FILES = ("routes_training.xml", "routes_devtest.xml")

@@ -21,9 +21,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from offenc_bench import RewardCoefficients
-from offenc_bench.plugin_utils import CURVATURE_LOOKAHEAD, Route
-from offenc_bench_plugins.envs.route.common import (
+from offenc_bench.contracts import CURVATURE_LOOKAHEAD, RewardCoefficients
+from offenc_bench.route_env.common import (
     check_episode_args,
     last_frame,
     pick_route,
@@ -32,8 +31,9 @@ from offenc_bench_plugins.envs.route.common import (
     steering,
     step_outcome,
 )
-from offenc_bench_plugins.envs.route.road import RoadLayout, RouteGeometry
-from offenc_bench_plugins.envs.route.topdown import SceneLabels
+from offenc_bench.route_env.road import RoadLayout, RouteGeometry
+from offenc_bench.route_env.topdown import SceneLabels
+from offenc_bench.suite.routes import Route
 
 #: Traffic cars keep at least this centre-to-centre gap (m) when spawned.
 SPAWN_GAP = 12.0
