@@ -208,7 +208,7 @@ def test_the_bootstrap_interval_holds_the_estimate_and_resamples_videos_not_clip
         bootstrap_r2(y, prediction, np.zeros(100))
 
 
-def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
+def test_suite_probe_block_writes_r2_into_the_result(tmp_path, capsys):
     import json
     import textwrap
 
@@ -262,6 +262,26 @@ def test_suite_probe_block_writes_r2_into_the_result(tmp_path):
     assert rows == ["*supervised (reference)*", "random", "random", "*pixels (reference)*"]
     edges = [(tap, t) for tap, targets in probe["ridge_at_edge"].items() for t in targets]
     assert table.count("| mean") + table.count("(ridge min)") >= len(edges)  # the mean predictor: "mean"
+    # a damaged cache (cut short, or a value changed on disk) is set aside with a warning and computed again
+    import shutil
+
+    probes = tmp_path / "out" / "probes"
+    [references_file] = probes.glob("references-*.json")
+    references_file.write_text(references_file.read_text()[:100])
+    [fmap_file] = probes.glob("random-fmap-*.json")
+    cached = json.loads(fmap_file.read_text())
+    cached["content"]["r2"]["fmap"]["lateral_offset"] = 0.99
+    fmap_file.write_text(json.dumps(cached))
+    for run in (tmp_path / "out" / "probe-tiny").glob("random-avg1d_s-*"):
+        shutil.rmtree(run)
+    capsys.readouterr()
+    assert main(["run", str(suite), "--out", str(tmp_path / "out")]) == 0
+    damaged = [line for line in capsys.readouterr().err.splitlines() if "is damaged" in line]
+    assert len(damaged) == 2 and all(m.startswith("warning: the cached probe") and "computing it again" in m
+                                     for m in damaged)
+    assert (probes / (references_file.name + ".damaged")).is_file() and (probes / (fmap_file.name + ".damaged")).is_file()
+    [again] = [json.loads(f.read_text()) for f in (tmp_path / "out" / "probe-tiny").glob("random-avg1d_s-*/result.json")]
+    assert again["probe"]["r2"] == by_head["avg1d_s"]["r2"] and again["probe"]["references"] == references
 
 
 def test_a_missing_probe_corpus_fails_validation(tmp_path, capsys):

@@ -15,8 +15,9 @@ from offenc_bench.content_key import content_key
 from offenc_bench.data.frame_rate import env_frame_interval
 from offenc_bench.locking import exclusive
 from offenc_bench.plugins import PluginRegistry
+from offenc_bench.results.checked_json import read_checked_json, write_checked_json
 from offenc_bench.run.components import build_encoder, make_env_factory
-from offenc_bench.run.identity import file_stem, write_json_atomic
+from offenc_bench.run.identity import file_stem
 from offenc_bench.suite.runs import RunSpec
 from offenc_bench.suite.schema import PluginRef
 
@@ -64,17 +65,19 @@ def probe_encoder(spec: RunSpec, encoder: torch.nn.Module, trainable: bool, imag
                       "data": fingerprint, "diagnostics": DIAGNOSTICS_VERSION,
                       "image_size": image_size, "frame_interval": frame_interval, "tap": tap}
     file = cache / f"{file_stem(spec.encoder.name)}-{tap}-{content_key(key, 12)}.json"
-    if file.is_file():
-        return {**json.loads(file.read_text()), "references": references}
+    cached = read_checked_json(file, "the cached probe")
+    if cached is not None:
+        return {**cached, "references": references}
     # the runs of one entry (other heads, seeds, shards) read this probe: one computes it, the others wait
     with exclusive(file, f"probe {file.name}"):
-        if file.is_file():
-            return {**json.loads(file.read_text()), "references": references}
+        cached = read_checked_json(file, "the cached probe")
+        if cached is not None:
+            return {**cached, "references": references}
         probe = run_probe(encoder, data, spec.probe.clips, image_size, label=label,
                           frame_interval=frame_interval, targets=spec.probe.targets, taps=[tap])
         if spec.checkpoint_id is not None:  # a checkpoint can collapse; an untrained encoder is the floor
             _warn_collapse(label, probe, references)
-        write_json_atomic(file, probe)
+        write_checked_json(file, probe)
     return {**probe, "references": references}
 
 

@@ -23,7 +23,6 @@ R^2 -11, far below the training mean, which is no ceiling at all.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -193,7 +192,7 @@ def cached_references(
     ``device``: where the supervised reference trains, the run's device; not part of the key)."""
     steps = SUPERVISED_STEPS if steps is None else steps
     from offenc_bench.data import open_source
-    from offenc_bench.run.identity import write_json_atomic
+    from offenc_bench.results.checked_json import read_checked_json, write_checked_json
 
     fingerprint = fingerprint or open_source(data).fingerprint()
     key = {"data": fingerprint, "clips": clips, "image_size": image_size, "width": width,
@@ -201,14 +200,16 @@ def cached_references(
                       "batch": SUPERVISED_BATCH, "lr": SUPERVISED_LR, "seed": SUPERVISED_SEED,
                       "frame_interval": frame_interval}
     file = Path(cache) / f"references-{content_key(key, 12)}.json"
-    if file.is_file():
-        return json.loads(file.read_text())
+    cached = read_checked_json(file, "the cached probe references")
+    if cached is not None:
+        return cached
     # one process computes them; another that needs them meanwhile (a shard, a Ray run) waits, then reads
     with exclusive(file, f"probe references {file.name}"):
-        if file.is_file():
-            return json.loads(file.read_text())
+        cached = read_checked_json(file, "the cached probe references")
+        if cached is not None:
+            return cached
         probe = load_probe_data(data, clips, image_size, frame_interval)
         references = reference_probes(data, probe, width, image_size, steps, device=device)
         file.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(file, references)
+        write_checked_json(file, references)
     return references
