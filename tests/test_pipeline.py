@@ -151,7 +151,8 @@ def test_a_dead_worker_is_a_clear_error():
     vec = toy_vec("overlapped", n=4)
     vec.worker_processes()[0].kill()
     vec.worker_processes()[0].join()
-    with pytest.raises(EnvWorkerError, match="the env worker died"):
+    with pytest.raises(EnvWorkerError, match=r"the env worker \(pid \d+\) was killed by SIGKILL \(the system's "
+                                              "out-of-memory killer sends it"):
         drive(vec, 1)
     vec.close()
 

@@ -237,7 +237,7 @@ def test_task_devices_and_infrastructure_errors_without_a_cluster():
 
     import torch
 
-    from offenc_bench.rl.env_worker import EnvWorkerError
+    from offenc_bench.rl.env_worker import EnvWorkerDied, EnvWorkerError
     from offenc_bench.run.execution.ray_executor import infrastructure_cause, task_device
 
     assert task_device("auto", 0) == "cpu" and task_device("cpu", 0.5) == "cpu"
@@ -246,7 +246,7 @@ def test_task_devices_and_infrastructure_errors_without_a_cluster():
     if torch.cuda.is_available():
         assert task_device("auto", 0.25) == "cuda"
     assert infrastructure_cause(torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate"))
-    assert infrastructure_cause(EnvWorkerError("the env worker died (exit code -9)"))
+    assert "killed by SIGKILL" in infrastructure_cause(EnvWorkerDied("the env worker (pid 7) was killed by SIGKILL"))
     assert "ESTALE" in infrastructure_cause(OSError(errno.ESTALE, "Stale file handle"))
     for ours in (ValueError("bad option"), FileNotFoundError(errno.ENOENT, "no such file"),
                  EnvWorkerError("env worker failed: KeyError: 'route_id'")):

@@ -10,6 +10,7 @@ exits with status 2 before any work starts.
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 import warnings
@@ -40,7 +41,7 @@ from offenc_bench.cli import (  # noqa: E402
     validate,
     verify,
 )
-from offenc_bench.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, console  # noqa: E402
+from offenc_bench.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, console  # noqa: E402
 from offenc_bench.locking import OutputBusyError  # noqa: E402
 from offenc_bench.plugins import PluginError, build_registry, get_registry  # noqa: E402
 from offenc_bench.pretrain.checkpoints import CheckpointError  # noqa: E402
@@ -68,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: The errors that say the disk (or the user's quota) is full.
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The console script. Every warning prints as one readable line (ours: the message; another
     library's: its category, message and where it was raised), never with Python's source-line dump.
@@ -87,6 +92,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             console.print("[red]interrupted[/]; rerun the same command to resume (finished work is kept)",
                           highlight=False)
             return EXIT_INTERRUPTED
+        except OSError as err:
+            if err.errno not in DISK_FULL:
+                raise
+            where = f" writing {err.filename}" if err.filename else ""
+            console.print(f"[red]error:[/] the disk is full ({escape(err.strerror or str(err))}{escape(where)}); "
+                          "free space (or give --out a folder on another disk) and run the same command "
+                          "again: finished work is kept and an interrupted run resumes from its last saved "
+                          "state", highlight=False)
+            return EXIT_FAILED
 
 
 def _main(argv: Sequence[str] | None) -> int:

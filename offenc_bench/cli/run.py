@@ -54,7 +54,7 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
 
     from offenc_bench.results.shards import parse_shard
     from offenc_bench.run.execution.ray_executor import RayClusterError, RayUnavailableError
-    from offenc_bench.run.execution.suite_runner import RunsFailedError, run_suite
+    from offenc_bench.run.execution.suite_runner import RunsFailedError, RunStoppedError, run_suite
 
     try:
         shard = parse_shard(args.shard) if args.shard is not None else None
@@ -106,7 +106,7 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     except NoUsableVideoError as err:  # frames that scanned fine failed while pretraining
         raise UsageError(f"{args.suite}: pretraining data: {worker_error_message(err)}") from None
-    except (RunsFailedError, RayClusterError) as err:
+    except (RunsFailedError, RunStoppedError, RayClusterError) as err:
         console.print(f"[red]error:[/] {escape(str(err))}", highlight=False)
         return 1
     return 0

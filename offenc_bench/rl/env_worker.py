@@ -43,6 +43,10 @@ class EnvWorkerError(RuntimeError):
     """An exception in the env worker process (its traceback is in the message), or the worker died."""
 
 
+class EnvWorkerDied(EnvWorkerError):
+    """The env worker process is gone (killed, e.g. by the system's out-of-memory killer, or crashed)."""
+
+
 def fork_available() -> bool:
     """Whether this platform can fork (the overlapped pipeline needs it)."""
     return "fork" in mp.get_all_start_methods()
@@ -129,14 +133,29 @@ class EnvWorker:
         try:
             self._conn.send(message)
         except (BrokenPipeError, OSError) as error:
-            raise EnvWorkerError(f"the env worker died (exit code {self.process.exitcode})") from error
+            self.process.join(1.0)
+            raise EnvWorkerDied(died(self.process)) from error
 
     def _recv(self) -> tuple:
         try:
             return self._conn.recv()
         except (EOFError, OSError) as error:
             self.process.join(1.0)
-            raise EnvWorkerError(f"the env worker died (exit code {self.process.exitcode})") from error
+            raise EnvWorkerDied(died(self.process)) from error
+
+
+def died(process: mp.process.BaseProcess) -> str:
+    """Why the worker ``process`` is gone, in words: the signal that killed it (SIGKILL is what the system's
+    out-of-memory killer sends) or its exit code."""
+    code = process.exitcode
+    if code is not None and code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        why = " (the system's out-of-memory killer sends it when memory runs out)" if -code == signal.SIGKILL else ""
+        return f"the env worker (pid {process.pid}) was killed by {name}{why}"
+    return f"the env worker (pid {process.pid}) died (exit code {code})"
 
 
 def _kill(process: mp.process.BaseProcess) -> None:

@@ -82,13 +82,13 @@ def infrastructure_cause(error: BaseException) -> str | None:
     """Why ``error`` is the machine's failure (see :class:`InfrastructureError`), or None if it is ours."""
     import errno
 
-    from offenc_bench.rl.env_worker import EnvWorkerError
+    from offenc_bench.rl.env_worker import EnvWorkerDied
 
     name = type(error).__name__
     if name == "OutOfMemoryError" or (isinstance(error, RuntimeError) and "CUDA out of memory" in str(error)):
         return "CUDA out of memory"
-    if isinstance(error, EnvWorkerError) and "died" in str(error):
-        return "an env worker process died (killed by the system?)"
+    if isinstance(error, EnvWorkerDied):
+        return f"an env worker process is gone ({error})"
     if isinstance(error, OSError) and errno.errorcode.get(error.errno or -1) in TRANSIENT_ERRNOS:
         return f"an I/O error of the storage ({errno.errorcode[error.errno]})"
     return None

@@ -26,6 +26,7 @@ from offenc_bench.locking import held_alone
 from offenc_bench.plugins import PluginRegistry
 from offenc_bench.results.document import load_result, process_commit
 from offenc_bench.results.shards import shard_slice, write_shard_file
+from offenc_bench.rl.env_worker import EnvWorkerDied
 from offenc_bench.run.execution.resources import torch_threads
 from offenc_bench.run.identity import MANIFEST_FILE, is_finished, run_dir, run_id, write_atomic
 from offenc_bench.run.preflight import check_suite
@@ -92,6 +93,11 @@ class RunsFailedError(RuntimeError):
         lines = "\n".join(f"  {f.run_id}: {f.error}" for f in failures)
         super().__init__(f"{len(failures)} run(s) failed; the others finished and are in the table:\n{lines}\n"
                          "fix the cause and rerun the same command: finished runs are skipped")
+
+
+class RunStoppedError(RuntimeError):
+    """A run stopped by a fault outside it (its env worker killed): the message names the run, its env and
+    that the same command resumes it."""
 
 
 def run_suite(suite: Suite, registry: PluginRegistry, out: Path, device: str = "cpu",
@@ -182,7 +188,12 @@ def _run_local(suite: Suite, registry: PluginRegistry, out: Path, device: str, c
                 progress.console.print(f"{label}: finished earlier, skipped ({directory})")
                 results.append(load_result(directory))
                 continue
-            results.append(_train_with_progress(progress, label, spec, registry, out, device))
+            try:
+                results.append(_train_with_progress(progress, label, spec, registry, out, device))
+            except EnvWorkerDied as err:
+                raise RunStoppedError(
+                    f"{label} (env {spec.env.name!r}): {err}; rerun the same command: "
+                    "finished runs are kept and this run resumes from its last saved state") from err
     return runs, results
 
 

@@ -671,7 +671,8 @@ def train(job: TrainJob) -> TrainResult:
                                                   "env_steps": int(resume["env"]["total_steps"])},
         extra={
             "kl_coef": alg.kl_coef,
-            "action_std": alg.actor.output_std.mean().item() if iterations else opts["init_noise_std"],
+            "action_std": reported_std if iterations and (reported_std := action_std(alg)) is not None
+            else opts["init_noise_std"],
             "feature_shape": list(alg.actor.feature_shape),
             "obs_shape": list(env.obs_shape),
             "batch_size": job.num_envs * cfg["num_steps_per_env"],
@@ -827,6 +828,7 @@ class ResumePoint:
             "critic": alg.critic.state_dict(),
             "optimizer": alg.optimizer.state_dict(),
             "kl_coef": float(alg.kl_coef),
+            "action_std": action_std(alg),
             "rng": global_rng_state(),
             "env": env.resume_state(),
         })
@@ -865,8 +867,18 @@ def restore_algorithm(alg: KLPenaltyPPO, state: Mapping[str, Any]) -> int:
     alg.critic.load_state_dict(state["critic"])
     alg.optimizer.load_state_dict(state["optimizer"])
     alg.kl_coef = float(state["kl_coef"])
+    alg.restored_action_std = state.get("action_std")
     set_global_rng_state(state["rng"])  # last: building the networks drew from the generators
     return int(state["iteration"])
+
+
+def action_std(alg: KLPenaltyPPO) -> float | None:
+    """The mean action std of the actor's last stochastic forward (what the run reports as ``action_std``),
+    or, before any forward since a resume, the one the resume state saved (None if neither exists)."""
+    try:
+        return float(alg.actor.output_std.mean().item())
+    except AttributeError:  # no forward yet: a run resumed from the state saved after its last iteration
+        return getattr(alg, "restored_action_std", None)
 
 
 def _summary_writer(job: TrainJob) -> Any:
