@@ -14,7 +14,9 @@ from offenc_bench.run.tools.verify import (
     TOLERANCES,
     compare,
     load_reference,
+    load_results,
     packaged,
+    run_key,
     run_mean_reward,
     run_numbers,
 )
@@ -55,6 +57,20 @@ def test_identical_numbers_pass_and_each_kind_of_difference_fails():
         ("random/avg2d_s/s0", "run present", False), ("other/avg2d_s/s0", "run in the reference", False)]
 
 
+def test_an_exact_run_fails_on_any_difference_even_one_inside_the_tolerances():
+    reference = {**REFERENCE, "exact": ["random/avg2d_s/s0"]}
+    assert all(c.passed and c.tolerance == "exact" for c in compare(reference, {"random/avg2d_s/s0": NUMBERS}))
+    nudged = copy.deepcopy(NUMBERS)
+    nudged["curve"][1] += 0.01
+    failed = [c.quantity for c in compare(reference, {"random/avg2d_s/s0": nudged}) if not c.passed]
+    assert failed == ["mean reward per episode", "reward, quarter 2 of the episodes"]
+    assert all(c.passed for c in compare(REFERENCE, {"random/avg2d_s/s0": nudged}))  # not exact: tolerated
+
+
+def test_the_shipped_reference_compares_the_state_control_exactly():
+    assert load_reference()["exact"] == ["state/fc_s/s0"]
+
+
 def test_the_run_mean_reward_weights_the_quarters_by_their_sizes():
     episodes = [{"reward": float(-i), "lane_invasions": 0, "collisions": 0} for i in range(10)]  # blocks 2, 3, 2, 3
     numbers = run_numbers({"episodes": episodes, "records": []})
@@ -84,6 +100,17 @@ def test_verify_passes_on_its_own_reference_and_fails_on_a_hand_edited_result(tm
     assert main(["verify", "--out", str(out), "--reference", str(reference)]) == 0
     err = capsys.readouterr().err
     assert "verify: PASS" in err and "every one equal to it" in err
+    assert json.loads(reference.read_text())["exact"] == ["state/fc_s/s0"]
+
+    # a collision penalty of -20 instead of -30 fails both parts: the state control's exact numbers, and the
+    # pixel row's mean reward beyond its tolerance (the same episodes rescored; retrained, they differ more)
+    rescored = {}
+    for data in load_results(out / "verify"):
+        for episode in data["episodes"]:
+            episode["reward"] += 10.0 * episode["collisions"]
+        rescored[run_key(data)] = run_numbers(data)
+    failed = {(c.run, c.quantity) for c in compare(json.loads(reference.read_text()), rescored) if not c.passed}
+    assert {("random/avg2d_s/s0", "mean reward per episode"), ("state/fc_s/s0", "mean reward per episode")} <= failed
 
     # a number moved inside its tolerance passes, and the summary says not every number is equal
     nudged = json.loads(reference.read_text())

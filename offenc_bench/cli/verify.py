@@ -40,9 +40,12 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
     from offenc_bench.run.tools.verify import (
         SUITE_RESOURCE,
         compare,
+        exact_runs,
         format_checks,
-        load_measured,
         load_reference,
+        load_results,
+        run_key,
+        run_numbers,
         packaged,
         reference_document,
     )
@@ -50,12 +53,13 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
     suite = load_suite(packaged(SUITE_RESOURCE), (), registry)
     try:
         run_suite(suite, registry, args.out, report=False)  # finished runs are reread, digest checked
-        measured = load_measured(args.out / suite.config.suite)
+        results = load_results(args.out / suite.config.suite)
+        measured = {run_key(r): run_numbers(r) for r in results}
     except (ReportError, ValueError) as err:
         console.print(f"[red]verify: FAIL[/]: {escape(str(err))}", highlight=False)
         return 1
     if args.write_reference is not None:
-        write_atomic(args.write_reference, json.dumps(reference_document(measured, process_commit()), indent=2) + "\n")
+        write_atomic(args.write_reference, json.dumps(reference_document(measured, process_commit(), exact_runs(results)), indent=2) + "\n")
         print(f"wrote the verify reference of {len(measured)} runs to {args.write_reference}")
         return 0
     try:
@@ -71,10 +75,11 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
         console.print(f"[red]verify: FAIL[/]: {len(failed)} of {len(checks)} numbers differ from the {source} "
                       "beyond their tolerance (lines marked FAIL)", highlight=False)
         return 1
+    exact = sum(c.tolerance == "exact" for c in checks)
     equal = sum(c.reference == c.measured for c in checks)
     how = ("every one equal to it: this install computes the reference's path" if equal == len(checks) else
            f"{equal} equal to it, {len(checks) - equal} not (another CPU type rounds floats differently and "
            "takes another path, which the tolerances absorb)")
-    console.print(f"[green]verify: PASS[/]: {len(checks)} numbers within tolerance of the {source}; {how}",
-                  highlight=False)
+    console.print(f"[green]verify: PASS[/]: {len(checks)} numbers match the {source} ({exact} exactly, the "
+                  f"state control's; the others within tolerance); {how}", highlight=False)
     return 0

@@ -20,6 +20,12 @@ scoring: a collision penalty of -20 instead of -30 moves the run's mean reward b
 smaller change hides in the path noise of another CPU type; on the reference's CPU type any change shows,
 since every difference there is 0 (``verify`` says so when it is).
 
+Verify has two parts. The state control (``head_tap`` ``state``: an MLP on the env's ground truth, whose float
+path has been the same on every CPU type seen) is compared **exactly**: every number equal to the reference
+(its runs are listed under ``exact`` in the reference). The pixel row is judged **statistically**, within the
+tolerances above, sized from the spread of the suite's seeds. A change of the task or of the scoring (a
+collision penalty of -20) fails both parts.
+
 ``--write-reference`` writes the reference from the current results (for maintainers, after a change that is
 meant to move the numbers; commit it with the change).
 """
@@ -121,14 +127,39 @@ def _within_rel(ref: float, got: float, tol: float) -> bool:
     return abs(got - ref) <= tol * max(abs(ref), 1.0)
 
 
+def _exact_checks(key: str, ref: dict[str, Any], got: dict[str, Any]) -> list[Check]:
+    """Every number of an exact run (the state control): equal to the reference, or it fails."""
+    def check(quantity: str, r: Any, g: Any) -> Check:
+        return Check(key, quantity, r, g, "exact", r is not None and g is not None and r == g)
+
+    checks = [check("episodes", ref["episodes"], got["episodes"]),
+              check("mean reward per episode", run_mean_reward(ref), run_mean_reward(got))]
+    checks += [check(f"reward, quarter {i + 1} of the episodes", r, g)
+               for i, (r, g) in enumerate(zip(ref["curve"], got["curve"], strict=True))]
+    checks += [check(f"{name.replace('_', ' ')} (sum)", ref[name], got[name]) for name in ("lane_invasions", "collisions")]
+    checks += [check(f"route {route} {name}", value, got["records"].get(route, {}).get(name))
+               for route, scores in ref["records"].items() for name, value in scores.items()]
+    return checks
+
+
+def exact_runs(results: list[dict[str, Any]]) -> list[str]:
+    """The run keys compared exactly: the state control's (its head reads the env's ground truth)."""
+    return sorted(run_key(r) for r in results if r.get("head_tap") == "state")
+
+
 def compare(reference: dict[str, Any], measured: dict[str, dict[str, Any]]) -> list[Check]:
-    """Every check of ``measured`` (run key -> :func:`run_numbers`) against ``reference``."""
+    """Every check of ``measured`` (run key -> :func:`run_numbers`) against ``reference``: exact for the runs
+    its ``exact`` list names, within its tolerances for the others."""
     tol = {**TOLERANCES, **reference.get("tolerances", {})}
+    exact = set(reference.get("exact", ()))
     checks: list[Check] = []
     for key, ref in reference["runs"].items():
         got = measured.get(key)
         if got is None:
             checks.append(Check(key, "run present", None, None, "-", False))
+            continue
+        if key in exact:
+            checks += _exact_checks(key, ref, got)
             continue
         checks.append(Check(key, "episodes", ref["episodes"], got["episodes"], f"±{tol['episodes_rel']:.0%}",
                             _within_rel(ref["episodes"], got["episodes"], tol["episodes_rel"])))
@@ -152,17 +183,18 @@ def compare(reference: dict[str, Any], measured: dict[str, dict[str, Any]]) -> l
     return checks
 
 
-def reference_document(measured: dict[str, dict[str, Any]], commit: str | None) -> dict[str, Any]:
-    """The ``reference.json`` for these numbers."""
-    return {"suite": "verify", "commit": commit, "tolerances": TOLERANCES, "runs": measured}
+def reference_document(measured: dict[str, dict[str, Any]], commit: str | None,
+                       exact: list[str] = ()) -> dict[str, Any]:
+    """The ``reference.json`` for these numbers; ``exact``: the runs compared exactly (:func:`exact_runs`)."""
+    return {"suite": "verify", "commit": commit, "tolerances": TOLERANCES, "exact": list(exact), "runs": measured}
 
 
-def load_measured(directory: Path) -> dict[str, dict[str, Any]]:
-    """The verify suite's results under ``directory``, read through the report's checks (digest included)."""
+def load_results(directory: Path) -> list[dict[str, Any]]:
+    """The verify suite's result documents under ``directory``, read through the report's checks (digest
+    included)."""
     from offenc_bench.report.load import read_results
 
-    runs = read_results([directory])
-    return {run_key(r.data): run_numbers(r.data) for r in runs}
+    return [r.data for r in read_results([directory])]
 
 
 def format_checks(checks: list[Check]) -> list[str]:
