@@ -85,7 +85,7 @@ def test_report_and_results_import_nothing_from_run_and_results_nothing_from_rep
 #: testing) and the command line sit on top.
 STAGES = (
     ("offenc_bench.usage", "offenc_bench.console", "offenc_bench.options", "offenc_bench.locking",
-     "offenc_bench.machine", "offenc_bench.contracts", "offenc_bench.hookspecs", "offenc_bench",
+     "offenc_bench.machine", "offenc_bench.safe_io", "offenc_bench.contracts", "offenc_bench.hookspecs", "offenc_bench",
      "offenc_bench.plugins"),
     ("offenc_bench.data",),
     ("offenc_bench.suite",),

@@ -22,10 +22,16 @@ def add_parser(commands: Any) -> None:
                         help="input size in px (default: the size the checkpoint was trained at)")
 
 
+#: The largest frame an exported encoder takes (the envs render at most 1024 px).
+MAX_IMAGE_SIZE = 1024
+
+
 def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
     from offenc_bench.pretrain.checkpoints import read_encoder_checkpoint
     from offenc_bench.pretrain.onnx_io import export_encoder, load_onnx_encoder
 
+    if args.image_size is not None and not 16 <= args.image_size <= MAX_IMAGE_SIZE:
+        raise UsageError(f"--image-size {args.image_size}: must be 16 to {MAX_IMAGE_SIZE} (pixels; the paper's is 128)")
     meta = read_encoder_checkpoint(args.checkpoint)
     scheme = meta["scheme"]
     if scheme not in registry.entries["encoder"]:
@@ -33,6 +39,9 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
                          f"(installed encoders: {', '.join(registry.names('encoder'))})")
     encoder = registry.get("encoder", scheme).build(checkpoint=str(args.checkpoint))
     image_size = args.image_size or int(meta.get("config", {}).get("image_size") or 0)
+    if not 0 <= image_size <= MAX_IMAGE_SIZE:
+        raise UsageError(f"{args.checkpoint}: its config records image size {image_size}; pass --image-size "
+                         f"(16 to {MAX_IMAGE_SIZE})")
     if image_size <= 0:
         raise UsageError(f"{args.checkpoint}: the checkpoint does not record its image size; pass --image-size")
     export_encoder(encoder, args.out, image_size,

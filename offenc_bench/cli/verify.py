@@ -44,10 +44,10 @@ def command(registry: PluginRegistry, args: argparse.Namespace) -> int:
         format_checks,
         load_reference,
         load_results,
-        run_key,
-        run_numbers,
         packaged,
         reference_document,
+        run_key,
+        run_numbers,
     )
 
     suite = load_suite(packaged(SUITE_RESOURCE), (), registry)

@@ -69,7 +69,8 @@ class Report:
 
 
 def build_report(
-    paths: Iterable[Path], out: Path, allow_mixed: bool = False, settings: Settings | None = None
+    paths: Iterable[Path], out: Path, allow_mixed: bool = False, settings: Settings | None = None,
+    shown_as: tuple[Path, Path] | None = None,
 ) -> Report:
     """Read the results under ``paths`` and write the report into ``out``.
 
@@ -77,7 +78,8 @@ def build_report(
     searched recursively). Writes ``leaderboard.md``, ``leaderboard.csv``, ``leaderboard.json``,
     ``index.html`` and ``figures/*.png|svg``. Raises :class:`ReportError` naming the file for a result
     it cannot trust, and listing which runs differ and how for runs that do not belong in one table
-    (unless ``allow_mixed``).
+    (unless ``allow_mixed``). ``shown_as=(staged, final)``: a report built in a staging copy names its input
+    files as they will be once the copy is moved to ``final``.
     """
     settings = settings or Settings()
     loaded = load_runs(paths, allow_mixed=allow_mixed)
@@ -85,6 +87,11 @@ def build_report(
     rows = flat_rows(entries)
     columns = display_columns(rows, settings)
     meta = metadata(loaded.runs, settings, loaded.issues)
+    if shown_as is not None:
+        staged, final = (str(p) for p in shown_as)
+        for item in meta["inputs"]:
+            if item["file"].startswith(staged + "/"):
+                item["file"] = final + item["file"][len(staged):]
     meta["warnings"] = identical_curve_warnings(entries)
     verdicts = board_verdicts(entries, settings)
     meta["verdicts"] = [{"suite": v.suite, "valid": v.valid, "text": v.text} for v in verdicts]

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.report.aggregate import Entry
+from offenc_bench.report.markdown_text import md_escape
 from offenc_bench.report.probe_table import CLIPS, probe_of
 from offenc_bench.results.diagnostics import collapse_warnings
 
@@ -97,7 +98,7 @@ def diagnostics_markdown(rows: Sequence[dict[str, Any]]) -> list[str]:
              "|" + "|".join(["---"] * 4 + ["---:"] * len(COLUMNS) + ["---"]) + "|"]
     for r in rows:
         cells = [r["suite"], r["clips"], r["encoder"], r["tap"], *(_cell(r, k) for k, _ in COLUMNS), _flag(r)]
-        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+        lines.append("| " + " | ".join(md_escape(c) for c in cells) + " |")
     return lines + [""]
 
 

@@ -30,6 +30,7 @@ from offenc_bench.report.stats import METRICS, last_window_means, run_window
 from offenc_bench.results.document import check_document
 from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE
 from offenc_bench.results.schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, Scores
+from offenc_bench.safe_io import RESULT_LIMIT, UnsafeInputError, read_text
 
 #: The ``result.json`` schema versions this report reads (those :mod:`offenc_bench.results.schema` reads).
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset(READABLE_VERSIONS)
@@ -147,14 +148,17 @@ def find_result_files(paths: Iterable[Path]) -> list[Path]:
 def read_result(file: Path) -> RunResult:
     """Read and check one result file; ``ReportError`` names the file and every problem found."""
     try:
-        text = file.read_text(encoding="utf-8")
+        text = read_text(file, RESULT_LIMIT, "the result")
     except OSError as err:
         raise ReportError(f"{file}: cannot read ({err.strerror or err})") from None
+    except UnsafeInputError as err:
+        raise ReportError(str(err)) from None
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, RecursionError) as err:
+        why = err if isinstance(err, json.JSONDecodeError) else "nested too deeply"
         raise ReportError(
-            f"{file}: not valid JSON ({err}): the file is truncated or was edited; "
+            f"{file}: not valid JSON ({why}): the file is truncated or was edited; "
             f"rerun the run or restore the file"
         ) from None
     problems = check_result(data, file)
@@ -248,9 +252,7 @@ def check_episodes(data: dict[str, Any], file: Path) -> list[str]:
         for name, kind in EPISODE_FIELDS.items():
             if name not in episode:
                 problems.append(f"episodes[{index}] has no {name!r}")
-            elif not _is(episode[name], kind) or (
-                kind is not str and not math.isfinite(float(episode[name]))
-            ):
+            elif not _is(episode[name], kind) or (kind is not str and not _finite(episode[name])):
                 problems.append(
                     f"episodes[{index}].{name} is {episode[name]!r}, expected a finite {_type_name(kind)}"
                 )
@@ -261,6 +263,47 @@ def check_episodes(data: dict[str, Any], file: Path) -> list[str]:
                 f"episodes[{index}].episode is {episode['episode']} (episodes must be numbered 0, 1, 2, "
                 f"... in order): the list was cut or reordered"
             ]
+    return []
+
+
+def _finite(value: Any) -> bool:
+    """A finite number (an integer too large for a float, such as 10**400, is not)."""
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
+def check_consistency(data: dict[str, Any], file: Path) -> list[str]:
+    """The fields agree with each other as a run writes them: each episode's reward is the suite's reward
+    coefficients times its lane invasions and collisions, its steps between 1 and the episode limit, its
+    route one of the run's routes, and ``env_steps`` the finished episodes' steps plus at most one
+    unfinished episode per env."""
+    config = data["config"]
+    try:
+        coefficients = config["episode"]["reward"]
+        limit, envs = int(config["episode"]["max_steps"]), int(config["num_envs"])
+        routes = {str(r) for r in data["routes"]["ids"]}
+        per_invasion, per_collision = float(coefficients["lane_invasion"]), float(coefficients["collision"])
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return ["config lacks episode.reward, episode.max_steps or num_envs, or routes lacks ids"]
+    for index, e in enumerate(data["episodes"]):
+        where = f"episodes[{index}]"
+        expected = per_invasion * e["lane_invasions"] + per_collision * e["collisions"]
+        if abs(float(e["reward"]) - expected) > 1e-6 * max(1.0, abs(expected)):
+            return [f"{where}.reward is {e['reward']}, but {per_invasion:g} x {e['lane_invasions']} lane invasions "
+                    f"{per_collision:+g} x {e['collisions']} collisions is {expected:g} (config.episode.reward)"]
+        if not 1 <= e["steps"] <= limit:
+            return [f"{where}.steps is {e['steps']}, outside 1..{limit} (config.episode.max_steps)"]
+        if not 0 <= e["lane_invasions"] <= e["steps"] or e["collisions"] not in (0, 1):
+            return [f"{where}: {e['lane_invasions']} lane invasions and {e['collisions']} collisions in "
+                    f"{e['steps']} steps (at most one invasion a step, one collision an episode)"]
+        if str(e["route_id"]) not in routes:
+            return [f"{where}.route_id {e['route_id']!r} is not one of the run's routes ({', '.join(sorted(routes))})"]
+    finished = sum(int(e["steps"]) for e in data["episodes"])
+    if "env_steps" in data and not finished <= data["env_steps"] <= finished + envs * limit:
+        return [f"env_steps is {data['env_steps']}, but the episodes hold {finished} steps and {envs} envs can "
+                f"leave at most {envs * limit} more unfinished"]
     return []
 
 
@@ -386,6 +429,7 @@ CHECKS: list[Check] = [
     check_written_schema,
     check_identity,
     check_episodes,
+    check_consistency,
     check_summary,
     check_curves,
     check_records,

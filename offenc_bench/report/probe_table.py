@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.report.aggregate import Entry
+from offenc_bench.report.markdown_text import md_escape
 
 #: Reference rows: the key under ``probe.references`` -> the row's name and its place (0 top, 2 bottom).
 REFERENCES = {"supervised": ("supervised (reference)", 0), "pixels": ("pixels (reference)", 2)}
@@ -213,7 +214,7 @@ def probe_markdown(rows: Sequence[dict[str, Any]], units: dict[str, str] | None 
     for r in rows:
         name = f"*{r['row']}*" if r["kind"] == "reference" else r["row"]
         cells = [r["suite"]] * suites + [r.get("clips", "")] * both + [name, r["tap"], *(_cell(r, t) for t in targets)]
-        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+        lines.append("| " + " | ".join(md_escape(c) for c in cells) + " |")
     return lines + [""]
 
 

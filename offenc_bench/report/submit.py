@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from offenc_bench.content_key import content_key
 from offenc_bench.report.load import (
     ReportError,
     RunResult,
@@ -36,6 +37,7 @@ from offenc_bench.report.load import (
     suite_fingerprint,
 )
 from offenc_bench.results.layout import CURVES_FILE, RESULT_FILE, current_run_dirs
+from offenc_bench.safe_io import UnsafeInputError, check_name, inside
 
 RUNS_DIR = "runs"
 SUBMISSIONS_DIR = "submissions"
@@ -84,11 +86,12 @@ def check_submission(results: Path, leaderboard: Path, name: str | None = None,
         raise SubmissionError(f"{leaderboard}: no published runs under {RUNS_DIR}/ to check a submission against")
     try:
         runs = read_results(current_run_dirs(results))  # a rerun folder's manifest names the current runs
-    except (ReportError, FileNotFoundError) as err:
+    except (ReportError, FileNotFoundError, UnsafeInputError) as err:
         raise SubmissionError(str(err)) from None
     problems: list[str] = []
     reference = suite_fingerprint(published[0].data)
     published_ids = {r.data["run_id"]: r.file for r in published}
+    published_episodes = {episodes_digest(r.data): r.file for r in published}
     # a head's own algorithm options (the suite's `algorithm.head_options`) are part of the head's entry,
     # so they are not in the fingerprint; a submitted run of a published head must have the same ones
     head_options: dict[str, set[str]] = defaultdict(set)
@@ -116,6 +119,9 @@ def check_submission(results: Path, leaderboard: Path, name: str | None = None,
         if data["run_id"] in published_ids:
             problems.append(f"{file}: run {data['run_id']} is already on the leaderboard "
                             f"({published_ids[data['run_id']]})")
+        elif episodes_digest(data) in published_episodes:  # the same episodes under another run id
+            problems.append(f"{file}: its episodes are those of {published_episodes[episodes_digest(data)]}, "
+                            "already on the leaderboard; submit runs of your own")
     seeds = sorted({r.seed for r in published})
     entries: dict[tuple[str, str], set[int]] = defaultdict(set)
     for run in runs:
@@ -131,24 +137,50 @@ def check_submission(results: Path, leaderboard: Path, name: str | None = None,
     return Submission(name, runs, published, target)
 
 
+def episodes_digest(data: dict[str, Any]) -> str:
+    """The content of a run, whatever it is called: the SHA-256 of its episodes (a resubmission of published
+    runs under new ids has the same)."""
+    return content_key(data.get("episodes"), 64)
+
+
 def _head_options_key(data: dict[str, Any]) -> str:
     return json.dumps(data["config"].get("head_algorithm_options") or {}, sort_keys=True)
 
 
 def merge_submission(submission: Submission, leaderboard: Path) -> Path:
-    """Copy the accepted runs into ``submissions/<name>/`` and rebuild the leaderboard's report."""
+    """Merge the accepted runs into ``submissions/<name>/`` and rebuild the leaderboard's report, staged: the
+    board is copied beside itself (``.<board>.staging``), the runs are copied in and the report rebuilt
+    there, and only then does the staged board take the board's place. Any failure before that leaves the
+    board exactly as it was."""
     from offenc_bench.report.build import build_report
 
-    tmp = submission.target.with_name(submission.target.name + ".incoming")
-    shutil.rmtree(tmp, ignore_errors=True)
-    for run in submission.runs:
-        destination = tmp / run.data["suite"] / run.data["run_id"]
-        destination.mkdir(parents=True)
-        shutil.copy2(run.file, destination / RESULT_FILE)
-        if run.file.with_name(CURVES_FILE).is_file():  # optional: result.json holds the episodes too
-            shutil.copy2(run.file.with_name(CURVES_FILE), destination / CURVES_FILE)
-    shutil.rmtree(submission.target, ignore_errors=True)
-    tmp.replace(submission.target)  # whole or not at all: a half-copied submission never shows
-    places = [Path(leaderboard) / RUNS_DIR, Path(leaderboard) / SUBMISSIONS_DIR]
-    build_report([p for p in places if p.is_dir()], Path(leaderboard))
+    board = Path(leaderboard)
+    here = board.resolve()  # "." has no name to stage beside
+    staging, old = here.with_name(f".{here.name}.staging"), here.with_name(f".{here.name}.replaced")
+    for leftover in (staging, old):  # of a merge killed half-way
+        shutil.rmtree(leftover, ignore_errors=True)
+    try:
+        shutil.copytree(board, staging, symlinks=True)
+        target = staging / SUBMISSIONS_DIR / submission.name
+        shutil.rmtree(target, ignore_errors=True)  # --replace: the earlier submission of this name goes
+        for run in submission.runs:
+            suite = check_name(run.data["suite"], "suite", str(run.file))
+            destination = inside(target, target / suite / check_name(run.data["run_id"], "run_id", str(run.file)),
+                                 str(run.file))
+            destination.mkdir(parents=True)
+            shutil.copy2(run.file, destination / RESULT_FILE)
+            if run.file.with_name(CURVES_FILE).is_file():  # optional: result.json holds the episodes too
+                shutil.copy2(run.file.with_name(CURVES_FILE), destination / CURVES_FILE)
+        places = [staging / RUNS_DIR, staging / SUBMISSIONS_DIR]
+        build_report([p for p in places if p.is_dir()], staging, shown_as=(staging, board))
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    here.rename(old)  # the swap: two renames in one folder, then the old board goes
+    try:
+        staging.rename(here)
+    except BaseException:
+        old.rename(here)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
     return submission.target

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 from offenc_bench.report.aggregate import Entry, Interval, Settings, baseline_names, rules
 from offenc_bench.report.diagnostics_table import diagnostics_markdown
 from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
+from offenc_bench.report.markdown_text import md_escape
 from offenc_bench.report.probe_table import probe_markdown
 from offenc_bench.report.resolution import needed_text, resolution_caption
 
@@ -287,20 +288,34 @@ def to_csv(rows: Sequence[dict[str, Any]], meta: dict[str, Any]) -> str:
         writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: "" if v is None else v for k, v in row.items()})
+            writer.writerow({k: "" if v is None else csv_cell(v) for k, v in row.items()})
     return buffer.getvalue()
 
 
-def _md_escape(text: str) -> str:
-    return text.replace("|", "\\|")
+
+
+#: A spreadsheet evaluates a cell that starts with one of these as a formula.
+_FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_cell(value: Any) -> Any:
+    """``value`` as a CSV cell no spreadsheet evaluates: text starting like a formula (``=``, ``+``, ``-``,
+    ``@``, tab, CR) gets a leading ``'``; numbers (``-3.2``) stay numbers."""
+    if not isinstance(value, str) or not value.startswith(_FORMULA_STARTS):
+        return value
+    try:
+        float(value)
+    except ValueError:
+        return "'" + value
+    return value
 
 
 def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[Column]) -> list[str]:
     lines = [
-        "| " + " | ".join(_md_escape(c.title) for c in columns) + " |",
+        "| " + " | ".join(md_escape(c.title) for c in columns) + " |",
         "|" + "|".join("---:" if c.numeric else "---" for c in columns) + "|",
     ]
-    lines += ["| " + " | ".join(_md_escape(c.cell(r)) for c in columns) + " |" for r in rows]
+    lines += ["| " + " | ".join(md_escape(c.cell(r)) for c in columns) + " |" for r in rows]
     return lines
 
 
@@ -370,14 +385,14 @@ def _matrices_markdown(pairs: Sequence[dict[str, Any]], kind: Comparison) -> lis
     lines = [f"## {kind.matrices_title}", "", matrices_caption(kind), ""]
     for title, names, table in matrices:
         lines += [
-            f"### {title}",
+            f"### {md_escape(title)}",
             "",
-            "| P(row > column) | " + " | ".join(names) + " |",
+            "| P(row > column) | " + " | ".join(md_escape(n) for n in names) + " |",
             "|---|" + "|".join("---:" for _ in names) + "|",
         ]
         for x in names:
             cells = ["-" if x == y else pair_cell(table[(x, y)]) for y in names]
-            lines.append(f"| {x} | " + " | ".join(cells) + " |")
+            lines.append(f"| {md_escape(x)} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
 
@@ -400,13 +415,13 @@ def to_markdown(
     ]
     for verdict in meta.get("verdicts") or []:
         mark = {True: "Valid board", False: "**Board not valid**", None: "Validity unknown"}[verdict["valid"]]
-        lines += [f"{mark}: {_md_escape(verdict['text'])}", ""]
+        lines += [f"{mark}: {md_escape(verdict['text'])}", ""]
     if meta.get("warnings"):
         lines += ["**Warning: these rows do not measure what their names say:**", ""]
-        lines += [f"- {_md_escape(w)}" for w in meta["warnings"]] + [""]
+        lines += [f"- {md_escape(w)}" for w in meta["warnings"]] + [""]
     if meta["accepted_issues"]:
         lines += ["**Mixed input, accepted with --allow-mixed:**", ""]
-        lines += [f"- {_md_escape(i['message'])}" for i in meta["accepted_issues"]] + [""]
+        lines += [f"- {md_escape(i['message'])}" for i in meta["accepted_issues"]] + [""]
     if any(r.get("unverified_runs") for r in rows):
         lines += ["Rows marked *unverified* hold schema-1 results, which carry no content digest: an edit to "
                   "them cannot be detected. Rerun those runs to verify them.", ""]
@@ -428,7 +443,7 @@ def to_markdown(
         "|---|---|---|---:|---:|---|",
     ]
     lines += [
-        f"| {i['suite']} | {i['encoder']} | {i['head']} | {i['seed']} | {i['schema_version']} | {i['file']} |"
+        "| " + " | ".join(md_escape(i[k]) for k in ("suite", "encoder", "head", "seed", "schema_version", "file")) + " |"
         for i in meta["inputs"]
     ]
     return "\n".join(lines) + "\n"

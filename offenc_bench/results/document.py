@@ -49,6 +49,7 @@ from offenc_bench.results.schema import (
     canonical_digest,
 )
 from offenc_bench.results.summary import LAST_WINDOW, last_window_means, run_window
+from offenc_bench.safe_io import RESULT_LIMIT, read_text
 
 CURVE_FIELDS = tuple(Episode.model_fields)  # curves.csv columns: the schema's episode fields, in order
 _PACKAGES = ("offenc-bench", "torch", "rsl-rl-lib", "gymnasium", "highway-env", "pybullet", "numpy", "onnxruntime")
@@ -236,11 +237,12 @@ def load_result(path: Path) -> dict[str, Any]:
     """Read one ``result.json`` (a file or its run directory); ``ValueError`` names a bad file."""
     file = path / RESULT_FILE if path.is_dir() else path
     try:
-        data = json.loads(file.read_text(encoding="utf-8"))
+        data = json.loads(read_text(file, RESULT_LIMIT, "the result"))
     except OSError as err:
         raise ValueError(f"{file}: cannot read result ({err.strerror or err})") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{file}: not valid JSON ({err}); the file is truncated or was edited") from None
+    except (json.JSONDecodeError, RecursionError) as err:
+        why = err if isinstance(err, json.JSONDecodeError) else "nested too deeply"
+        raise ValueError(f"{file}: not valid JSON ({why}); the file is truncated or was edited") from None
     version = data.get("schema_version") if isinstance(data, dict) else None
     if version not in READABLE_VERSIONS:
         raise ValueError(

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from offenc_bench.results.atomic import atomic_open
+from offenc_bench.safe_io import SMALL_FILE_LIMIT, check_name, inside, read_text
 
 RESULT_FILE = "result.json"
 CURVES_FILE = "curves.csv"
@@ -38,7 +39,9 @@ def current_run_dirs(folder: Path) -> list[Path]:
     manifest = Path(folder) / MANIFEST_FILE
     if not manifest.is_file():
         return [Path(folder)]
-    dirs = [Path(folder) / line.strip() for line in manifest.read_text().splitlines() if line.strip()]
+    names = [line.strip() for line in read_text(manifest, SMALL_FILE_LIMIT, "the run list").splitlines()
+             if line.strip()]
+    dirs = [inside(folder, Path(folder) / check_name(name, "run", str(manifest)), str(manifest)) for name in names]
     missing = [d.name for d in dirs if not d.is_dir()]
     if missing:
         raise FileNotFoundError(f"{manifest}: lists runs with no directory beside it: {', '.join(missing[:5])}; "

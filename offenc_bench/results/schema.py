@@ -21,6 +21,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from offenc_bench.safe_io import SAFE_NAME
+
 #: The version this code writes, and the versions it reads.
 SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
@@ -102,8 +104,9 @@ class ResultDocument(_Closed):
 
     schema_version: Literal[2]
     digest: str = Field(pattern=r"^sha256:[0-9a-f]{64}$")
-    run_id: str
-    suite: str
+    # names that become folder names: plain names only (offenc_bench.safe_io.SAFE_NAME), never a path
+    run_id: str = Field(pattern=SAFE_NAME.pattern.join("^$"))
+    suite: str = Field(pattern=SAFE_NAME.pattern.join("^$"))
     encoder: str
     head: str
     # The feature tap the head reads (HeadSpec.tap: fmap, proj, or state for the state control); absent in files written before it was

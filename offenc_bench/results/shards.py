@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from offenc_bench.results.layout import RESULT_FILE, write_json_atomic
+from offenc_bench.safe_io import SMALL_FILE_LIMIT, check_name, inside, read_text
 
 T = TypeVar("T")
 
@@ -71,6 +72,27 @@ def find_shard_files(paths: Iterable[Path]) -> list[Path]:
     return sorted(set(found))
 
 
+#: At most this many shards in one split (a shard file claiming more is not one ``run --shard`` wrote).
+MAX_SHARDS = 100_000
+
+
+def read_shard_file(file: Path) -> dict[str, Any]:
+    """A shard file's content, checked before anything uses it: a small regular file, ``shard`` and ``of``
+    integers with ``1 <= shard <= of <= MAX_SHARDS``, and ``runs`` plain names (no path may climb out of
+    the shard file's folder). ``ValueError`` says what is wrong."""
+    data = json.loads(read_text(file, SMALL_FILE_LIMIT, "the shard file"))
+    if not isinstance(data, dict):
+        raise ValueError("not a JSON object")
+    shard, count = data.get("shard"), data.get("of")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (shard, count)) or not 1 <= shard <= count <= MAX_SHARDS:
+        raise ValueError(f"shard {shard!r} of {count!r}: want integers 1 <= shard <= of <= {MAX_SHARDS:,}")
+    if not isinstance(data.get("runs"), list):
+        raise ValueError("runs is not a list")
+    for run in data["runs"]:
+        inside(file.parent, file.parent / check_name(run, "run", str(file)), str(file))
+    return data
+
+
 def check_shards(paths: Iterable[Path]) -> list[ShardProblem]:
     """Gaps and overlaps among the shard files under ``paths`` (none when there are no shard files)."""
     files = find_shard_files(paths)
@@ -78,9 +100,8 @@ def check_shards(paths: Iterable[Path]) -> list[ShardProblem]:
     problems: list[ShardProblem] = []
     for file in files:
         try:
-            data = json.loads(file.read_text(encoding="utf-8"))
+            data = read_shard_file(file)
             key = (str(data["suite"]), int(data["of"]))
-            int(data["shard"]), list(data["runs"])
         except (OSError, ValueError, KeyError, TypeError) as err:
             problems.append(ShardProblem("gap", f"{file}: not a readable shard file ({err}); rerun that shard"))
             continue
@@ -128,7 +149,7 @@ def shard_run_dirs(paths: Iterable[Path]) -> list[Path] | None:
     dirs = []
     for file in files:
         try:
-            dirs += [file.parent / run for run in json.loads(file.read_text(encoding="utf-8"))["runs"]]
+            dirs += [file.parent / run for run in read_shard_file(file)["runs"]]
         except (OSError, ValueError, KeyError, TypeError):
             continue
     return [d for d in dirs if (d / RESULT_FILE).is_file()]

@@ -45,7 +45,47 @@ _SuiteLoader.add_implicit_resolver(
 )
 
 
+#: A suite expands to at most this many YAML values, aliases (``*name``) counted each time they are used: a
+#: few lines of nested aliases (an "alias bomb") would otherwise expand to billions in the checks after.
+MAX_YAML_VALUES = 100_000
+
+
+class YamlTooLargeError(yaml.YAMLError):
+    """A YAML document that expands, through its aliases, to more than :data:`MAX_YAML_VALUES` values."""
+
+    def __init__(self, count: int) -> None:
+        self.problem = (f"it expands to more than {MAX_YAML_VALUES:,} values through its aliases (&name / *name) "
+                        "(a suite has a few hundred); write the values out, or use fewer nested aliases")
+        super().__init__(self.problem)
+
+
+def expanded_values(root: yaml.Node | None, limit: int = MAX_YAML_VALUES) -> int:
+    """How many values the document ``root`` expands to, each alias counted where it is used; counted once
+    per node (a memo), so a bomb is measured in the time of its few lines. Stops above ``limit``."""
+    sizes: dict[int, int] = {}
+
+    def size(node: yaml.Node) -> int:
+        if id(node) in sizes:
+            return sizes[id(node)]
+        sizes[id(node)] = 1  # a node that contains itself (a recursive alias) counts once
+        if isinstance(node, yaml.MappingNode):
+            total = 1 + sum(size(k) + size(v) for k, v in node.value)
+        elif isinstance(node, yaml.SequenceNode):
+            total = 1 + sum(size(child) for child in node.value)
+        else:
+            total = 1
+        sizes[id(node)] = min(total, limit + 1)
+        return sizes[id(node)]
+
+    return 0 if root is None else size(root)
+
+
 def load_yaml(text: str) -> Any:
+    """The suite's YAML (the safe loader), refused with :class:`YamlTooLargeError` when its aliases expand
+    it beyond :data:`MAX_YAML_VALUES` values."""
+    count = expanded_values(yaml.compose(text, Loader=_SuiteLoader))
+    if count > MAX_YAML_VALUES:
+        raise YamlTooLargeError(count)
     return yaml.load(text, Loader=_SuiteLoader)  # noqa: S506 - a SafeLoader subclass
 
 

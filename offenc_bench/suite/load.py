@@ -43,6 +43,7 @@ import yaml
 from pydantic import ValidationError
 
 from offenc_bench.plugins import PluginError, PluginRegistry, is_class_path, unknown_name_message
+from offenc_bench.safe_io import SUITE_LIMIT, UnsafeInputError, read_text
 from offenc_bench.suite.errors import (
     ALLOWED_TOP,
     SuiteError,
@@ -67,9 +68,11 @@ def load_suite(
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_text(path, SUITE_LIMIT, "the suite")
     except OSError as err:
         raise SuiteError(f"{path}: cannot read suite file ({err.strerror or err})") from None
+    except UnsafeInputError as err:
+        raise SuiteError(str(err)) from None
     try:
         data = load_yaml(text)
     except yaml.YAMLError as err:

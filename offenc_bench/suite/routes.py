@@ -27,6 +27,8 @@ from xml.parsers import expat
 
 import numpy as np
 
+from offenc_bench.safe_io import ROUTE_FILE_LIMIT, UnsafeInputError, read_bytes
+
 #: Route files shipped inside the package (CARLA leaderboard 1.0, MIT licence; see LICENSE beside them).
 PACKAGED_ROUTE_DIR = "assets/routes/carla-leaderboard-1.0"
 
@@ -141,9 +143,11 @@ class _Element:
 def _parse_xml(path: Path) -> _Element:
     """Parse ``path`` with expat, keeping each element's line number (ElementTree drops them)."""
     try:
-        data = path.read_bytes()
+        data = read_bytes(path, ROUTE_FILE_LIMIT, "the route file")
     except OSError as err:
         raise RouteFileError(f"{path}: cannot read route file ({err.strerror or err}); {ALLOWED_FORM}") from None
+    except UnsafeInputError as err:
+        raise RouteFileError(str(err)) from None
     parser = expat.ParserCreate()
     stack: list[_Element] = []
     roots: list[_Element] = []
@@ -164,6 +168,29 @@ def _parse_xml(path: Path) -> _Element:
             f"{path}: not valid XML (line {err.lineno}: {expat.ErrorString(err.code)}); {ALLOWED_FORM}"
         ) from None
     return roots[0]
+
+
+#: Bounds a route must keep (CARLA's towns span a few kilometres; the leaderboard's longest route is ~10 km):
+#: every coordinate within this many metres of the origin, every segment and the whole route at most
+#: :data:`MAX_ROUTE_LENGTH`, and the waypoints together at least :data:`MIN_ROUTE_LENGTH` long.
+MAX_COORDINATE = 100_000.0
+MAX_ROUTE_LENGTH = 100_000.0
+MIN_ROUTE_LENGTH = 1.0
+
+
+def check_extent(points: np.ndarray, where: str, route_id: str) -> None:
+    """Refuse a route whose road the envs could not build: coordinates or length out of bounds (a file of a
+    few bytes could otherwise ask for gigabytes of road samples), or waypoints all at one place."""
+    far = float(np.abs(points[:, :2]).max())
+    if far > MAX_COORDINATE:
+        raise RouteFileError(f"{where}: route {route_id}: a waypoint lies {far:.3g} m from the origin, beyond "
+                             f"{MAX_COORDINATE:,.0f} m; CARLA coordinates are metres within a town")
+    length = float(np.hypot(*np.diff(points[:, :2], axis=0).T).sum())
+    if length > MAX_ROUTE_LENGTH:
+        raise RouteFileError(f"{where}: route {route_id} is {length:,.0f} m long, beyond {MAX_ROUTE_LENGTH:,.0f} m")
+    if length < MIN_ROUTE_LENGTH:
+        raise RouteFileError(f"{where}: route {route_id}: its waypoints span {length:.3g} m; a route needs "
+                             f"waypoints at least {MIN_ROUTE_LENGTH:g} m apart in all")
 
 
 def load_routes(file: str | Path) -> dict[str, Route]:
@@ -229,6 +256,7 @@ def load_routes(file: str | Path) -> dict[str, Route]:
                 f"{where}: route {route_id} has {len(points)} waypoint(s); a route needs at least two"
                 f" <waypoint x=... y=... yaw=.../> children"
             )
+        check_extent(np.asarray(points), where, route_id)
         routes[route_id] = Route(route_id, element.attrs.get("town", "unknown"), np.asarray(points), str(path),
                                  np.asarray(heights))
         lines[route_id] = element.line

@@ -11,9 +11,14 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
 from offenc_bench.contracts import DEFAULT_ROLES, IDENTITY_FREE_LOOP_OPTIONS, role_of
+from offenc_bench.safe_io import SAFE_NAME
 
 
 # --------------------------------------------------------------------------------------------- schema
+#: Seeds are what every seeded library takes (numpy, torch, Python): 0 to 2^32 - 1.
+MAX_SEED = 2**32 - 1
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -37,8 +42,8 @@ class EnvConfig(_Strict):
 
 
 class RewardConfig(_Strict):
-    lane_invasion: float = -2.0
-    collision: float = -30.0
+    lane_invasion: float = Field(-2.0, allow_inf_nan=False)
+    collision: float = Field(-30.0, allow_inf_nan=False)
 
 
 class EpisodeConfig(_Strict):
@@ -275,7 +280,8 @@ UNION_TAGS = frozenset({_ONE_CORPUS, _CORPUS_LIST, _ONE_BUDGET, _BUDGET_LIST})
 
 
 class SuiteConfig(_Strict):
-    suite: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="suite name (used in directory names)")
+    suite: str = Field(pattern=SAFE_NAME.pattern.join("^$"), description="suite name (used in directory names): "
+                       "letters, digits, '-', '_' and '.', not starting with '.'")
     description: str = ""
     routes: RoutesConfig
     env: EnvConfig
@@ -287,7 +293,7 @@ class SuiteConfig(_Strict):
     roles: RolesConfig = Field(default_factory=RolesConfig, description="which encoders are the floor, the "
                                "baseline and the reference control; not part of run ids")
     algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
-    seeds: list[int] = Field(min_length=1)
+    seeds: list[Annotated[int, Field(ge=0, le=MAX_SEED)]] = Field(min_length=1)
     num_envs: int = Field(10, gt=0, le=256)
     budget: BudgetConfig
     probe: ProbeConfig | None = None

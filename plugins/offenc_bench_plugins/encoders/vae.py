@@ -90,7 +90,7 @@ REDUCTIONS: tuple[str, ...] = ("value", "clip")
 SCHEME_OPTIONS: dict[str, Option] = {
     "beta": number_option(0.02, 0),
     "reduction": choice_option("value", REDUCTIONS),
-    "decoder_width": int_option(None, 1, nullable=True),
+    "decoder_width": int_option(None, 1, 1024, nullable=True),
 }
 SCHEME_DEFAULTS: dict[str, Any] = {name: option.default for name, option in SCHEME_OPTIONS.items()}
 

@@ -83,10 +83,12 @@ OPTIONS = ("preset", *DEFAULTS)
 
 #: What each backbone option allows (the defaults are :data:`DEFAULTS`, below a plugin's and a preset's).
 TABLE: dict[str, Option] = {
-    "width": int_option(DEFAULTS["width"], 1),
+    # upper bounds far above the paper's (width 64, 2048 channels), so that a checkpoint or suite declaring
+    # width 100000 is refused before anything is allocated
+    "width": int_option(DEFAULTS["width"], 1, 1024),
     "maxpool": flag_option(DEFAULTS["maxpool"]),
-    "out_channels": int_option(DEFAULTS["out_channels"], 1, nullable=True),
-    "proj_dim": int_option(DEFAULTS["proj_dim"], 1),
+    "out_channels": int_option(DEFAULTS["out_channels"], 1, 16384, nullable=True),
+    "proj_dim": int_option(DEFAULTS["proj_dim"], 1, 16384),
     "proj_norm": choice_option(DEFAULTS["proj_norm"], PROJ_NORMS),
     "norm": choice_option(DEFAULTS["norm"], NORMS),
     "seed": int_option(DEFAULTS["seed"], nullable=True),
