@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.contracts import EpisodeRecord
-from offenc_bench.report.load import V2_ONLY_FIELDS
+from offenc_bench.results.checks import V2_ONLY_FIELDS
 from offenc_bench.results.document import build_result, write_curves, write_result
 from offenc_bench.run.identity import RESULT_FILE, write_json_atomic
 

@@ -679,6 +679,8 @@ def test_make_videos_is_deterministic_and_refuses_to_overwrite(corpus, tmp_path)
     first = np.load(corpus / "labels" / "highway-00000.npz")
     second = np.load(again / "labels" / "highway-00000.npz")
     assert all(np.array_equal(first[k], second[k]) for k in first.files)
+    # the encoder is deterministic too: the same recipe renders the same video bytes
+    assert (corpus / "videos" / "highway-00000.mp4").read_bytes() == (again / "videos" / "highway-00000.mp4").read_bytes()
     with pytest.raises(FileExistsError, match="already holds a corpus"):
         make_videos(again, hours=0.001, image_size=32, progress=False)
     with pytest.raises(ValueError, match="env 'carla' offers no corpus recorder for make-videos; envs that do: "

@@ -6,17 +6,17 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import subprocess
+import sys
 import textwrap
 from pathlib import Path
 
 import pytest
-from cli_process import cli_command, cli_env
+from cli_process import cli_env
 from report_synthetic import write_matrix, write_run
 
 from offenc_bench.cli import main
-from offenc_bench.results.document import build_result, canonical_digest, write_result
+from offenc_bench.results.document import canonical_digest
 from offenc_bench.safe_io import UnsafeInputError, check_name, inside
 
 #: Every hostile case must end within this and below this much memory (the child's peak RSS).
@@ -138,14 +138,18 @@ def test_csv_cells_a_spreadsheet_would_run_are_neutralised_and_markdown_carries_
     assert 'x")<script>' not in page and "&lt;script&gt;" in page
 
 
-def run_limited(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    """``offenc-bench ARGS`` in a child with a time limit; its peak memory checked below the limit."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    done = subprocess.run(cli_command(*args), cwd=cwd, env=cli_env(), capture_output=True, text=True,
-                          timeout=TIME_LIMIT_S)
-    peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    assert max(before, peak_kib) * 1024 < MEMORY_LIMIT
-    return done
+#: One child runs every case (one interpreter start instead of one a case): each case's exit code, its
+#: stderr and the child's peak RSS after it, as JSON lines on stdout.
+CASES_CHILD = """
+import contextlib, io, json, resource, sys
+from offenc_bench.cli import main
+for args in json.loads(sys.argv[1]):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = main(args)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(json.dumps({"args": args, "code": code, "stderr": err.getvalue(), "peak": peak}), flush=True)
+"""
 
 
 def test_an_alias_bomb_a_fifo_and_a_device_end_in_one_line_quickly_and_in_little_memory(tmp_path):
@@ -159,14 +163,18 @@ def test_an_alias_bomb_a_fifo_and_a_device_end_in_one_line_quickly_and_in_little
     runs = tmp_path / "runs" / "s" / "r"
     runs.mkdir(parents=True)
     os.mkfifo(runs / "result.json")
-    cases = [(("validate", str(bomb)), "expands to more than 100,000 values through its aliases"),
-             (("validate", str(fifo)), "the suite is a FIFO, not a regular file"),
-             (("validate", "/dev/zero"), "the suite is a device or socket, not a regular file"),
-             (("report", str(tmp_path / "runs"), "--out", str(tmp_path / "r")), "the result is a FIFO")]
-    for args, message in cases:
-        done = run_limited(*args, cwd=tmp_path)
-        assert done.returncode == 2, done.stderr
-        assert message in one_error_line(done.stderr)
+    cases = [(["validate", str(bomb)], "expands to more than 100,000 values through its aliases"),
+             (["validate", str(fifo)], "the suite is a FIFO, not a regular file"),
+             (["validate", "/dev/zero"], "the suite is a device or socket, not a regular file"),
+             (["report", str(tmp_path / "runs"), "--out", str(tmp_path / "r")], "the result is a FIFO")]
+    done = subprocess.run([sys.executable, "-c", CASES_CHILD, json.dumps([args for args, _ in cases])],
+                          cwd=tmp_path, env=cli_env(), capture_output=True, text=True, timeout=TIME_LIMIT_S)
+    outcomes = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
+    assert len(outcomes) == len(cases), done.stderr
+    for (args, message), outcome in zip(cases, outcomes, strict=True):
+        assert outcome["code"] == 2, outcome
+        assert message in one_error_line(outcome["stderr"])
+        assert outcome["peak"] < MEMORY_LIMIT, outcome  # the child's own peak, torch imported included
     assert not (tmp_path / "r").exists()
 
 

@@ -412,3 +412,21 @@ def test_entries_without_weights_keep_their_run_ids():
 
     ref = EncoderRef(name="random", options={"width": 16})
     assert ref.identity() == PluginRef(name="random", options={"width": 16}).model_dump()
+
+
+def test_two_renders_and_two_pretrainings_with_the_default_threads_and_workers_give_identical_weights(tmp_path):
+    from offenc_bench.data.corpus import make_videos
+
+    weights = []
+    for name in ("first", "second"):
+        corpus = tmp_path / name
+        make_videos(corpus, hours=10 / 3600, image_size=32, video_seconds=5, seed=5, progress=False)
+        out = tmp_path / f"{name}.pt"
+        # the loop's default loader workers (2) and torch's default threads: no --set num_workers
+        assert main(["pretrain", "--scheme", "moco", "--data", str(corpus), "--out", str(out), "--steps", "3",
+                     "--set", "width=8", "--set", "image_size=32", "--set", "batch_size=4",
+                     "--set", "queue_size=8"]) == 0
+        weights.append(read_encoder_checkpoint(out)["weights_sha256"])
+    videos = [sorted((tmp_path / n / "videos").iterdir()) for n in ("first", "second")]
+    assert [p.read_bytes() for p in videos[0]] == [p.read_bytes() for p in videos[1]]
+    assert len(weights[0]) == 64 and weights[0] == weights[1]

@@ -12,7 +12,6 @@ import pytest
 from report_synthetic import write_matrix, write_run
 
 from offenc_bench.cli import main
-from offenc_bench.report import load as load_module
 from offenc_bench.report.build import ReportError, Settings, build_report
 from offenc_bench.results.schema import canonical_digest
 
@@ -392,7 +391,9 @@ def test_bad_evaluation_records_are_rejected(tmp_path):
 
 def test_checks_are_a_list_the_digest_check_can_join(tmp_path, monkeypatch):
     run = write_run(tmp_path / "runs", "s", "random", "avg1d_s", 0, episodes=20)
-    monkeypatch.setattr(load_module, "CHECKS", [*load_module.CHECKS, lambda data, file: ["digest mismatch"]])
+    import offenc_bench.results.checks as checks_module
+
+    monkeypatch.setattr(checks_module, "CHECKS", [*checks_module.CHECKS, lambda data, file: ["digest mismatch"]])
     with pytest.raises(ReportError, match=r"result\.json: rejected: digest mismatch"):
         build_report([run], tmp_path / "out")
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from offenc_bench.contracts import DEFAULT_ROLES
-from offenc_bench.report.load import SCORE_FIELDS, RunResult
+from offenc_bench.report.load import RunResult
 from offenc_bench.report.stats import (
     BOOTSTRAP_RESAMPLES,
     CONFIDENCE,
@@ -32,6 +32,7 @@ from offenc_bench.report.stats import (
     run_window,
     stratified_bootstrap_ci,
 )
+from offenc_bench.results.checks import SCORE_FIELDS
 from offenc_bench.results.probe_values import probe_values
 
 #: The roles P(improvement) compares a row against, first found first (contracts.ROLES): the paper's

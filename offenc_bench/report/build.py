@@ -19,14 +19,13 @@ from offenc_bench.report.aggregate import (
 from offenc_bench.report.diagnostics_table import diagnostics_rows
 from offenc_bench.report.figures import Figure, write_figures
 from offenc_bench.report.html import to_html
-from offenc_bench.report.load import (
-    SUPPORTED_SCHEMA_VERSIONS,
+from offenc_bench.report.load import (  # noqa: F401 - re-exported: the report's public entry points
     Issue,
     ReportError,
-    check_result,
     load_runs,
     read_result,
 )
+from offenc_bench.results.checks import SUPPORTED_SCHEMA_VERSIONS, check_result  # noqa: F401 - re-exported
 from offenc_bench.report.probe_table import probe_rows, probe_units
 from offenc_bench.report.resolution import resolution_rows
 from offenc_bench.report.tables import (

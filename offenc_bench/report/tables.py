@@ -18,10 +18,11 @@ from typing import Any, NamedTuple
 
 from offenc_bench.report.aggregate import Entry, Interval, Settings, baseline_names, rules
 from offenc_bench.report.diagnostics_table import diagnostics_markdown
-from offenc_bench.report.load import SCORE_FIELDS, Issue, RunResult
+from offenc_bench.report.load import Issue, RunResult
 from offenc_bench.report.markdown_text import md_escape
 from offenc_bench.report.probe_table import probe_markdown
 from offenc_bench.report.resolution import needed_text, resolution_caption
+from offenc_bench.results.checks import SCORE_FIELDS
 
 #: The CARLA names of the evaluation scores, as column titles.
 SCORE_TITLES = {

@@ -13,7 +13,6 @@ from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_val
 from offenc_bench.contracts import DEFAULT_ROLES, IDENTITY_FREE_LOOP_OPTIONS, role_of
 from offenc_bench.safe_io import SAFE_NAME
 
-
 # --------------------------------------------------------------------------------------------- schema
 #: Seeds are what every seeded library takes (numpy, torch, Python): 0 to 2^32 - 1.
 MAX_SEED = 2**32 - 1
