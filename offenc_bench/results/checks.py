@@ -11,32 +11,38 @@ from __future__ import annotations
 
 import csv
 import math
+import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel
+
 from offenc_bench.results.document import check_document
 from offenc_bench.results.layout import CURVES_FILE
-from offenc_bench.results.schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, Scores
+from offenc_bench.results.schema import READABLE_VERSIONS, SCHEMA_VERSION, Episode, ResultDocument, Scores
 from offenc_bench.results.summary import METRICS, last_window_means, run_window
 
 #: The ``result.json`` schema versions this report reads (those :mod:`offenc_bench.results.schema` reads).
 SUPPORTED_SCHEMA_VERSIONS: frozenset[int] = frozenset(READABLE_VERSIONS)
 
-#: Top-level fields each schema version must have, with their JSON types (version 1 has no model: it is
-#: the format before result_schema; version 2 files are also validated against ResultDocument).
+#: The fields a version-1 result (the format before the schema model) must have: the oldest fields of
+#: :class:`~offenc_bench.results.schema.ResultDocument`, whose JSON types are read from that one model.
+SCHEMA_1_FIELDS = ("run_id", "suite", "encoder", "head", "seed", "routes", "config", "episodes", "summary")
+
+
+def _json_type(annotation: Any) -> type:
+    """The JSON type a field of the schema model holds: a model or a mapping is an object, a list a list."""
+    origin = typing.get_origin(annotation) or annotation
+    if isinstance(origin, type) and issubclass(origin, BaseModel):
+        return dict
+    return {dict: dict, list: list, str: str, int: int, float: float}[origin]
+
+
+#: Top-level fields each schema version must have, with their JSON types, derived from the schema model
+#: (version 2 files are also validated against ResultDocument as a whole).
 REQUIRED_FIELDS: dict[int, dict[str, type | tuple[type, ...]]] = {
-    1: {
-        "run_id": str,
-        "suite": str,
-        "encoder": str,
-        "head": str,
-        "seed": int,
-        "routes": dict,
-        "config": dict,
-        "episodes": list,
-        "summary": dict,
-    },
+    1: {name: _json_type(ResultDocument.model_fields[name].annotation) for name in SCHEMA_1_FIELDS},
 }
 REQUIRED_FIELDS[2] = {**REQUIRED_FIELDS[1], "records": list}
 #: Fields that only version 2 writes: a version-1 file holding one is a version-2 file whose version was set
