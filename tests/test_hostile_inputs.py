@@ -293,3 +293,15 @@ def test_export_onnx_bounds_the_image_size(tmp_path, capsys):
     checkpoint.write_bytes(b"not read")
     assert main(["export-onnx", str(checkpoint), "--out", str(tmp_path / "e.onnx"), "--image-size", "100000"]) == 2
     assert "--image-size 100000: must be 16 to 1024" in one_error_line(capsys.readouterr().err)
+
+
+def test_pretrain_data_that_is_a_fifo_and_a_png_folder_that_is_a_file_end_in_one_line(tmp_path, capsys):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    assert main(["pretrain", "--scheme", "moco", "--data", str(fifo), "--out", str(tmp_path / "m.pt")]) == 2
+    assert "is neither a video file nor a folder" in one_error_line(capsys.readouterr().err)
+    existing = tmp_path / "existing.png"
+    existing.write_bytes(b"mine")
+    assert main(["routes", "routes_training.xml", "--png", str(existing)]) == 2
+    assert "is a file, not a folder" in one_error_line(capsys.readouterr().err)
+    assert existing.read_bytes() == b"mine"

@@ -125,7 +125,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 #: the output each command writes: a folder, or a file
-_OUTPUT_FOLDERS = {"run": "out", "verify": "out", "smoke": "out", "report": "out", "make-videos": "out", "submit": "leaderboard"}
+_OUTPUT_FOLDERS = {"run": "out", "verify": "out", "smoke": "out", "report": "out", "make-videos": "out", "submit": "leaderboard",
+                   "routes": "png"}
 _OUTPUT_FILES = {"pretrain": "out", "export-onnx": "out"}
 
 

@@ -181,6 +181,8 @@ def open_source(path: str | os.PathLike) -> VideoSource:
     root = Path(path).expanduser()
     if not root.exists():
         raise FileNotFoundError(f"video source {str(root)!r} does not exist")
+    if not root.is_file() and not root.is_dir():  # a FIFO, a device, a socket: never opened
+        raise ValueError(f"{root} is neither a video file nor a folder of videos or frames")
     if root.is_file():
         if root.suffix.lower() not in VIDEO_EXTENSIONS:
             raise ValueError(f"{root} is not a video file ({', '.join(VIDEO_EXTENSIONS)})")
