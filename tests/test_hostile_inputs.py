@@ -139,15 +139,17 @@ def test_csv_cells_a_spreadsheet_would_run_are_neutralised_and_markdown_carries_
 
 
 #: One child runs every case (one interpreter start instead of one a case): each case's exit code, its
-#: stderr and the child's peak RSS after it, as JSON lines on stdout.
+#: stderr and the child's peak RSS after it (Linux's VmHWM), as JSON lines on stdout.
 CASES_CHILD = """
-import contextlib, io, json, resource, sys
+import contextlib, io, json, sys
 from offenc_bench.cli import main
 for args in json.loads(sys.argv[1]):
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
         code = main(args)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    # VmHWM: this process's own peak RSS (ru_maxrss would carry the forking test worker's over the exec)
+    status = open("/proc/self/status").read()
+    peak = int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmHWM"))) * 1024
     print(json.dumps({"args": args, "code": code, "stderr": err.getvalue(), "peak": peak}), flush=True)
 """
 
