@@ -7,13 +7,12 @@ existed (plain JSON) is read as it is.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import warnings
 from pathlib import Path
 from typing import Any
 
-from offenc_bench.content_key import canonical_json
+from offenc_bench.content_key import content_key
 from offenc_bench.results.layout import write_json_atomic
 
 #: The keys of a checked file: its content and that content's digest.
@@ -24,13 +23,9 @@ class DamagedCacheWarning(UserWarning):
     """A cache file failed its check: it was set aside (``<name>.damaged``) and is computed again."""
 
 
-def _digest(content: Any) -> str:
-    return hashlib.sha256(canonical_json(content).encode()).hexdigest()
-
-
 def write_checked_json(path: Path, content: Any) -> None:
     """Write ``content`` to ``path`` atomically, with its digest."""
-    write_json_atomic(path, {DIGEST: _digest(content), CONTENT: content})
+    write_json_atomic(path, {DIGEST: content_key(content, 64), CONTENT: content})
 
 
 def read_checked_json(path: Path, what: str) -> Any | None:
@@ -43,7 +38,7 @@ def read_checked_json(path: Path, what: str) -> Any | None:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
         if isinstance(data, dict) and DIGEST in data:
-            if set(data) != {DIGEST, CONTENT} or data[DIGEST] != _digest(data[CONTENT]):
+            if set(data) != {DIGEST, CONTENT} or data[DIGEST] != content_key(data[CONTENT], 64):
                 raise ValueError("its content does not match its digest")
             return data[CONTENT]
         if not isinstance(data, dict):
